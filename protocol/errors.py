@@ -1,0 +1,120 @@
+"""One exception tree for the wire, shared by server and client.
+
+::
+
+    DynamemError
+    ├── RemoteError                  an error reply: it crossed the wire as {code, message}
+    │   ├── BadRequest               bad_request       the request is malformed or does not match the spec
+    │   │   └── SpecMismatch         (client side)     the server's spec does not fit what the client expects
+    │   ├── UnknownEpisode           unknown_episode   act/end for an episode that never began, ended or was evicted
+    │   │   └── EpisodeLost          (client side)     the server that held the episode went away mid-episode
+    │   ├── VersionMismatch          version_mismatch  client and server speak different protocol versions
+    │   ├── TooLarge                 too_large         payload bytes, array elements or nesting over the limits
+    │   ├── Overloaded               overloaded        queue full or server shutting down: retry later
+    │   └── InternalError            internal          the backbone raised; the server logged the traceback
+    └── TransportError               nothing came back, or nothing to talk to (never crosses the wire)
+        ├── NoServerFound            discovery found no live server of that policy within the timeout
+        ├── RequestTimeout           a request got no reply at all within its timeout (Zenoh's silence)
+        └── ServerGone               the server's liveliness token disappeared
+
+Every ``RemoteError`` carries a stable ``code`` string; :func:`error_from_code` maps a code that arrived in an
+error reply back to its class, so ``except UnknownEpisode`` works on the client exactly as on the server.
+Messages say what to fix. Tracebacks are logged on the server and never put on the wire.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DynamemError",
+    "RemoteError",
+    "BadRequest",
+    "SpecMismatch",
+    "UnknownEpisode",
+    "EpisodeLost",
+    "VersionMismatch",
+    "TooLarge",
+    "Overloaded",
+    "InternalError",
+    "TransportError",
+    "NoServerFound",
+    "RequestTimeout",
+    "ServerGone",
+    "ERROR_CODES",
+    "error_from_code",
+]
+
+
+class DynamemError(Exception):
+    """Root of every error dynamem raises on purpose."""
+
+
+class RemoteError(DynamemError):
+    """An error that travels as an error reply ``{v, code, message}``."""
+
+    code: str = "internal"
+
+    def __init__(self, message: str, *, details: dict | None = None):
+        super().__init__(message)
+        self.message = message
+        self.details = dict(details or {})
+
+
+class BadRequest(RemoteError):
+    code = "bad_request"
+
+
+class SpecMismatch(BadRequest):
+    """Client side: the server's observation/action spec does not fit what the caller declared."""
+
+
+class UnknownEpisode(RemoteError):
+    code = "unknown_episode"
+
+
+class EpisodeLost(UnknownEpisode):
+    """Client side: the server holding this episode died or restarted; its memory is gone. Begin a new episode."""
+
+
+class VersionMismatch(RemoteError):
+    code = "version_mismatch"
+
+
+class TooLarge(RemoteError):
+    code = "too_large"
+
+
+class Overloaded(RemoteError):
+    code = "overloaded"
+
+
+class InternalError(RemoteError):
+    code = "internal"
+
+
+class TransportError(DynamemError):
+    """Nothing came back, or there is nothing to talk to. Raised on the client only."""
+
+
+class NoServerFound(TransportError):
+    pass
+
+
+class RequestTimeout(TransportError):
+    pass
+
+
+class ServerGone(TransportError):
+    pass
+
+
+ERROR_CODES: dict[str, type[RemoteError]] = {
+    cls.code: cls for cls in (BadRequest, UnknownEpisode, VersionMismatch, TooLarge, Overloaded, InternalError)
+}
+
+
+def error_from_code(code: str, message: str, details: dict | None = None) -> RemoteError:
+    """The exception instance for an error reply; unknown codes become ``InternalError`` naming the code."""
+    cls = ERROR_CODES.get(code)
+    if cls is None:
+        return InternalError(f"server replied with unknown error code {code!r}: {message}", details=details)
+    return cls(message, details=details)

@@ -1,0 +1,1 @@
+"""dynamem.server.adapters"""
