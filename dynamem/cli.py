@@ -1,3 +1,48 @@
-"""``dynamem <verb>`` — filled in below."""
-def main(argv=None):
-    raise SystemExit("not yet")
+"""``dynamem <verb>``: one CLI for the whole system.
+
+Each package adds its verbs through ``register(subparsers)`` in its own ``cli.py``; handlers import their heavy
+dependencies (torch, robosuite) only when run, so ``dynamem --help`` is fast and needs neither.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, required): optional packages may be absent in a base install or still being written.
+_VERBS = (
+    ("dynamem.server.cli", True),
+    ("dynamem.client.cli", True),
+    ("dynamem.memory.cli", False),
+    ("dynamem.sim_eval.cli", False),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dynamem", description="Policy serving for memory-augmented robot "
+                                     "policies: Zenoh + msgpack server, DynaMem memory, thin clients.")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for module, required in _VERBS:
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:
+            if required:
+                raise
+            continue
+        if hasattr(mod, "register"):
+            mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

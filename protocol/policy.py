@@ -87,8 +87,8 @@ class PolicySpec:
             raise BadRequest(f"'obs' must be a map of named arrays, got {type(obs).__name__}")
         missing = [k for k, s in self.observation.items() if s.required and k not in obs]
         if missing:
-            raise BadRequest(f"observation is missing required key(s) {missing}; the server's spec wants "
-                             f"{sorted(self.observation)}")
+            raise BadRequest(f"observation is missing required key(s) {missing}; the server's spec requires "
+                             f"{sorted(k for k, s in self.observation.items() if s.required)}")
         for k, s in self.observation.items():
             if k in obs:
                 s.check(k, obs[k])

@@ -1,1 +1,58 @@
-"""dynamem.server.adapters"""
+"""Backbone registry: one file per backbone, each registering a factory by name.
+
+Factories take keyword arguments (from ``--arg key=value`` flags or the ``[backbone]`` table of a config file)
+and return a :class:`~dynamem.protocol.BasePolicy`. Backbone modules are imported lazily, so a server that
+hosts the numpy built-in never imports torch, openpi or robosuite.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from typing import Callable
+
+from dynamem.protocol import BasePolicy
+
+__all__ = ["register_backbone", "make_backbone", "available_backbones"]
+
+_FACTORIES: dict[str, Callable[..., BasePolicy]] = {}
+
+# name -> module that registers it; imported on first use.
+_LAZY: dict[str, str] = {
+    "builtin": "dynamem.server.adapters.builtin",
+    "noop": "dynamem.server.adapters.builtin",
+}
+
+
+def register_backbone(name: str, module: str | None = None):
+    """Decorator: ``@register_backbone("builtin")`` on a factory ``(**kwargs) -> BasePolicy``."""
+
+    def deco(fn):
+        if name in _FACTORIES and _FACTORIES[name] is not fn:
+            raise ValueError(f"backbone {name!r} is registered twice")
+        _FACTORIES[name] = fn
+        return fn
+
+    return deco
+
+
+def lazy_backbone(name: str, module: str) -> None:
+    """Name a backbone that ``module`` registers when imported (for adapters in other packages)."""
+    _LAZY.setdefault(name, module)
+
+
+def available_backbones() -> list[str]:
+    return sorted(set(_FACTORIES) | set(_LAZY))
+
+
+def make_backbone(name: str, **kwargs) -> BasePolicy:
+    if name not in _FACTORIES and name in _LAZY:
+        importlib.import_module(_LAZY[name])
+    if name not in _FACTORIES:
+        close = difflib.get_close_matches(name, available_backbones(), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"backbone {name!r} does not exist.{hint} Available: {', '.join(available_backbones())}")
+    try:
+        return _FACTORIES[name](**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"bad arguments for backbone {name!r}: {exc}") from None

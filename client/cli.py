@@ -1,0 +1,53 @@
+"""``dynamem info``: the meta of every server discovered on the Zenoh network."""
+
+from __future__ import annotations
+
+import json
+
+from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
+
+
+def register(sub) -> None:
+    p = sub.add_parser("info", help="print the meta of every discovered server")
+    p.add_argument("--namespace", default="default")
+    p.add_argument("--policy", default=None, help="only servers of this policy name")
+    p.add_argument("--connect", action="append", help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file")
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.add_argument("--json", action="store_true", help="one JSON object per server")
+    p.set_defaults(func=run_info)
+
+
+def run_info(args) -> int:
+    from dynamem.protocol import DEFAULT_LIMITS, Meta
+    from dynamem.protocol.transport import open_session
+
+    from .policy_client import _decode_reply, discover_servers
+
+    opts = ZenohOptions(mode="client", connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+                        config_file=args.zenoh_config)
+    session = open_session(opts)
+    try:
+        servers = discover_servers(session, args.namespace, args.policy, timeout_s=args.timeout)
+        if not servers:
+            print(f"no servers found in namespace {args.namespace!r} via {list(opts.connect)}")
+            return 1
+        for keys in servers:
+            meta = None
+            for reply in session.get(keys.endpoint("meta"), timeout=args.timeout):
+                meta = _decode_reply(reply, Meta, DEFAULT_LIMITS)
+            if meta is None:
+                print(f"{keys.token}: no meta reply")
+                continue
+            if args.json:
+                print(json.dumps(meta.to_wire(), default=str))
+            else:
+                spec = meta.spec
+                print(f"{keys.token}\n  backbone {meta.backbone}  fingerprint {meta.fingerprint}\n"
+                      f"  chunk ({spec.chunk_len}, {spec.action_dim}) @ {spec.control_hz:g} Hz  memory "
+                      f"{spec.memory or '-'} {json.dumps(dict(meta.memory)) if meta.memory else ''}\n"
+                      f"  observation {', '.join(spec.observation) or '(anything)'}\n"
+                      f"  batching {json.dumps(dict(meta.batching))}")
+    finally:
+        session.close()
+    return 0

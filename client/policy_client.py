@@ -1,0 +1,303 @@
+"""``PolicyClient``: a remote :class:`~dynamem.protocol.BasePolicy` over Zenoh.
+
+The thesis's four-line patch for an existing eval loop::
+
+    policy = PolicyClient("scripted")                  # discover a server, read meta, check version
+    policy.begin(task=task, seed=seed)                 # episode start  -> reset{begin}
+    chunk = policy.act(obs)                            # every replan   -> act, (H, D) float32
+    policy.end()                                       # episode end    -> reset{end}
+
+openpi-style loops use the same object as an openpi-client policy: ``infer(obs) -> {"actions": (H, D)}`` and
+``reset()`` (which forwards end + begin).
+
+Failure mapping (every call has a timeout): an error reply becomes its typed exception (``UnknownEpisode``,
+``BadRequest``, ...); no reply at all within the timeout is ``RequestTimeout``; a server whose liveliness token
+disappeared, or a key nobody serves any more, is ``ServerGone``; after that the episode is lost
+(``EpisodeLost`` on the next act) and the next ``begin`` re-discovers a live server. One client drives one
+episode stream at a time (not thread-safe); many clients may share one Zenoh session (``session=``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from dynamem.protocol import (
+    DEFAULT_LIMITS,
+    ActionChunk,
+    ActReply,
+    ActRequest,
+    BasePolicy,
+    EpisodeContext,
+    EpisodeLost,
+    ErrorReply,
+    Health,
+    Limits,
+    Meta,
+    NoServerFound,
+    PolicySpec,
+    RemoteError,
+    RequestTimeout,
+    ResetReply,
+    ResetRequest,
+    ServerGone,
+    ServerKeys,
+    SpecMismatch,
+    TooLarge,
+    decode_message,
+    packb,
+    policy_selector,
+    unpackb,
+)
+from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
+
+__all__ = ["ClientConfig", "PolicyClient", "discover_servers"]
+
+log = logging.getLogger("dynamem.client")
+_PUT = None  # zenoh.SampleKind.PUT, bound on first client (zenoh is imported lazily)
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """``timeout_s``: per request. ``discover_timeout_s``: how long to wait for a server to appear.
+    ``server_id``: pin one server instead of choosing among all servers of the policy.
+    ``request_options``: sent with every act (e.g. ``{"zero_memory": True}`` for the zeroed arm)."""
+
+    policy: str
+    namespace: str = "default"
+    zenoh: ZenohOptions = field(default_factory=lambda: ZenohOptions(mode="client", connect=(DEFAULT_ENDPOINT,)))
+    timeout_s: float = 10.0
+    discover_timeout_s: float = 10.0
+    server_id: str | None = None
+    request_options: Mapping[str, Any] = field(default_factory=dict)
+    limits: Limits = DEFAULT_LIMITS
+
+
+def _decode_reply(reply, cls, limits: Limits):
+    if reply.ok is not None:
+        return decode_message(reply.ok.payload.to_bytes(), cls, limits)
+    raw = reply.err.payload.to_bytes()
+    try:
+        err = ErrorReply.from_wire(unpackb(raw, limits))
+    except RemoteError:
+        text = raw[:200].decode("utf-8", "replace")
+        if "timeout" in text.lower():
+            raise RequestTimeout(f"Zenoh reported a timeout: {text}") from None
+        raise RemoteError(f"undecodable error reply: {text!r}") from None
+    raise err.to_exception()
+
+
+def discover_servers(session, namespace: str, policy: str | None, timeout_s: float = 1.0) -> list[ServerKeys]:
+    """Live servers (by liveliness token) of ``policy`` (or all policies) in ``namespace``."""
+    found = []
+    for r in session.liveliness().get(policy_selector(namespace, policy), timeout=timeout_s):
+        if r.ok is not None:
+            try:
+                found.append(ServerKeys.from_token(str(r.ok.key_expr)))
+            except ValueError:
+                continue
+    return sorted(set(found), key=lambda k: k.token)
+
+
+class PolicyClient(BasePolicy):
+    def __init__(self, policy: str | ClientConfig, *, session=None, expect: PolicySpec | None = None, **kwargs):
+        self.config = policy if isinstance(policy, ClientConfig) else ClientConfig(policy=policy, **kwargs)
+        global _PUT
+        import zenoh
+
+        _PUT = zenoh.SampleKind.PUT
+        self._own_session = session is None
+        self._z = session if session is not None else open_session(self.config.zenoh)
+        self._expect = expect
+        self._keys: ServerKeys | None = None
+        self._meta: Meta | None = None
+        self._alive: dict[str, bool] = {}
+        self._alive_lock = threading.Lock()
+        self._sub = self._z.liveliness().declare_subscriber(
+            policy_selector(self.config.namespace, self.config.policy), self._on_liveliness, history=True)
+        self.episode_id: str | None = None
+        self.step = 0
+        self._lost = False
+        self._ended: str | None = None
+        self._closed = False
+
+    # ---------------------------------------------------------------- discovery
+    def _on_liveliness(self, sample) -> None:
+        try:
+            keys = ServerKeys.from_token(str(sample.key_expr))
+        except ValueError:
+            return
+        with self._alive_lock:
+            self._alive[keys.server_id] = sample.kind == _PUT
+
+    def _server_alive(self) -> bool:
+        return self._keys is not None and self._alive.get(self._keys.server_id, True)
+
+    def connect(self, timeout_s: float | None = None) -> Meta:
+        """Wait for a live server of the policy, read and check its meta. Returns the meta."""
+        timeout = self.config.discover_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        while True:
+            servers = [k for k in discover_servers(self._z, self.config.namespace, self.config.policy,
+                                                   timeout_s=min(1.0, max(0.05, deadline - time.monotonic())))
+                       if self.config.server_id in (None, k.server_id)]
+            if servers:
+                break
+            if time.monotonic() >= deadline:
+                pinned = f" with id {self.config.server_id!r}" if self.config.server_id else ""
+                raise NoServerFound(
+                    f"no live server of policy {self.config.policy!r}{pinned} in namespace "
+                    f"{self.config.namespace!r} within {timeout:g} s (connect={list(self.config.zenoh.connect)}); "
+                    "is `dynamem serve` running and reachable?")
+            time.sleep(0.1)
+        # spread clients over servers: each client picks by its own random id
+        self._keys = servers[uuid.uuid4().int % len(servers)]
+        with self._alive_lock:
+            self._alive[self._keys.server_id] = True
+        self._meta = self._request("meta", b"", Meta)
+        if self._expect is not None:
+            self._check_spec(self._meta.spec)
+        log.info("connected", extra={"server_id": self._keys.server_id, "backbone": self._meta.backbone})
+        return self._meta
+
+    def _check_spec(self, spec: PolicySpec) -> None:
+        e = self._expect
+        if (spec.action_dim, spec.chunk_len) != (e.action_dim, e.chunk_len):
+            raise SpecMismatch(f"server {self._keys.server_id} gives ({spec.chunk_len}, {spec.action_dim}) chunks; "
+                               f"this client expects ({e.chunk_len}, {e.action_dim})")
+        missing = [k for k, s in spec.observation.items() if s.required and k not in e.observation]
+        if missing:
+            raise SpecMismatch(f"server {self._keys.server_id} requires observation keys {missing} that this "
+                               "client does not send")
+
+    @property
+    def meta(self) -> Meta:
+        if self._meta is None:
+            self.connect()
+        return self._meta
+
+    @property
+    def spec(self) -> PolicySpec:
+        return self.meta.spec
+
+    @property
+    def server_id(self) -> str | None:
+        return self._keys.server_id if self._keys else None
+
+    # ---------------------------------------------------------------- requests
+    def _request(self, endpoint: str, payload: bytes, cls, timeout_s: float | None = None):
+        if self._closed:
+            raise RuntimeError("this PolicyClient is closed")
+        if self._keys is None:
+            self.connect()
+        if len(payload) > self.config.limits.max_payload_bytes:
+            raise TooLarge(f"request is {len(payload)} bytes, over the client limit of "
+                           f"{self.config.limits.max_payload_bytes}")
+        timeout = self.config.timeout_s if timeout_s is None else timeout_s
+        key = self._keys.endpoint(endpoint)
+        t0 = time.monotonic()
+        for reply in self._z.get(key, payload=payload, timeout=timeout):
+            return _decode_reply(reply, cls, self.config.limits)
+        elapsed = time.monotonic() - t0
+        sid = self._keys.server_id
+        if not self._server_alive() or elapsed < 0.5 * timeout:
+            self._keys, self._meta = None, None
+            raise ServerGone(f"server {sid!r} is gone (no queryable answers {key}); the next begin re-discovers")
+        raise RequestTimeout(f"no reply from server {sid!r} on {endpoint} within {timeout:g} s")
+
+    def health(self) -> Health:
+        return self._request("health", b"", Health)
+
+    def begin(self, episode_id: str | None = None, *, task: str | None = None, seed: int | None = None,
+              options: Mapping[str, Any] | None = None) -> str:
+        """Start an episode on the server (creates its session: memory bank, detector, ...). Returns its id."""
+        if self._keys is None or not self._server_alive():
+            self._keys = None
+            self.connect()
+        eid = episode_id or uuid.uuid4().hex
+        req = ResetRequest(eid, "begin", task, seed, dict(options or {}))
+        self._request("reset", packb(req.to_wire()), ResetReply)
+        self.episode_id, self.step, self._lost, self._ended = eid, 0, False, None
+        return eid
+
+    def end(self) -> dict:
+        """End the current episode (frees the server-side session). Returns the server's episode summary."""
+        if self.episode_id is None:
+            return {}
+        eid, self.episode_id, self._ended = self.episode_id, None, self.episode_id
+        if self._lost:
+            return {}
+        rep = self._request("reset", packb(ResetRequest(eid, "end").to_wire()), ResetReply)
+        return dict(rep.info)
+
+    def act(self, obs: Mapping[str, Any], ctx: EpisodeContext | None = None, *,
+            options: Mapping[str, Any] | None = None) -> ActionChunk:
+        """One observation -> (H, D) float32 chunk. ``info`` holds timing, memory, batch size, rtt_ms."""
+        if self.episode_id is None:
+            if self._lost:
+                raise EpisodeLost("the server holding this episode went away; call begin() for a new episode")
+            if self._ended is None:
+                self.begin()  # openpi-style loops never call begin
+        eid = self.episode_id or self._ended  # after end(): the server answers unknown_episode
+        opts = dict(self.config.request_options)
+        if options:
+            opts.update(options)
+        payload = packb(ActRequest(eid, self.step, dict(obs), opts).to_wire())
+        t0 = time.perf_counter()
+        try:
+            rep: ActReply = self._request("act", payload, ActReply)
+        except ServerGone:
+            self._lost, self.episode_id = True, None
+            raise
+        rtt = (time.perf_counter() - t0) * 1e3
+        self.step += 1
+        return ActionChunk(rep.actions, {"timing": {**rep.timing, "rtt_ms": rtt}, "memory": dict(rep.memory),
+                                         "batch_size": rep.batch_size, "server_id": self.server_id, **rep.info})
+
+    # ---------------------------------------------------------------- openpi-client face
+    def infer(self, obs: Mapping[str, Any]) -> dict:
+        chunk = self.act(obs)
+        return {"actions": chunk.actions, "server_timing": chunk.info.get("timing", {}),
+                "memory": chunk.info.get("memory", {})}
+
+    def reset(self, ctx: EpisodeContext | None = None, **begin_kwargs) -> None:
+        """openpi semantics: end the current episode (if any) and begin a new one."""
+        if self.episode_id is not None:
+            try:
+                self.end()
+            except RemoteError:
+                pass
+        self.begin(**begin_kwargs)
+
+    def get_server_metadata(self) -> dict:
+        return self.meta.to_wire()
+
+    # ---------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        if self._closed:
+            return
+        try:
+            if self.episode_id is not None and not self._lost and self._server_alive():
+                self.end()
+        except Exception:  # noqa: BLE001 - closing anyway
+            pass
+        self._closed = True
+        try:
+            self._sub.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        if self._own_session:
+            self._z.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def describe(self) -> dict:
+        return {"backbone": "remote", "server_id": self.server_id, "policy": self.config.policy}

@@ -1,0 +1,435 @@
+"""The policy server daemon: one backbone behind Zenoh queryables, episodes keyed by id, dynamic batching.
+
+Threads (a Zenoh callback queryable runs every handler on ONE Python thread, so handlers never do work in the
+callback; each queryable is fed by a FIFO channel read by its own receiver thread)::
+
+    act receiver ──decode, validate, look up session──> ActQueue ──batcher──> worker pool ──act_batch──> replies
+    reset / meta / health receivers ── answer directly (cheap)
+    janitor ── evicts sessions idle past the TTL
+
+The batcher takes a free worker first, then the oldest eligible request, then waits up to ``max_wait_ms`` for
+more requests of *other* episodes (an episode is never twice in flight), but only while some live episode could
+still send one: a lone client is never delayed. While every worker is busy, requests accumulate into bigger
+batches. A slow batch holds one worker; the others keep serving.
+
+Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
+SIGTERM/SIGINT: withdraw the liveliness token, stop taking queries, answer everything already received, close.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from dynamem.protocol import (
+    DEFAULT_LIMITS,
+    ActReply,
+    ActRequest,
+    BasePolicy,
+    ErrorReply,
+    Health,
+    InternalError,
+    Limits,
+    Meta,
+    Overloaded,
+    RemoteError,
+    ResetReply,
+    ResetRequest,
+    ServerKeys,
+    decode_message,
+    packb,
+)
+from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
+
+from .sessions import EpisodeSession, SessionStore
+
+__all__ = ["BatchingConfig", "ServerConfig", "PolicyServer"]
+
+log = logging.getLogger("dynamem.server")
+
+
+@dataclass(frozen=True)
+class BatchingConfig:
+    """``max_batch``: most requests per backbone call (1 disables batching). ``max_wait_ms``: how long the
+    first request of a batch waits for batch-mates. ``workers``: concurrent backbone calls.
+    ``queue_capacity``: pending act requests beyond which the server answers ``overloaded``."""
+
+    max_batch: int = 16
+    max_wait_ms: float = 2.0
+    workers: int = 4
+    queue_capacity: int = 256
+
+    def __post_init__(self):
+        if self.max_batch < 1 or self.workers < 1 or self.queue_capacity < 1 or self.max_wait_ms < 0:
+            raise ValueError("max_batch, workers, queue_capacity must be >= 1 and max_wait_ms >= 0")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    policy_name: str = "builtin"
+    namespace: str = "default"
+    server_id: str = ""  # empty: <hostname>-<pid>-<random>
+    zenoh: ZenohOptions = field(default_factory=lambda: ZenohOptions(mode="peer", listen=(DEFAULT_ENDPOINT,)))
+    batching: BatchingConfig = field(default_factory=BatchingConfig)
+    session_ttl_s: float = 300.0
+    max_sessions: int = 1024
+    limits: Limits = DEFAULT_LIMITS
+    drain_timeout_s: float = 10.0
+
+
+@dataclass
+class _Pending:
+    query: object
+    req: ActRequest
+    session: EpisodeSession
+    t_recv: float
+
+
+class _ActQueue:
+    """FIFO of decoded act requests; hands out batches of distinct, idle episodes."""
+
+    def __init__(self, capacity: int):
+        self._items: collections.deque[_Pending] = collections.deque()
+        self._cv = threading.Condition()
+        self.capacity = capacity
+        self.inflight: set[str] = set()
+        self.closed = False
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, item: _Pending) -> bool:
+        with self._cv:
+            if len(self._items) >= self.capacity:
+                return False
+            self._items.append(item)
+            self._cv.notify_all()
+            return True
+
+    def done(self, episode_ids) -> None:
+        with self._cv:
+            self.inflight.difference_update(episode_ids)
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()
+
+    def _take(self, n: int, taken: set[str]) -> list[_Pending]:
+        out, keep = [], collections.deque()
+        while self._items and len(out) < n:
+            it = self._items.popleft()
+            eid = it.req.episode_id
+            if eid in taken or eid in self.inflight:
+                keep.append(it)
+            else:
+                out.append(it)
+                taken.add(eid)
+        keep.extend(self._items)
+        self._items = keep
+        return out
+
+    def take_batch(self, max_batch: int, max_wait_s: float, live_episodes) -> list[_Pending]:
+        """Block for >= 1 request (returns [] once closed and empty)."""
+        with self._cv:
+            taken: set[str] = set()
+            while True:
+                batch = self._take(max_batch, taken)
+                if batch:
+                    break
+                if self.closed and not self._items:
+                    return []
+                self._cv.wait(timeout=0.1)
+            deadline = time.monotonic() + max_wait_s
+            while len(batch) < max_batch:
+                # only wait while some live episode that is neither in this batch nor in flight could still ask
+                if live_episodes() <= len(batch) + len(self.inflight):
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(timeout=left)
+                batch += self._take(max_batch - len(batch), taken)
+            self.inflight.update(taken)
+            return batch
+
+
+def _fingerprint(desc: dict) -> str:
+    return hashlib.sha256(json.dumps(desc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class PolicyServer:
+    """Serve ``policy`` under ``config``. ``start()`` returns once every queryable and the token are declared."""
+
+    def __init__(self, policy: BasePolicy, config: ServerConfig = ServerConfig()):
+        self.policy = policy
+        self.config = config
+        sid = config.server_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        sid = "".join(c if (c.isalnum() or c in "-_.") else "-" for c in sid)
+        self.keys = ServerKeys(config.namespace, config.policy_name, sid)
+        self.sessions = SessionStore(policy, config.session_ttl_s, config.max_sessions)
+        b = config.batching
+        self._queue = _ActQueue(b.queue_capacity)
+        self._slots = threading.Semaphore(b.workers)
+        self._pool = ThreadPoolExecutor(b.workers, thread_name_prefix="dynamem-worker")
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started = time.monotonic()
+        self.stats = collections.Counter()
+        self._batch_sizes = collections.Counter()
+        self._draining = False
+        desc = policy.describe()
+        self.meta = Meta(
+            server_id=sid,
+            policy=config.policy_name,
+            backbone=str(desc.get("backbone", type(policy).__name__)),
+            spec=policy.spec,
+            memory=desc.get("memory", {}) or {},
+            fingerprint=str(desc.get("fingerprint") or _fingerprint(desc)),
+            batching=asdict(b),
+            limits=asdict(config.limits),
+        )
+        self._meta_bytes = packb(self.meta.to_wire())
+        self._zsession = None
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> "PolicyServer":
+        import zenoh
+
+        self._zsession = open_session(self.config.zenoh)
+        z = self._zsession
+        self._queryables = {}
+        for name, fn in (("act", self._on_act), ("reset", self._on_reset), ("meta", self._on_meta),
+                         ("health", self._on_health)):
+            cap = self.config.batching.queue_capacity if name == "act" else 64
+            q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
+            self._queryables[name] = q
+            self._spawn(f"recv-{name}", self._receive, q, fn)
+        self._spawn("batcher", self._batcher)
+        self._spawn("janitor", self._janitor)
+        self._token = z.liveliness().declare_token(self.keys.token)
+        log.info("server started", extra={"event": "start", "server_id": self.keys.server_id,
+                                          "policy": self.config.policy_name, "key": self.keys.token,
+                                          "listen": list(self.config.zenoh.listen),
+                                          "backbone": self.meta.backbone})
+        return self
+
+    def _spawn(self, name, fn, *args):
+        t = threading.Thread(target=fn, args=args, name=f"dynamem-{name}", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def serve_forever(self) -> None:
+        """Start (if needed), then block until SIGTERM/SIGINT, then shut down gracefully."""
+        if self._zsession is None:
+            self.start()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self._stop.set())
+        while not self._stop.wait(0.5):
+            pass
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        if self._draining:
+            return
+        self._draining = True
+        self._stop.set()
+        log.info("shutting down: token withdrawn, answering in-flight requests",
+                 extra={"event": "shutdown", "queued": len(self._queue)})
+        try:
+            self._token.undeclare()
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+        for q in self._queryables.values():
+            q.undeclare()  # receivers drain their channels, then exit
+        deadline = time.monotonic() + self.config.drain_timeout_s
+        for t in self._threads:
+            if t.name.startswith("dynamem-recv"):
+                t.join(max(0.0, deadline - time.monotonic()))
+        self._queue.close()
+        for t in self._threads:
+            if t.name == "dynamem-batcher":
+                t.join(max(0.0, deadline - time.monotonic()))
+        self._pool.shutdown(wait=True)
+        self.sessions.clear()
+        self._zsession.close()
+        log.info("server stopped", extra={"event": "stopped", **self._counts()})
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.shutdown()
+
+    # ---------------------------------------------------------------- plumbing
+    def _receive(self, queryable, fn) -> None:
+        handler = queryable.handler
+        while True:
+            try:
+                query = handler.recv()
+            except Exception:  # ZError: channel empty and closed after undeclare
+                return
+            t = time.perf_counter()
+            try:
+                fn(query, t)
+            except RemoteError as exc:
+                self._reply_error(query, exc)
+            except Exception as exc:  # noqa: BLE001 - the server keeps serving
+                log.exception("handler failed", extra={"event": "internal_error"})
+                self._reply_error(query, InternalError(f"server error ({type(exc).__name__}); see server log"))
+
+    def _payload(self, query) -> bytes:
+        p = query.payload
+        data = p.to_bytes() if p is not None else b""
+        self.config.limits.check_payload(len(data))
+        return data
+
+    def _reply_error(self, query, exc: RemoteError) -> None:
+        self.stats["errors"] += 1
+        self.stats[f"error_{exc.code}"] += 1
+        log.info("error reply", extra={"event": "error_reply", "code": exc.code, "detail": exc.message})
+        try:
+            query.reply_err(ErrorReply.from_exception(exc).encode())
+        finally:
+            query.drop()
+
+    def _reply(self, query, endpoint: str, payload: bytes) -> None:
+        try:
+            query.reply(self.keys.endpoint(endpoint), payload)
+        finally:
+            query.drop()
+
+    # ---------------------------------------------------------------- endpoints
+    def _on_meta(self, query, t) -> None:
+        self._reply(query, "meta", self._meta_bytes)
+
+    def _on_health(self, query, t) -> None:
+        self._reply(query, "health", packb(self.health().to_wire()))
+
+    def health(self) -> Health:
+        n = sum(self._batch_sizes.values())
+        mean = sum(k * v for k, v in self._batch_sizes.items()) / n if n else 0.0
+        return Health(self.keys.server_id, "draining" if self._draining else "ok",
+                      round(time.monotonic() - self._started, 3), len(self.sessions), len(self._queue),
+                      int(self.stats["served"]), int(self.stats["errors"]), n, round(mean, 3))
+
+    def _counts(self) -> dict:
+        h = self.health()
+        return {"served": h.served, "errors": h.errors, "batches": h.batches, "mean_batch": h.mean_batch,
+                "evicted": self.sessions.evicted}
+
+    def _on_reset(self, query, t) -> None:
+        req = decode_message(self._payload(query), ResetRequest, self.config.limits)
+        if req.event == "begin":
+            if self._draining:
+                raise Overloaded("server is shutting down; begin the episode on another server")
+            sess, replaced = self.sessions.begin(req.episode_id, req.task, req.seed, req.options)
+            info = {"replaced": replaced, "server_id": self.keys.server_id}
+            log.info("episode begin", extra={"event": "begin", "episode_id": req.episode_id, "task": req.task,
+                                            "seed": req.seed, "replaced": replaced})
+        else:
+            sess = self.sessions.end(req.episode_id)
+            info = sess.summary()
+            log.info("episode end", extra={"event": "end", "episode_id": req.episode_id, **info})
+        self._reply(query, "reset", packb(ResetReply(req.episode_id, req.event, info).to_wire()))
+
+    def _on_act(self, query, t_recv) -> None:
+        req = decode_message(self._payload(query), ActRequest, self.config.limits)
+        sess = self.sessions.get(req.episode_id)
+        self.policy.spec.validate(req.obs)
+        if not self._queue.put(_Pending(query, req, sess, t_recv)):
+            raise Overloaded(f"{self._queue.capacity} act requests are already queued; retry with backoff or "
+                             "add servers")
+
+    # ---------------------------------------------------------------- batching
+    def _batcher(self) -> None:
+        b = self.config.batching
+        live = self.sessions.__len__
+        while True:
+            self._slots.acquire()
+            batch = self._queue.take_batch(b.max_batch, b.max_wait_ms / 1000.0, live)
+            if not batch:
+                self._slots.release()
+                return
+            self._pool.submit(self._run_batch, batch)
+
+    def _run_batch(self, batch: list[_Pending]) -> None:
+        t_start = time.perf_counter()
+        try:
+            for p in batch:
+                p.session.lock.acquire()
+                p.session.ctx.step = p.req.step
+                p.session.ctx.request_options = p.req.options
+            ctxs = [p.session.ctx for p in batch]
+            try:
+                results: list = list(self.policy.act_batch([p.req.obs for p in batch], ctxs))
+                if len(results) != len(batch):
+                    raise RuntimeError(f"act_batch returned {len(results)} chunks for {len(batch)} observations")
+            except Exception as exc:  # noqa: BLE001
+                if len(batch) == 1:
+                    results = [exc]
+                else:  # isolate the culprit: run each request on its own
+                    results = []
+                    for p, c in zip(batch, ctxs):
+                        try:
+                            results.append(self.policy.act(p.req.obs, c))
+                        except Exception as e:  # noqa: BLE001
+                            results.append(e)
+            t_end = time.perf_counter()
+            self._batch_sizes[len(batch)] += 1
+            for p, res in zip(batch, results):
+                self._answer(p, res, t_start, t_end, len(batch))
+        finally:
+            now = time.monotonic()
+            for p in batch:
+                p.session.last_used = now
+                if p.session.lock.locked():
+                    p.session.lock.release()
+            self._queue.done(p.req.episode_id for p in batch)
+            self._slots.release()
+
+    def _answer(self, p: _Pending, res, t_start: float, t_end: float, batch_size: int) -> None:
+        if isinstance(res, RemoteError):
+            return self._reply_error(p.query, res)
+        if isinstance(res, Exception):
+            log.error("backbone failed", exc_info=res, extra={"event": "backbone_error",
+                                                              "episode_id": p.req.episode_id})
+            return self._reply_error(p.query, InternalError(
+                f"the backbone raised {type(res).__name__} on this observation; see the server log"))
+        actions = np.ascontiguousarray(res.actions, dtype=np.float32)
+        spec = self.policy.spec
+        if actions.shape != (spec.chunk_len, spec.action_dim) or not np.isfinite(actions).all():
+            log.error("backbone returned a bad chunk", extra={"event": "bad_chunk", "shape": list(actions.shape)})
+            return self._reply_error(p.query, InternalError(
+                f"the backbone returned an invalid chunk {actions.shape} (non-finite or not "
+                f"({spec.chunk_len}, {spec.action_dim})); see the server log"))
+        info = dict(res.info)
+        memory = info.pop("memory", {}) or {}
+        memory_ms = float(memory.get("memory_ms", 0.0)) if isinstance(memory, dict) else 0.0
+        p.session.steps += 1
+        now = time.perf_counter()
+        timing = {"queue_ms": (t_start - p.t_recv) * 1e3, "infer_ms": (t_end - t_start) * 1e3,
+                  "memory_ms": memory_ms, "total_ms": (now - p.t_recv) * 1e3}
+        reply = ActReply(p.req.episode_id, p.req.step, actions, timing, memory, batch_size, info)
+        self.stats["served"] += 1
+        self._reply(p.query, "act", packb(reply.to_wire()))
+
+    def _janitor(self) -> None:
+        period = max(0.2, min(5.0, self.config.session_ttl_s / 4))
+        while not self._stop.wait(period):
+            for eid in self.sessions.evict_idle():
+                log.info("episode evicted", extra={"event": "evict", "episode_id": eid,
+                                                  "ttl_s": self.config.session_ttl_s})
