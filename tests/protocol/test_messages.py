@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+
+from dynamem.protocol import (
+    PROTOCOL_VERSION, ActReply, ActRequest, ArraySpec, BadRequest, ErrorReply, Meta, PolicySpec, ResetRequest,
+    ServerKeys, UnknownEpisode, VersionMismatch, decode_message, packb, policy_selector,
+)
+
+
+def test_act_request_round_trip():
+    req = ActRequest("ep1", 3, {"observation/state": np.zeros(8, np.float32)}, {"zero_memory": True})
+    out = decode_message(packb(req.to_wire()), ActRequest)
+    assert out.episode_id == "ep1" and out.step == 3 and out.options == {"zero_memory": True}
+
+
+def test_version_mismatch_names_both_versions():
+    wire = ActRequest("e", 0, {}).to_wire()
+    wire["v"] = 99
+    with pytest.raises(VersionMismatch) as ei:
+        decode_message(packb(wire), ActRequest)
+    assert "99" in str(ei.value) and str(PROTOCOL_VERSION) in str(ei.value)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda w: w.pop("episode_id"), "episode_id"),
+    (lambda w: w.update(step="3"), "step"),
+    (lambda w: w.update(obs=[1, 2]), "obs"),
+    (lambda w: w.update(episode_id=""), "episode_id"),
+    (lambda w: w.update(step=True), "step"),
+])
+def test_act_request_validation(mutate, match):
+    wire = ActRequest("e", 0, {}).to_wire()
+    mutate(wire)
+    with pytest.raises(BadRequest, match=match):
+        decode_message(packb(wire), ActRequest)
+
+
+def test_reset_event_checked():
+    wire = ResetRequest("e", "begin").to_wire()
+    wire["event"] = "restart"
+    with pytest.raises(BadRequest, match="begin"):
+        decode_message(packb(wire), ResetRequest)
+
+
+def test_meta_and_reply_round_trip():
+    spec = PolicySpec({"observation/state": ArraySpec((None,), "float32"), "prompt": ArraySpec((), "str", False)},
+                      7, 10, 20.0, "tokens", 64)
+    meta = Meta("s1", "p", "builtin", spec, {"bank": "append"}, "abc")
+    assert decode_message(packb(meta.to_wire()), Meta) == meta
+    rep = ActReply("e", 1, np.ones((10, 7), np.float32), {"total_ms": 1.0}, {"slots_used": 2}, 3)
+    out = decode_message(packb(rep.to_wire()), ActReply)
+    assert out.batch_size == 3 and out.memory == {"slots_used": 2}
+    np.testing.assert_array_equal(out.actions, rep.actions)
+
+
+def test_error_reply_maps_to_exception_class():
+    exc = ErrorReply.from_wire({"v": PROTOCOL_VERSION, "code": "unknown_episode", "message": "m"}).to_exception()
+    assert isinstance(exc, UnknownEpisode) and exc.code == "unknown_episode"
+    assert ErrorReply.from_wire({"code": "weird", "message": "x"}).to_exception().code == "internal"
+
+
+def test_spec_validation_messages_name_the_key():
+    spec = PolicySpec({"observation/state": ArraySpec((8,), "float32")})
+    with pytest.raises(BadRequest, match="missing required key"):
+        spec.validate({})
+    with pytest.raises(BadRequest, match="shape"):
+        spec.validate({"observation/state": np.zeros(7, np.float32)})
+    with pytest.raises(BadRequest, match="dtype"):
+        spec.validate({"observation/state": np.zeros(8, np.float64)})
+    with pytest.raises(BadRequest, match="must be an array"):
+        spec.validate({"observation/state": [0.0] * 8})
+
+
+def test_keys():
+    k = ServerKeys("ns", "pol", "srv-1")
+    assert k.endpoint("act") == "dynamem/ns/pol/srv-1/act" and k.token == "dynamem/ns/pol/srv-1"
+    assert ServerKeys.from_token(k.token) == k
+    assert policy_selector("ns", "pol") == "dynamem/ns/pol/*"
+    with pytest.raises(ValueError):
+        ServerKeys("ns", "a/b", "s")
+    with pytest.raises(ValueError):
+        ServerKeys("ns", "p", "*")
