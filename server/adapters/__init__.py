@@ -17,7 +17,8 @@ __all__ = ["register_backbone", "make_backbone", "available_backbones"]
 
 _FACTORIES: dict[str, Callable[..., BasePolicy]] = {}
 
-# name -> module that registers it; imported on first use.
+# name -> module that registers it when imported, or "module:factory" for backbones defined in packages that
+# must not import the server (sim_eval's scripted experts): the server reaches them by name only.
 _LAZY: dict[str, str] = {
     "builtin": "dynamem.server.adapters.builtin",
     "noop": "dynamem.server.adapters.builtin",
@@ -37,7 +38,7 @@ def register_backbone(name: str, module: str | None = None):
 
 
 def lazy_backbone(name: str, module: str) -> None:
-    """Name a backbone that ``module`` registers when imported (for adapters in other packages)."""
+    """Name a backbone by ``"module"`` (registers itself on import) or ``"module:factory"``."""
     _LAZY.setdefault(name, module)
 
 
@@ -47,7 +48,14 @@ def available_backbones() -> list[str]:
 
 def make_backbone(name: str, **kwargs) -> BasePolicy:
     if name not in _FACTORIES and name in _LAZY:
-        importlib.import_module(_LAZY[name])
+        module, _, attr = _LAZY[name].partition(":")
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:
+            raise ValueError(f"backbone {name!r} needs {module} which failed to import ({exc}); install the "
+                             "extra it needs, e.g. pip install 'dynamem[sim]'") from None
+        if attr:
+            _FACTORIES[name] = getattr(mod, attr)
     if name not in _FACTORIES:
         close = difflib.get_close_matches(name, available_backbones(), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
