@@ -28,6 +28,8 @@ import numpy as np
 __all__ = [
     "ScriptedExpert",
     "WaypointExpert",
+    "PickPlaceSkill",
+    "ButtonPressSkill",
     "axis_angle_to_matrix",
     "matrix_to_axis_angle",
     "rotation_error",
@@ -212,3 +214,41 @@ class PickPlaceSkill:
             return ex.move(obs, tgt, OPEN, place_yaw)
         pos, _, _ = ex.eef(obs)
         return ex.move(obs, pos, OPEN, place_yaw)
+
+
+class ButtonPressSkill:
+    """Press one spring button (``tasks/objects.spring_button``) with closed fingers.
+
+    Hover over the cap, push until the cap joint reads below ``DOWN_Q`` (or give up after 60 steps), come
+    back up until the cap has re-armed. Driven by :meth:`step` with the cap's resting top (world, (3,)) and
+    its current joint position (m), both from privileged observation keys.
+    """
+
+    HOVER = 0.07
+    PUSH = 0.014  # aim this far below the cap's resting top
+    DOWN_Q = -0.007  # cap depressed enough (a press counts below -5 mm)
+
+    def __init__(self):
+        self.phase, self.t = "hover", 0
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def step(self, ex: WaypointExpert, obs, top: np.ndarray, q: float) -> np.ndarray:
+        self.t += 1
+        top = np.asarray(top, float)
+        hover = top + [0, 0, self.HOVER]
+        if self.phase == "hover":
+            if ex.reached(obs, hover, 0.012) and self.t > 2:
+                self.phase, self.t = "push", 0
+            return ex.move(obs, hover, CLOSE)
+        if self.phase == "push":
+            if q < self.DOWN_Q or self.t > 60:
+                self.phase, self.t = "up", 0
+            return ex.move(obs, top - [0, 0, self.PUSH], CLOSE, max_pos=0.5)
+        if self.phase == "up":
+            if q > -0.0005 and ex.reached(obs, hover, 0.02):
+                self.phase, self.t = "done", 0
+            return ex.move(obs, hover, CLOSE)
+        return ex.move(obs, hover, CLOSE)
