@@ -16,6 +16,7 @@ _VERBS = (
     ("dynamem.client.cli", True),
     ("dynamem.memory.cli", False),
     ("dynamem.sim_eval.cli", False),
+    ("dynamem.sim_eval.eval_cli", False),
 )
 
 
