@@ -1,0 +1,296 @@
+"""DynaMem: memory as a BasePolicy wrapping a BasePolicy (seed 000, §4.6).
+
+Per ``act``: run the R5* detector on proprioception, push the frame into the rolling buffer, at anchors (and only
+there) encode the 17-frame causal window and write the latent into the bank, attach the bank to the observation
+in the form the inner backbone's spec asks for, delegate::
+
+    spec.memory == "tokens"   ->  memory/tokens (S, D) float32 + memory/mask (S,) bool   (zero-init projector)
+    spec.memory == "latents"  ->  memory/latents (S, *entry) float32 + memory/mask (S,) bool
+                                  (+ memory/times (S,) float32 and memory/bank_ids (S,) int16 for the multi-bank)
+    spec.memory is None       ->  nothing attached; the bank is still maintained (replay, inspection)
+
+Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: created by ``reset(ctx)`` (episode
+begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
+batch size 1.
+
+Zeroing (seed 000, §4.5): ``MemoryConfig.zero_memory`` (server-wide) or ``ctx.request_options["zero_memory"]``
+(per request) attaches all-zero memory with an all-False mask; the detector, buffer and bank keep running, so the
+rest of the pipeline is unchanged and the switch can be flipped mid-episode.
+
+Replies carry ``info["memory"] = {"bank", "slots_used", "anchor", "last_anchor_step", "memory_ms", "zeroed",
+"step", "writes"}``; with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact
+contents (numpy arrays, :meth:`MemoryBank.state`) plus ``step``, to compare with the offline cache byte for byte.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+
+from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
+
+from .anchors import AnchorDetector
+from .banks import MemoryBank, MultiBank
+from .config import MemoryConfig
+from .window import RollingFrameBuffer, SlidingWindowEncoder
+
+__all__ = ["DynaMem", "MemorySession", "write_anchor", "STATE_NAME"]
+
+STATE_NAME = "dynamem"
+
+
+def write_anchor(encoder: SlidingWindowEncoder, bank: MemoryBank, window_frames: Sequence[np.ndarray],
+                 step: int) -> np.ndarray:
+    """THE write of both paths (online middleware and offline cache): encode the window, append to the bank."""
+    latent = encoder.latent_at(window_frames)
+    bank.write(latent, step)
+    return latent
+
+
+class MemorySession:
+    """One episode's memory state: detector, rolling frame buffer, bank (built at the first frame, when the image
+    size is known), and the projected tokens cached per bank version."""
+
+    __slots__ = ("config", "detector", "buffer", "bank", "t", "writes", "tokens", "tokens_version",
+                 "last_anchor", "encode_ms")
+
+    def __init__(self, config: MemoryConfig):
+        self.config = config
+        self.detector = AnchorDetector(config.anchors)
+        self.buffer = RollingFrameBuffer(config.window)
+        self.bank: MemoryBank | None = None
+        self.t = -1
+        self.writes = 0
+        self.tokens: np.ndarray | None = None
+        self.tokens_version = -1
+        self.last_anchor = False
+        self.encode_ms = 0.0
+
+    def nbytes(self) -> int:
+        n = self.buffer.nbytes() + self.detector.nbytes() + 512
+        if self.bank is not None:
+            n += self.bank.nbytes()
+        if self.tokens is not None:
+            n += self.tokens.nbytes
+        return n
+
+
+def _entry_shape(frame: np.ndarray) -> tuple[int, int, int]:
+    return (16, frame.shape[0] // 8, frame.shape[1] // 8)
+
+
+class DynaMem(BasePolicy):
+    """Memory middleware. ``inner``: any BasePolicy; ``config``: :class:`MemoryConfig`; ``encoder``: a
+    :class:`SlidingWindowEncoder` or a bare VideoEncoder to share (default: built from ``config.encoder``)."""
+
+    def __init__(self, inner: BasePolicy, config: MemoryConfig | None = None, encoder=None):
+        self.inner = inner
+        self.config = config or MemoryConfig()
+        self.mode = inner.spec.memory
+        if self.mode not in (None, "tokens", "latents"):
+            raise ValueError(f"backbone spec.memory is {self.mode!r}; DynaMem knows 'tokens', 'latents' or None")
+        if self.mode == "tokens" and inner.spec.memory_token_dim < 1:
+            raise ValueError("a backbone with spec.memory='tokens' must declare memory_token_dim >= 1")
+        if encoder is not None and not isinstance(encoder, SlidingWindowEncoder):
+            encoder = SlidingWindowEncoder(encoder, self.config.window, self.config.encoder.threads)
+        self._encoder = encoder
+        self._projectors: dict[tuple, object] = {}
+        self._lock = threading.Lock()
+        self._local = EpisodeContext("local")
+        self._spec = self._extend_spec(inner.spec)
+
+    # ----------------------------------------------------------------- contract
+    @property
+    def spec(self) -> PolicySpec:
+        return self._spec
+
+    def _extend_spec(self, spec: PolicySpec) -> PolicySpec:
+        c = self.config
+        obs = dict(spec.observation)
+        obs.setdefault(c.state_key, ArraySpec((None,), "float32"))
+        obs.setdefault(c.prev_action_key, ArraySpec((None,), "float32"))
+        obs.setdefault(c.image_key, ArraySpec((None, None, 3), "uint8"))
+        return PolicySpec(observation=obs, action_dim=spec.action_dim, chunk_len=spec.chunk_len,
+                          control_hz=spec.control_hz, memory=spec.memory, memory_token_dim=spec.memory_token_dim)
+
+    @property
+    def encoder(self) -> SlidingWindowEncoder:
+        with self._lock:
+            if self._encoder is None:
+                self._encoder = SlidingWindowEncoder(self.config.encoder.build(), self.config.window,
+                                                     self.config.encoder.threads)
+            return self._encoder
+
+    def reset(self, ctx: EpisodeContext | None = None) -> None:
+        ctx = ctx if ctx is not None else self._local
+        self.inner.reset(ctx)
+        ctx.state[STATE_NAME] = MemorySession(self.config)
+
+    def release(self, ctx: EpisodeContext) -> None:
+        ctx.state.pop(STATE_NAME, None)
+        self.inner.release(ctx)
+
+    def act(self, obs, ctx: EpisodeContext | None = None) -> ActionChunk:
+        ctx = ctx if ctx is not None else self._local
+        obs2, info, dbg = self._prepare(obs, ctx)
+        return self._finish(self.inner.act(obs2, ctx), info, dbg)
+
+    def act_batch(self, obs, ctxs) -> list[ActionChunk]:
+        ctxs = [c if c is not None else self._local for c in ctxs]
+        prepared = [self._prepare(o, c) for o, c in zip(obs, ctxs)]
+        chunks = self.inner.act_batch([p[0] for p in prepared], ctxs)
+        return [self._finish(ch, info, dbg) for ch, (_, info, dbg) in zip(chunks, prepared)]
+
+    def to(self, device: str) -> "DynaMem":
+        self.inner.to(device)
+        return self
+
+    def eval(self) -> "DynaMem":
+        self.inner.eval()
+        return self
+
+    def train(self) -> "DynaMem":
+        self.inner.train()
+        return self
+
+    def describe(self) -> dict:
+        d = dict(self.inner.describe())
+        mem = self.config.to_dict()
+        mem["mode"] = self.mode
+        mem["encoder_fingerprint"] = self.encoder.fingerprint
+        d["memory"] = mem
+        return d
+
+    # ----------------------------------------------------------------- memory
+    def session(self, ctx: EpisodeContext | None = None) -> MemorySession:
+        ctx = ctx if ctx is not None else self._local
+        sess = ctx.state.get(STATE_NAME)
+        if sess is None:                       # a plain loop that never called reset(): one implicit episode
+            sess = ctx.state[STATE_NAME] = MemorySession(self.config)
+        return sess
+
+    def _read_inputs(self, obs):
+        c = self.config
+        if not isinstance(obs, dict):
+            raise BadRequest(f"'obs' must be a map of named arrays, got {type(obs).__name__}")
+        for k in (c.state_key, c.prev_action_key, c.image_key):
+            if k not in obs:
+                raise BadRequest(f"DynaMem needs observation key {k!r} (proprio state, previously executed action "
+                                 f"and agent-view image); got keys {sorted(obs)}")
+        state = np.asarray(obs[c.state_key])
+        prev = np.asarray(obs[c.prev_action_key])
+        frame = obs[c.image_key]
+        if state.ndim != 1 or state.size < 6 or state.dtype.kind != "f":
+            raise BadRequest(f"{c.state_key!r} must be float (>= 6,) (eef pos 3 + axis-angle 3 + ...), got "
+                             f"{state.dtype}{state.shape}")
+        if prev.ndim != 1 or prev.size < 1 or prev.dtype.kind != "f":
+            raise BadRequest(f"{c.prev_action_key!r} must be float (D,) with the gripper command last, got "
+                             f"{prev.dtype}{prev.shape}")
+        if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise BadRequest(f"{c.image_key!r} must be (H, W, 3) uint8")
+        if frame.shape[0] % 8 or frame.shape[1] % 8:
+            raise BadRequest(f"{c.image_key!r} is {frame.shape[0]}x{frame.shape[1]}; the memory encoder needs "
+                             "sides that are multiples of 8 (e.g. 128x128 or 256x256)")
+        s = state.tolist()
+        if not all(np.isfinite(s[:6])):
+            raise BadRequest(f"{c.state_key!r} has non-finite values")
+        return s, float(prev[-1]), frame
+
+    def _step(self, sess: MemorySession, obs) -> bool:
+        """Advance one control step. Returns whether an anchor fired (and the bank was written)."""
+        s, grip, frame = self._read_inputs(obs)
+        if sess.bank is None:
+            sess.bank = self.config.bank.build(_entry_shape(frame))
+        try:
+            sess.buffer.push(frame)
+        except ValueError as exc:
+            raise BadRequest(f"{self.config.image_key!r}: {exc}") from None
+        anchor = sess.detector.step(s[0], s[1], s[2], s[3], s[4], s[5], grip)
+        sess.t += 1
+        if anchor:                              # the only place the encoder runs
+            t0 = time.perf_counter()
+            write_anchor(self.encoder, sess.bank, sess.buffer.window_frames(), sess.t)
+            sess.encode_ms = (time.perf_counter() - t0) * 1e3
+            sess.writes += 1
+        sess.last_anchor = anchor
+        return anchor
+
+    def _prepare(self, obs, ctx: EpisodeContext):
+        t0 = time.perf_counter()
+        sess = self.session(ctx)
+        step = ctx.step if ctx is not None else -1
+        if step is not None and step >= 0 and step == sess.t and sess.t >= 0:
+            anchor = sess.last_anchor          # a retry of the step just served: same memory, no advance
+        else:
+            if step is not None and step >= 0 and self.config.strict_steps and step != sess.t + 1:
+                raise BadRequest(f"act step {step} for episode {ctx.episode_id!r}, but its memory is at step "
+                                 f"{sess.t}: steps must arrive in order (next is {sess.t + 1}); send "
+                                 "reset(begin) to restart an episode")
+            anchor = self._step(sess, obs)
+        opts = ctx.request_options or {}
+        zeroed = bool(self.config.zero_memory or opts.get("zero_memory", False))
+        read = sess.bank.read()
+        obs2 = obs
+        if self.mode == "tokens":
+            obs2 = dict(obs)
+            if zeroed:
+                obs2["memory/tokens"] = np.zeros((sess.bank.slots, self.inner.spec.memory_token_dim), np.float32)
+                obs2["memory/mask"] = np.zeros(sess.bank.slots, dtype=bool)
+            else:
+                if sess.tokens_version != sess.bank.version:
+                    sess.tokens = self._projector(sess.bank).project(read)
+                    sess.tokens.setflags(write=False)
+                    sess.tokens_version = sess.bank.version
+                obs2["memory/tokens"] = sess.tokens
+                obs2["memory/mask"] = read.mask
+        elif self.mode == "latents":
+            obs2 = dict(obs)
+            multi = isinstance(sess.bank, MultiBank)
+            if zeroed:
+                obs2["memory/latents"] = np.zeros_like(read.latents)
+                obs2["memory/mask"] = np.zeros_like(read.mask)
+                if multi:
+                    obs2["memory/times"] = np.zeros(read.times.shape, np.float32)
+                    obs2["memory/bank_ids"] = np.zeros_like(read.bank_ids)
+            else:
+                obs2["memory/latents"] = read.latents
+                obs2["memory/mask"] = read.mask
+                if multi:
+                    obs2["memory/times"] = read.times.astype(np.float32)
+                    obs2["memory/bank_ids"] = read.bank_ids
+        info = {"bank": sess.bank.kind, "slots_used": int(read.used), "anchor": bool(anchor),
+                "last_anchor_step": int(sess.detector.last_anchor_step), "step": int(sess.t),
+                "writes": int(sess.writes), "zeroed": zeroed,
+                "memory_ms": (time.perf_counter() - t0) * 1e3}
+        dbg = None
+        if opts.get("debug_memory", False):
+            dbg = sess.bank.state()
+            dbg["step"] = np.array(sess.t, dtype=np.int64)
+        return obs2, info, dbg
+
+    def _projector(self, bank: MemoryBank):
+        from .projector import MemoryProjector
+
+        in_dim = int(np.prod(bank.read_entry_shape))
+        n_banks = bank.n_banks if isinstance(bank, MultiBank) else 1
+        key = (in_dim, n_banks)
+        with self._lock:
+            p = self._projectors.get(key)
+            if p is None:
+                p = MemoryProjector(in_dim, self.inner.spec.memory_token_dim, n_banks=n_banks,
+                                    rope=self.config.rope).eval().requires_grad_(False)
+                if self.config.projector_path:
+                    p.load_npz(self.config.projector_path)
+                self._projectors[key] = p
+            return p
+
+    @staticmethod
+    def _finish(chunk: ActionChunk, info: dict, dbg) -> ActionChunk:
+        chunk.info = dict(chunk.info)
+        chunk.info["memory"] = info
+        if dbg is not None:
+            chunk.info["memory_state"] = dbg
+        return chunk

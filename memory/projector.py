@@ -1,0 +1,90 @@
+"""The memory projector (seed 000, §4.4): flattened latent -> one memory token per slot, output zero-initialised.
+
+``tokens[s] = RoPE_t[s](W @ flatten(latent[s]) + b + bank_embed[bank[s]])`` for valid slots, exactly 0 for masked
+ones. ``W``, ``b`` and ``bank_embed`` start at zero, so an untrained projector emits all-zero tokens. Whether that
+makes the whole injection a no-op depends on how the backbone reads them: a backbone whose memory path adds
+(attention-weighted) linear functions of the tokens to its residual stream gets exactly ``x + 0 == x`` (tested in
+``tests/memory/test_projector.py`` with a small torch backbone, bit for bit); plain softmax attention over zero keys
+would still shift the attention weights, which is why empty and zeroed slots are also masked.
+
+The bank-identity embedding and RoPE on time are Algorithm 2's read-side operations for the multi-bank (seed 001);
+for single banks ``bank_ids`` are all 0 and RoPE positions are the entries' steps. Rotating zero is zero, so both
+keep the no-op property.
+
+Weights load from ``.npz`` (``weight`` (D, in), ``bias`` (D,), optional ``bank_embed`` (n_banks, D)); never pickle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["MemoryProjector"]
+
+
+class MemoryProjector(nn.Module):
+    def __init__(self, in_dim: int, token_dim: int, n_banks: int = 1, rope: bool = True, rope_base: float = 10000.0):
+        super().__init__()
+        if token_dim < 1:
+            raise ValueError(f"a tokens backbone must declare memory_token_dim >= 1 in its spec, got {token_dim}")
+        self.in_dim, self.token_dim, self.n_banks = int(in_dim), int(token_dim), max(1, int(n_banks))
+        self.rope, self.rope_base = bool(rope), float(rope_base)
+        self.linear = nn.Linear(self.in_dim, self.token_dim)
+        self.bank_embed = nn.Parameter(torch.zeros(self.n_banks, self.token_dim))
+        with torch.no_grad():
+            self.linear.weight.zero_()
+            self.linear.bias.zero_()
+        half = self.token_dim // 2
+        self.register_buffer("inv_freq", self.rope_base ** (-torch.arange(half, dtype=torch.float64) * 2.0
+                                                             / max(1, self.token_dim)), persistent=False)
+
+    def forward(self, latents: torch.Tensor, mask: torch.Tensor, times: torch.Tensor | None = None,
+                bank_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """latents (S, *entry) float32, mask (S,) bool -> tokens (S, D) float32, rows of masked slots exactly 0."""
+        x = self.linear(latents.reshape(latents.shape[0], -1))
+        if bank_ids is not None:
+            x = x + self.bank_embed[bank_ids.long()]
+        if self.rope and times is not None:
+            x = self._rope(x, times)
+        return torch.where(mask[:, None], x, torch.zeros((), dtype=x.dtype))
+
+    def _rope(self, x: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        half = self.token_dim // 2
+        if half == 0:
+            return x
+        ang = times.to(torch.float64)[:, None] * self.inv_freq[None, :]
+        cos, sin = torch.cos(ang).to(x.dtype), torch.sin(ang).to(x.dtype)
+        a, b = x[:, 0:2 * half:2], x[:, 1:2 * half:2]
+        out = x.clone()
+        out[:, 0:2 * half:2] = a * cos - b * sin
+        out[:, 1:2 * half:2] = a * sin + b * cos
+        return out
+
+    @torch.inference_mode()
+    def project(self, read) -> np.ndarray:
+        """A :class:`~dynamem.memory.banks.BankRead` -> (S, D) float32 numpy."""
+        t = self(torch.from_numpy(np.ascontiguousarray(read.latents)), torch.from_numpy(np.asarray(read.mask)),
+                 torch.from_numpy(np.asarray(read.times)), torch.from_numpy(np.asarray(read.bank_ids, np.int64)))
+        return t.numpy().astype(np.float32, copy=True)
+
+    def load_npz(self, path: str) -> "MemoryProjector":
+        with np.load(path, allow_pickle=False) as z:
+            w, b = z["weight"], z["bias"]
+            if w.shape != (self.token_dim, self.in_dim) or b.shape != (self.token_dim,):
+                raise ValueError(f"projector weights in {path} are weight{w.shape} bias{b.shape}; this bank and "
+                                 f"backbone need weight({self.token_dim}, {self.in_dim}) bias({self.token_dim},)")
+            with torch.no_grad():
+                self.linear.weight.copy_(torch.from_numpy(w.astype(np.float32)))
+                self.linear.bias.copy_(torch.from_numpy(b.astype(np.float32)))
+                if "bank_embed" in z.files:
+                    e = z["bank_embed"]
+                    if e.shape != (self.n_banks, self.token_dim):
+                        raise ValueError(f"bank_embed in {path} is {e.shape}, need ({self.n_banks}, "
+                                         f"{self.token_dim})")
+                    self.bank_embed.copy_(torch.from_numpy(e.astype(np.float32)))
+        return self
+
+    def save_npz(self, path: str) -> None:
+        np.savez(path, weight=self.linear.weight.detach().numpy(), bias=self.linear.bias.detach().numpy(),
+                 bank_embed=self.bank_embed.detach().numpy())
