@@ -64,8 +64,9 @@ class MemoryProjector(nn.Module):
     @torch.inference_mode()
     def project(self, read) -> np.ndarray:
         """A :class:`~dynamem.memory.banks.BankRead` -> (S, D) float32 numpy."""
-        t = self(torch.from_numpy(np.ascontiguousarray(read.latents)), torch.from_numpy(np.asarray(read.mask)),
-                 torch.from_numpy(np.asarray(read.times)), torch.from_numpy(np.asarray(read.bank_ids, np.int64)))
+        # reads are shared read-only arrays: hand torch copies
+        t = self(torch.tensor(read.latents), torch.tensor(read.mask), torch.tensor(read.times),
+                 torch.tensor(read.bank_ids.astype(np.int64)))
         return t.numpy().astype(np.float32, copy=True)
 
     def load_npz(self, path: str) -> "MemoryProjector":

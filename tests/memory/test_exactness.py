@@ -1,0 +1,62 @@
+"""Online = offline, byte for byte, for every bank type (in process): the middleware driven step by step over
+recorded episodes vs the offline cache built from the episode file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backbones import RecordingBackbone
+from dynamem.memory.banks import AppendOnlyConfig, MultiBankConfig, SlotMemoryConfig, TokenMergeConfig
+from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
+from dynamem.memory.config import EncoderConfig, MemoryConfig
+from dynamem.memory.middleware import DynaMem
+from dynamem.protocol import EpisodeContext
+
+BANKS = {
+    "dynamem": AppendOnlyConfig(capacity=6),          # small capacities so truncation/merging happen in 180 steps
+    "multibank": MultiBankConfig(n_banks=3, n_slots=4),
+    "tokenmerge": TokenMergeConfig(capacity=4),
+    "slot": SlotMemoryConfig(),
+}
+
+
+def config(bank):
+    return MemoryConfig(bank=bank, encoder=EncoderConfig(width=16))
+
+
+@pytest.mark.parametrize("name", sorted(BANKS))
+def test_online_equals_offline_cache_at_every_step(name, episode_file, tmp_path):
+    cfg = config(BANKS[name])
+    cache_path = tmp_path / "cache.h5"
+    build_cache_file(episode_file, str(cache_path), cfg)             # its own encoder instance
+    attrs, caches = read_cache(str(cache_path))
+    assert MemoryConfig.from_json(attrs["config"]) == cfg
+    mw = DynaMem(RecordingBackbone("latents"), cfg)                  # another encoder instance, same weights
+    assert attrs["encoder"] == mw.encoder.fingerprint
+    for ep, cache in zip(read_episodes(episode_file), caches):
+        ctx = EpisodeContext(ep.name)
+        mw.reset(ctx)
+        anchors = []
+        for t in range(len(ep)):
+            ctx.step = t
+            ctx.request_options = {"debug_memory": True}
+            chunk = mw.act(ep.obs(t), ctx)
+            anchors.append(chunk.info["memory"]["anchor"])
+            problems = diff_states(chunk.info["memory_state"], cache.state_at(t))
+            assert not problems, f"{ep.name} step {t}: {problems}"
+        mw.release(ctx)
+        assert np.array_equal(np.asarray(anchors), cache.anchor)
+        assert cache.anchor.sum() >= 5
+    if name in ("dynamem", "tokenmerge"):
+        assert caches[0].states["mask"][-1].all()                    # the bank filled up (truncation/merges ran)
+
+
+def test_diff_states_catches_a_one_bit_change(episode_file, tmp_path):
+    cfg = config(AppendOnlyConfig())
+    build_cache_file(episode_file, str(tmp_path / "c.h5"), cfg, episodes=[0])
+    _, (cache,) = read_cache(str(tmp_path / "c.h5"))
+    s = cache.state_at(len(cache.anchor) - 1)
+    t = {k: v.copy() for k, v in s.items()}
+    t["latents"].view(np.uint32)[0, 0, 0, 0] ^= 1
+    assert diff_states(s, s) == [] and diff_states(t, s) == ["latents: 1 element(s) differ"]
