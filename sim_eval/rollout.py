@@ -1,0 +1,237 @@
+"""One closed-loop episode in simulation through a remote policy: the thin client's loop.
+
+The four-line patch of DESIGN.md, inside a real robosuite episode::
+
+    client.begin(episode_id, task=task, seed=seed)     # server creates the episode session
+    action = broker.step(obs)                           # PolicyClient behind ActionChunkBroker(replan)
+    obs, ... = env.step(action)
+    client.end()                                        # server frees the session
+
+:class:`EpisodeRunner` keeps one env per task (built once; ``hard_reset=False`` makes resets cheap) and
+returns a JSON-able record per episode (stages, CSR/TSR, steps, wall time, server timing, memory stats).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["ArmSpec", "RolloutConfig", "EpisodeRunner", "write_video", "ARM_OPTIONS"]
+
+log = logging.getLogger("dynamem.sim_eval")
+
+# Built-in arm names -> act request options (the seed-000 diagnostics; ``control`` is a different policy).
+ARM_OPTIONS: dict[str, dict] = {"memory": {}, "zeroed": {"zero_memory": True}}
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One evaluation arm: the policy name clients discover and the options sent with every act."""
+
+    name: str
+    policy: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "policy": self.policy, "options": dict(self.options)}
+
+    @classmethod
+    def from_json(cls, m: Mapping) -> "ArmSpec":
+        return cls(str(m["name"]), str(m["policy"]), dict(m.get("options", {})))
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How episodes are rolled out (the same for every shard of a run).
+
+    - ``image_size``, ``cameras``: the env's rendering (64 px in tests; 128 px default).
+    - ``replan``: ActionChunkBroker replan period (the inner policy is asked every ``min(replan, H)`` steps).
+    - ``horizon``: one step budget for every task (None: each task's own ``default_horizon``);
+      ``horizons``: per-task overrides (win over ``horizon``).
+    - ``task_options``: per-task options of ``make_task`` (e.g. ``{"PressButtonN": {"n_presses": 1}}``).
+    - ``video``: ``none``, ``first`` (frames of an episode are kept until the run has both a success and a
+      failure video for its (arm, task)), or ``all``.
+    """
+
+    image_size: int = 128
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    replan: int = 5
+    horizon: int | None = None
+    horizons: Mapping[str, int] = field(default_factory=dict)
+    task_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    video: str = "first"
+
+    def __post_init__(self):
+        if self.video not in ("none", "first", "all"):
+            raise ValueError(f"video must be none, first or all; got {self.video!r}")
+        if self.replan < 1:
+            raise ValueError(f"replan must be >= 1, got {self.replan}")
+
+    def horizon_of(self, task: str) -> int | None:
+        return int(self.horizons[task]) if task in self.horizons else self.horizon
+
+    def to_json(self) -> dict:
+        return {"image_size": self.image_size, "cameras": list(self.cameras), "replan": self.replan,
+                "horizon": self.horizon, "horizons": dict(self.horizons),
+                "task_options": {k: dict(v) for k, v in self.task_options.items()}, "video": self.video}
+
+    @classmethod
+    def from_json(cls, m: Mapping) -> "RolloutConfig":
+        return cls(image_size=int(m["image_size"]), cameras=tuple(m["cameras"]), replan=int(m["replan"]),
+                   horizon=m.get("horizon"), horizons=dict(m.get("horizons", {})),
+                   task_options={k: dict(v) for k, v in m.get("task_options", {}).items()},
+                   video=str(m.get("video", "first")))
+
+
+def video_dir(run_dir: Path, arm: str, task: str) -> Path:
+    return Path(run_dir) / "videos" / arm / task
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> Path:
+    """MP4 via imageio-ffmpeg, written to a hidden temp name and renamed (a kill leaves no half file)."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError("videos need imageio[ffmpeg]: pip install 'dynamem[sim]'") from exc
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.part.mp4")
+    imageio.mimwrite(tmp, [np.asarray(f) for f in frames], fps=fps, macro_block_size=8)
+    os.replace(tmp, path)
+    return path
+
+
+def _quiet_robosuite() -> None:
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+
+
+class _Stat:
+    __slots__ = ("n", "s", "vals")
+
+    def __init__(self):
+        self.n, self.s, self.vals = 0, 0.0, []
+
+    def add(self, v: float) -> None:
+        self.n += 1
+        self.s += v
+        self.vals.append(v)
+
+    def mean(self) -> float | None:
+        return self.s / self.n if self.n else None
+
+    def p95(self) -> float | None:
+        return float(np.percentile(self.vals, 95)) if self.vals else None
+
+
+def _scalar_items(d: Mapping) -> dict:
+    return {k: v for k, v in d.items() if isinstance(v, (int, float, bool, str)) or v is None}
+
+
+class EpisodeRunner:
+    """Runs episodes of any task through a remote policy; one env per task, reused across seeds."""
+
+    def __init__(self, config: RolloutConfig):
+        self.config = config
+        self._envs: dict[str, Any] = {}
+
+    def env(self, task: str):
+        if task not in self._envs:
+            from dynamem.sim_eval.tasks import make_task
+
+            _quiet_robosuite()
+            c = self.config
+            self._envs[task] = make_task(task, image_size=c.image_size, cameras=tuple(c.cameras),
+                                         horizon=c.horizon_of(task), privileged=True,
+                                         **dict(c.task_options.get(task, {})))
+        return self._envs[task]
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self._envs.clear()
+
+    def run(self, client, arm: ArmSpec, task: str, seed: int, *, episode_id: str | None = None,
+            record_frames: bool = False, privileged: bool = True) -> tuple[dict, list[np.ndarray]]:
+        """One episode; returns (record, frames). ``client`` is a connected PolicyClient for ``arm``.
+
+        ``privileged``: send ``privileged/*`` keys (only servers whose spec asks for them get them).
+        """
+        from dynamem.client import ActionChunkBroker
+
+        env = self.env(task)
+        eid = episode_id or f"{arm.name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
+        t_start = time.perf_counter()
+        obs, info = env.reset(seed=int(seed))
+        broker = ActionChunkBroker(client, replan=self.config.replan)
+        client.begin(eid, task=task, seed=int(seed), options={"arm": arm.name})
+        frames: list[np.ndarray] = []
+        frame_key = next((k for k in ("observation/image", "observation/wrist_image") if k in obs), None)
+        rtt, queue, infer, mem_ms, total, batch = (_Stat() for _ in range(6))
+        env_s = policy_s = 0.0
+        anchors = 0
+        memory_last: dict = {}
+        steps = 0
+        terminated = truncated = False
+        try:
+            while True:
+                if record_frames and frame_key:
+                    frames.append(obs[frame_key])
+                send = obs if privileged else {k: v for k, v in obs.items() if not k.startswith("privileged/")}
+                t0 = time.perf_counter()
+                chunk = broker.act(send)
+                t1 = time.perf_counter()
+                policy_s += t1 - t0
+                if broker.fresh:
+                    tm = chunk.info.get("timing", {})
+                    for stat, key in ((rtt, "rtt_ms"), (queue, "queue_ms"), (infer, "infer_ms"),
+                                      (mem_ms, "memory_ms"), (total, "total_ms")):
+                        if key in tm:
+                            stat.add(float(tm[key]))
+                    batch.add(float(chunk.info.get("batch_size", 1)))
+                    mem = chunk.info.get("memory") or {}
+                    if isinstance(mem, Mapping) and mem:
+                        memory_last = _scalar_items(mem)
+                        if mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
+                            anchors += 1
+                obs, _, terminated, truncated, info = env.step(chunk.actions[0])
+                env_s += time.perf_counter() - t1
+                steps += 1
+                if terminated or truncated:
+                    break
+        finally:
+            try:
+                client.end()
+            except Exception as exc:  # noqa: BLE001 - the outcome is known; a lost end only leaks a session
+                log.warning("episode end failed: %s", exc)
+        if record_frames and frame_key:
+            frames.append(obs[frame_key])
+        wall = time.perf_counter() - t_start
+        score = env.score()
+        rec = {
+            "arm": arm.name, "policy": arm.policy, "task": task, "seed": int(seed), "episode_id": eid,
+            "instruction": info.get("instruction"), "stage_names": list(info.get("stage_names", ())),
+            "stages_completed": int(score.completed), "num_stages": int(score.num_stages),
+            "completion_steps": list(score.completion_steps), "csr": float(score.csr),
+            "tsr": 100.0 if score.success else 0.0, "success": bool(score.success), "failed": bool(score.failed),
+            "fail_step": score.fail_step, "terminated": bool(terminated), "truncated": bool(truncated),
+            "steps": steps, "horizon": int(env.horizon), "wall_s": round(wall, 4),
+            "env_ms_per_step": round(1e3 * env_s / max(steps, 1), 3),
+            "policy_ms_per_step": round(1e3 * policy_s / max(steps, 1), 3),
+            "queries": broker.queries,
+            "server": {"server_id": client.server_id, "rtt_ms": rtt.mean(), "rtt_ms_p95": rtt.p95(),
+                       "queue_ms": queue.mean(), "infer_ms": infer.mean(), "memory_ms": mem_ms.mean(),
+                       "total_ms": total.mean(), "mean_batch": batch.mean(), "serving_s": rtt.s / 1e3},
+            "memory": {"anchors": anchors, **memory_last} if memory_last else {},
+            "options": dict(arm.options),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        return rec, frames
