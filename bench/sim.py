@@ -1,0 +1,107 @@
+"""Simulation throughput: steps/s with 0/1/2 cameras, ms per camera, and 2-worker scaling (one JSON object).
+
+    MUJOCO_GL=egl .venv/bin/python bench/sim.py            # ~2 min on 2 cores
+    MUJOCO_GL=egl .venv/bin/python bench/sim.py --steps 100
+
+Every figure comes from the same run: PickPlace driven by its scripted expert (re-reset when an episode
+ends), each measurement in a fresh process after a warm-up. ``ms_per_camera`` is (1/sps_1cam - 1/sps_0cam)
+at 128 px with the fast render settings; ``ms_per_camera_shadows`` is the same with shadows and reflections
+left on, so ``fast_render_speedup`` is the saving measured here. ``scaling_2_workers`` is the total throughput
+of two simultaneous worker processes (1 camera, 128 px) over one worker alone (``LP_NUM_THREADS=1`` so that
+llvmpipe does not fight the other worker for cores). The machine is shared: ``load_avg_1m`` is printed so a
+reader can judge the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _measure(kwargs: dict, steps: int, barrier=None, out=None) -> float:
+    import logging
+
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    from dynamem.sim_eval.tasks import make_task
+
+    env = make_task("PickPlace", **kwargs)
+    seed = 0
+    obs, _ = env.reset(seed=seed)
+    expert = env.make_expert()
+    expert.reset()
+
+    def run(n):
+        nonlocal obs, seed
+        for _ in range(n):
+            obs, _, term, trunc, _ = env.step(expert.act(obs))
+            if term or trunc:
+                seed += 1
+                obs, _ = env.reset(seed=seed)
+                expert.reset()
+
+    run(10)  # warm-up: first renders allocate buffers
+    if barrier is not None:
+        barrier.wait()
+    t0 = time.perf_counter()
+    run(steps)
+    sps = steps / (time.perf_counter() - t0)
+    env.close()
+    if out is not None:
+        out.put(sps)
+    return sps
+
+
+def _in_process(kwargs: dict, steps: int, n_proc: int = 1) -> float:
+    """Total steps/s of ``n_proc`` simultaneous processes."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    barrier = ctx.Barrier(n_proc)
+    procs = [ctx.Process(target=_measure, args=(kwargs, steps, barrier, q)) for _ in range(n_proc)]
+    for p in procs:
+        p.start()
+    vals = [q.get(timeout=900) for _ in procs]
+    for p in procs:
+        p.join()
+    return float(sum(vals))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=200)
+    args = ap.parse_args(argv)
+    n = args.steps
+    cam1, cam2 = ("agentview",), ("agentview", "robot0_eye_in_hand")
+    r: dict[str, float] = {}
+    r["steps_per_s_0cam"] = _in_process({"cameras": ()}, n * 2)
+    r["steps_per_s_1cam_128"] = _in_process({"cameras": cam1, "image_size": 128}, n)
+    r["steps_per_s_2cam_128"] = _in_process({"cameras": cam2, "image_size": 128}, n)
+    r["steps_per_s_1cam_256"] = _in_process({"cameras": cam1, "image_size": 256}, n)
+    r["steps_per_s_1cam_128_shadows"] = _in_process({"cameras": cam1, "image_size": 128, "fast_render": False}, n)
+    two = _in_process({"cameras": cam1, "image_size": 128}, n, n_proc=2)
+    r["steps_per_s_2workers_1cam_128"] = two
+    r["scaling_2_workers"] = two / r["steps_per_s_1cam_128"]
+
+    def ms(sps, base=r["steps_per_s_0cam"], cams=1):
+        return 1000.0 * (1.0 / sps - 1.0 / base) / cams
+
+    r["ms_per_step_physics"] = 1000.0 / r["steps_per_s_0cam"]
+    r["ms_per_camera"] = ms(r["steps_per_s_1cam_128"])
+    r["ms_per_camera_2cam"] = ms(r["steps_per_s_2cam_128"], cams=2)
+    r["ms_per_camera_256"] = ms(r["steps_per_s_1cam_256"])
+    r["ms_per_camera_shadows"] = ms(r["steps_per_s_1cam_128_shadows"])
+    r["fast_render_speedup"] = r["ms_per_camera_shadows"] / r["ms_per_camera"]
+    r["load_avg_1m"] = os.getloadavg()[0]
+    r["cpus"] = os.cpu_count()
+    r["steps"] = n
+    print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,346 @@
+"""Scripted-expert demonstrations to robomimic-style HDF5: ``dynamem collect TASK --episodes N --workers W -o F``.
+
+File layout (robomimic conventions, plus what the memory tasks need)::
+
+    data/                        attrs: env_args (JSON: env_name, type, env_kwargs), total, task, failed_seeds
+      demo_0/                    attrs: seed, instruction, stage_names (JSON), stage_steps (stage boundaries:
+                                        the step at which each stage completed), num_samples, success,
+                                        complete (written LAST: a demo without it is dropped on open)
+        obs/observation/image    (T, H, W, 3) uint8   -- obs key "observation/image" (keys nest on '/')
+        obs/observation/state    (T, 8) float32 ... obs/privileged/<key>
+        actions                  (T, 7) float32      action executed after obs[t]
+        states                   (T, D) float64      MuJoCo state (time, qpos, qvel) before action t
+        rewards                  (T,) float32        stage completions at step t
+        dones                    (T,) uint8          1 at the last step
+        stage_flags              (T, K) bool         stage predicates after action t (for the scorer)
+        stage                    (T,) int16          stages completed after action t (info["stage"])
+        fail                     (T,) bool
+
+Crash safety (a collect killed at any moment leaves every finished demo valid):
+
+1. Workers (one process each) run episodes and write each finished demo to its own part file
+   ``<out>.parts/seed_<s>.h5`` through ``*.tmp`` + ``os.replace`` (atomic), so a part file either is whole
+   or does not exist.
+2. The parent appends part files to the main file one at a time: copy the group, ``flush``, then set the
+   ``complete`` attribute, ``flush``, and only then delete the part file. The main file is open only during
+   an append.
+3. On open (resume), demos without ``complete`` are deleted and re-appended from their part file if it is
+   still there; remaining part files are appended; seeds already done (or known to fail) are skipped.
+
+Seeds are ``seed_start, seed_start + 1, ...`` handed out in order; a seed whose expert episode fails is
+recorded in ``failed_seeds`` and skipped, so N successful demos are collected and a resumed run never
+redoes or duplicates an episode.
+
+Residual risk, stated plainly: HDF5 has no journal, so a kill landing *inside* the parent's flush of the
+main file (milliseconds per demo) could in principle damage the file's metadata. The part file of the demo
+being appended is still on disk in that case; the test suite kills collects at random moments with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .scoring import EpisodeScore
+
+
+def _need(mod: str):
+    import importlib
+
+    try:
+        return importlib.import_module(mod)
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError(f"{mod} is needed for demonstrations: pip install 'dynamem[sim]'") from exc
+
+
+@dataclass
+class ExpertEpisode:
+    """One expert episode; the per-step arrays are filled only when recorded."""
+
+    seed: int
+    score: EpisodeScore
+    steps: int
+    instruction: str
+    stage_names: tuple[str, ...]
+    obs: dict[str, list] = field(default_factory=dict)
+    actions: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    stage_flags: list = field(default_factory=list)
+    stage: list = field(default_factory=list)
+    fail: list = field(default_factory=list)
+
+
+def run_expert_episode(env, expert, seed: int, record: bool = False, max_steps: int | None = None) -> ExpertEpisode:
+    """Run ``expert`` (``sim_eval.experts.ScriptedExpert``) on ``env`` (a ``TaskEnv``) for one episode."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    ep = ExpertEpisode(seed=int(seed), score=env.score(), steps=0, instruction=info["instruction"],
+                       stage_names=tuple(info["stage_names"]))
+    limit = max_steps or env.horizon
+    for _ in range(limit):
+        if record:
+            for k, v in obs.items():
+                if k != "prompt":
+                    ep.obs.setdefault(k, []).append(v)
+            ep.states.append(env.sim_state())
+        action = np.asarray(expert.act(obs), dtype=np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        ep.steps += 1
+        if record:
+            ep.actions.append(np.clip(action, -1, 1))
+            ep.rewards.append(reward)
+            ep.stage_flags.append(np.asarray(info["stage_flags"], dtype=bool))
+            ep.stage.append(info["stage"])
+            ep.fail.append(bool(info["fail"]))
+        if terminated or truncated:
+            break
+    ep.score = env.score()
+    return ep
+
+
+# ------------------------------------------------------------------------------------------------- writing
+def _write_demo(group, ep: ExpertEpisode) -> None:
+    """Fill ``group`` with one demo's datasets and attributes (everything but ``complete``)."""
+    for k, frames in ep.obs.items():
+        arr = np.stack(frames)
+        kw: dict[str, Any] = {}
+        if arr.dtype == np.uint8 and arr.ndim == 4:
+            kw = {"compression": "gzip", "compression_opts": 4, "chunks": (1, *arr.shape[1:])}
+        group.create_dataset(f"obs/{k}", data=arr, **kw)
+    T = ep.steps
+    group.create_dataset("actions", data=np.stack(ep.actions).astype(np.float32))
+    group.create_dataset("states", data=np.stack(ep.states).astype(np.float64))
+    group.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float32))
+    dones = np.zeros(T, dtype=np.uint8)
+    dones[-1] = 1
+    group.create_dataset("dones", data=dones)
+    group.create_dataset("stage_flags", data=np.stack(ep.stage_flags).astype(bool))
+    group.create_dataset("stage", data=np.asarray(ep.stage, dtype=np.int16))
+    group.create_dataset("fail", data=np.asarray(ep.fail, dtype=bool))
+    group.attrs["seed"] = ep.seed
+    group.attrs["instruction"] = ep.instruction
+    group.attrs["stage_names"] = json.dumps(list(ep.stage_names))
+    group.attrs["stage_steps"] = np.asarray(ep.score.completion_steps, dtype=np.int64)
+    group.attrs["num_samples"] = T
+    group.attrs["success"] = bool(ep.score.success)
+
+
+def write_part_file(path: Path, ep: ExpertEpisode) -> None:
+    """Atomically write one demo to ``path`` (``data/demo`` inside), marked complete."""
+    h5py = _need("h5py")
+    tmp = path.with_suffix(".tmp")
+    with h5py.File(tmp, "w") as f:
+        g = f.create_group("data/demo")
+        _write_demo(g, ep)
+        g.attrs["complete"] = True
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What ``dynamem collect`` does; the CLI flags map one to one."""
+
+    task: str
+    episodes: int
+    out: str
+    workers: int = 1
+    seed_start: int = 0
+    image_size: int = 128
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    task_kwargs: tuple[tuple[str, Any], ...] = ()
+    progress: bool = True
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"image_size": self.image_size, "cameras": list(self.cameras), **dict(self.task_kwargs)}
+
+
+def _worker(cfg: CollectConfig, parts_dir: str, jobs, results) -> None:
+    import logging
+
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    from .tasks import make_task
+
+    env = make_task(cfg.task, **cfg.env_kwargs())
+    parent = os.getppid()
+    while True:
+        try:
+            seed = jobs.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:  # the parent was killed: nobody will append our demos, stop
+                break
+            continue
+        if seed is None:
+            break
+        ep = run_expert_episode(env, env.make_expert(memoryless=False), seed=seed, record=True)
+        path = None
+        if ep.score.success:
+            path = Path(parts_dir) / f"seed_{seed}.h5"
+            write_part_file(path, ep)
+        results.put((seed, bool(ep.score.success), None if path is None else str(path)))
+    env.close()
+
+
+class DemoFile:
+    """The parent's handle on the main file: open briefly per append, never left half-written."""
+
+    def __init__(self, path: Path, cfg: CollectConfig):
+        self.path = Path(path)
+        self.cfg = cfg
+        h5py = _need("h5py")
+        self._h5py = h5py
+        with h5py.File(self.path, "a") as f:
+            data = f.require_group("data")
+            env_args = {"env_name": cfg.task, "type": "dynamem.sim_eval", "env_kwargs": cfg.env_kwargs()}
+            if "env_args" in data.attrs:
+                old = json.loads(data.attrs["env_args"])
+                if old["env_name"] != cfg.task or old["env_kwargs"] != env_args["env_kwargs"]:
+                    raise ValueError(f"{self.path} holds {old['env_name']} demos with env_kwargs "
+                                     f"{old['env_kwargs']}; resume with the same task and options, or "
+                                     f"write to another file")
+            else:
+                data.attrs["env_args"] = json.dumps(env_args)
+                data.attrs["task"] = cfg.task
+                data.attrs["failed_seeds"] = np.zeros(0, dtype=np.int64)
+            self.dropped = drop_incomplete(f)
+            self.done_seeds = {int(g.attrs["seed"]) for g in data.values()}
+            self.failed_seeds = {int(s) for s in data.attrs["failed_seeds"]}
+            self.count = len(data)
+            self._set_total(f)
+
+    @staticmethod
+    def _set_total(f) -> None:
+        f["data"].attrs["total"] = int(sum(int(g.attrs["num_samples"]) for g in f["data"].values()))
+
+    def append_part(self, part: Path) -> bool:
+        """Move one part file's demo into the main file; returns False if its seed was already there."""
+        h5py = self._h5py
+        with h5py.File(part, "r") as src:
+            seed = int(src["data/demo"].attrs["seed"])
+            if seed in self.done_seeds:
+                part.unlink()
+                return False
+            with h5py.File(self.path, "a") as f:
+                name = _free_name(f["data"])
+                src.copy(src["data/demo"], f["data"], name=name)
+                g = f["data"][name]
+                if "complete" in g.attrs:
+                    del g.attrs["complete"]  # the source was complete; ours is not until flushed
+                f.flush()
+                g.attrs["complete"] = True
+                self._set_total(f)
+                f.flush()
+        self.done_seeds.add(seed)
+        self.count += 1
+        part.unlink()
+        return True
+
+    def add_failed(self, seed: int) -> None:
+        self.failed_seeds.add(int(seed))
+        with self._h5py.File(self.path, "a") as f:
+            f["data"].attrs["failed_seeds"] = np.asarray(sorted(self.failed_seeds), dtype=np.int64)
+
+
+def _free_name(data) -> str:
+    i = 0
+    while f"demo_{i}" in data:
+        i += 1
+    return f"demo_{i}"
+
+
+def drop_incomplete(f) -> list[str]:
+    """Delete every ``data/demo_*`` without the ``complete`` attribute (an interrupted append)."""
+    dropped = [n for n, g in f["data"].items() if not g.attrs.get("complete", False)]
+    for n in dropped:
+        del f["data"][n]
+    return dropped
+
+
+def collect(cfg: CollectConfig) -> dict[str, Any]:
+    """Collect ``cfg.episodes`` successful demos into ``cfg.out`` (resuming whatever is already there)."""
+    if cfg.episodes < 1 or cfg.workers < 1:
+        raise ValueError(f"episodes and workers must be >= 1, got {cfg.episodes} and {cfg.workers}")
+    from .tasks import get_task_class
+
+    get_task_class(cfg.task)  # did-you-mean error before any process starts
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = Path(str(out) + ".parts")
+    parts.mkdir(exist_ok=True)
+    for tmp in parts.glob("*.tmp"):
+        tmp.unlink()  # a worker died mid-write: that episode was not finished
+
+    demos = DemoFile(out, cfg)
+    recovered = sum(demos.append_part(p) for p in sorted(parts.glob("seed_*.h5")))
+    start_count = demos.count
+    t0 = time.perf_counter()
+    if demos.count >= cfg.episodes:
+        return _summary(demos, cfg, recovered, start_count, t0)
+
+    ctx = mp.get_context("spawn")
+    jobs, results = ctx.Queue(), ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(cfg, str(parts), jobs, results), daemon=True)
+             for _ in range(cfg.workers)]
+    for p in procs:
+        p.start()
+
+    next_seed = cfg.seed_start
+    in_flight = 0
+
+    def dispatch():
+        nonlocal next_seed, in_flight
+        while in_flight < cfg.workers + 1 and demos.count + in_flight < cfg.episodes:
+            while next_seed in demos.done_seeds or next_seed in demos.failed_seeds:
+                next_seed += 1
+            jobs.put(next_seed)
+            next_seed += 1
+            in_flight += 1
+
+    bar = None
+    if cfg.progress:
+        tqdm = _need("tqdm").tqdm
+        bar = tqdm(total=cfg.episodes, initial=demos.count, desc=f"collect {cfg.task}", unit="demo")
+    try:
+        dispatch()
+        while demos.count < cfg.episodes:
+            try:
+                seed, ok, path = results.get(timeout=5.0)
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive()]
+                if dead:
+                    raise RuntimeError(f"{len(dead)} collect worker(s) died (exit codes "
+                                       f"{[p.exitcode for p in dead]}); rerun the same command to resume")
+                continue
+            in_flight -= 1
+            if ok:
+                if demos.append_part(Path(path)) and bar is not None:
+                    bar.update(1)
+            else:
+                demos.add_failed(seed)
+            dispatch()
+    finally:
+        for _ in procs:
+            jobs.put(None)
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.terminate()
+        if bar is not None:
+            bar.close()
+    # Extra demos from the last in-flight seeds stay as part files and are picked up by a larger rerun.
+    return _summary(demos, cfg, recovered, start_count, t0)
+
+
+def _summary(demos: DemoFile, cfg: CollectConfig, recovered: int, start_count: int, t0: float) -> dict[str, Any]:
+    return {"out": str(demos.path), "task": cfg.task, "demos": demos.count, "new": demos.count - start_count,
+            "recovered_parts": recovered, "dropped_incomplete": len(demos.dropped),
+            "failed_seeds": sorted(demos.failed_seeds), "wall_s": time.perf_counter() - t0}
