@@ -35,8 +35,8 @@ class TorchTokensBackbone(BasePolicy):
         patches = patches.reshape(-1, 48)[:64]
         h = torch.cat([patches @ self.w_img, torch.from_numpy(obs["observation/state"]).float()[None] @ self.w_state])
         if "memory/tokens" in obs:
-            m = torch.from_numpy(np.asarray(obs["memory/tokens"]))
-            mask = torch.from_numpy(np.asarray(obs["memory/mask"]))
+            m = torch.tensor(obs["memory/tokens"])
+            mask = torch.tensor(obs["memory/mask"])
             if bool(mask.any()):
                 logits = (h @ self.wq) @ (m @ self.wk).T / self.dim ** 0.5
                 logits = logits.masked_fill(~mask[None, :], float("-inf"))

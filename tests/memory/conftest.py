@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -32,7 +31,3 @@ def episode_file(tmp_path_factory, episodes):
     write_episode_file(str(p), episodes)
     return str(p)
 
-
-def random_frames(n, size=SIZE, seed=0):
-    rng = np.random.default_rng(seed)
-    return rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)

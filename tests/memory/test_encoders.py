@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import random_frames
+from memhelpers import random_frames
 from dynamem.memory.encoders import BuiltinCausalEncoder, CosmosTokenizerEncoder
 from dynamem.memory.window import RollingFrameBuffer, SlidingWindowEncoder, episode_window, window_indices
 

@@ -1,0 +1,67 @@
+"""The thesis's central guarantee through the real serving path: a `dynamem serve` process (real Zenoh, another
+process) replays recorded episodes sent by a PolicyClient, and the server-side bank returned with
+``options={"debug_memory": True}`` equals the offline cache byte for byte at every step, for every bank type."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from memhelpers import Served
+from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
+
+BANKS = {
+    "dynamem": {"type": "dynamem", "capacity": 6},
+    "multibank": {"type": "multibank", "n_banks": 3, "n_slots": 4},
+    "tokenmerge": {"type": "tokenmerge", "capacity": 4},
+    "slot": {"type": "slot"},
+}
+
+
+@pytest.mark.parametrize("name", sorted(BANKS))
+def test_server_bank_equals_offline_cache_byte_for_byte(name, episode_file, tmp_path):
+    from dynamem.memory.config import MemoryConfig
+
+    cfg_path = tmp_path / "memory.json"
+    cfg_path.write_text(json.dumps({"bank": BANKS[name], "encoder": {"width": 16}}))
+    cfg = MemoryConfig.from_json(cfg_path.read_text())
+    build_cache_file(episode_file, str(tmp_path / "cache.h5"), cfg)
+    attrs, caches = read_cache(str(tmp_path / "cache.h5"))
+
+    server = Served("noop", "--memory", name, "--memory-config", str(cfg_path), "--max-batch", "1")
+    try:
+        client = server.client()
+        meta = client.meta
+        assert meta.memory["bank"]["type"] == name
+        assert meta.memory["encoder_fingerprint"] == attrs["encoder"]
+        for ep, cache in zip(read_episodes(episode_file), caches):
+            client.begin(f"{name}-{ep.name}")
+            for t in range(len(ep)):
+                chunk = client.act(ep.obs(t), options={"debug_memory": True})
+                mem = chunk.info["memory"]
+                assert mem["step"] == t and mem["anchor"] == bool(cache.anchor[t])
+                problems = diff_states(chunk.info["memory_state"], cache.state_at(t))
+                assert not problems, f"{ep.name} step {t}: {problems}"
+            # the reply's plain memory info without the debug switch
+            client.end()
+        client.close()
+    finally:
+        server.stop()
+    assert sum(int(c.anchor.sum()) for c in caches) >= 10
+
+
+def test_zero_memory_through_the_server(episode_file, tmp_path):
+    ep = next(read_episodes(episode_file, [0]))
+    server = Served("noop", "--memory", "dynamem", "--zero-memory")
+    try:
+        client = server.client()
+        client.begin("z")
+        infos = [client.act(ep.obs(t)).info["memory"] for t in range(70)]
+        client.end()
+        client.close()
+    finally:
+        server.stop()
+    assert all(i["zeroed"] for i in infos)
+    assert np.sum([i["anchor"] for i in infos]) >= 2 and infos[-1]["slots_used"] >= 2   # the bank still ran
