@@ -124,7 +124,8 @@ def list_demos(path: str | Path) -> list[dict]:
             raise ValueError(f"{path}: not a demo file (no 'data' group); write one with `dynamem collect`")
         data = f["data"]
         file_task = _file_task(data)
-        for i, name in enumerate(_demo_names(data)):
+        complete = [n for n in _demo_names(data) if data[n].attrs.get("complete", True)]
+        for i, name in enumerate(complete):
             g = data[name]
             task = _attr_str(g.attrs, ("task", "env_name", "env")) or file_task
             seed = g.attrs.get("seed")
