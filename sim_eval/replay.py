@@ -157,6 +157,7 @@ def replay_demos(demos_path: Path, out_dir: Path, cfg: ReplayConfig, progress: b
             err_max = np.zeros(T)
             mem_ok = 0
             mismatch = None
+            writes = None
             try:
                 for t in range(T):
                     obs = {k: v[t] for k, v in demo.obs.items()}
@@ -166,6 +167,9 @@ def replay_demos(demos_path: Path, out_dir: Path, cfg: ReplayConfig, progress: b
                     d = a - demo.actions[t]
                     err_l2[t], err_max[t] = float(np.linalg.norm(d)), float(np.abs(d).max())
                     rec = {"demo": demo.name, "t": t, "l2": err_l2[t], "max_abs": err_max[t]}
+                    mem = chunk.info.get("memory") or {}
+                    if "writes" in mem:
+                        writes = int(mem["writes"])
                     if check:
                         state = chunk.info.get("memory_state")
                         if state is None:
@@ -186,7 +190,7 @@ def replay_demos(demos_path: Path, out_dir: Path, cfg: ReplayConfig, progress: b
                   "exact_action_steps": int(np.sum(err_max == 0.0)), "stage_steps": list(demo.stage_steps)}
             if check:
                 ep.update({"memory_steps_compared": T, "memory_steps_equal": mem_ok, "memory_exact": mem_ok == T,
-                           "first_mismatch": mismatch})
+                           "first_mismatch": mismatch, "memory_writes": writes})
             summary["episodes"].append(ep)
             curves.append((demo.name, err_l2, demo.stage_steps))
         steps_log.close()

@@ -1,0 +1,106 @@
+"""`dynamem eval` against real servers (real processes, real Zenoh, real robosuite, 64 px, short horizons).
+
+- 2 shards with an embedded scripted server + DynaMem, arms memory and zeroed, then the report;
+- kill -9 of a shard process mid-run, then ``--resume``: no episode lost, none redone, old lines untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from _eval_helpers import start_server
+
+pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
+
+ENV = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1"}
+SMALL = ["--image-size", "64", "--cameras", "agentview", "--task-option", "PressButtonN.n_presses=1"]
+
+
+def _records(run: Path) -> list[dict]:
+    out = []
+    for p in sorted((run / "results").glob("*.jsonl")):
+        out += [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+    return out
+
+
+def test_two_shards_embedded_server_memory_and_zeroed_arms(tmp_path):
+    run = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--serve-flags", "--memory dynamem",
+         "--policy", "scripted", "--arms", "memory,zeroed", "--tasks", "PickPlace,PressButtonN", "--seeds", "7",
+         "--shards", "2", *SMALL, "--namespace", f"t{os.getpid()}", "--report", "--progress", "none",
+         "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=240)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    recs = _records(run)
+    assert sorted((r["arm"], r["task"]) for r in recs) == [
+        ("memory", "PickPlace"), ("memory", "PressButtonN"), ("zeroed", "PickPlace"), ("zeroed", "PressButtonN")]
+    assert {r["shard"] for r in recs} == {"0/2", "1/2"}  # both workers did work
+    for r in recs:
+        assert r["success"] and r["csr"] == 100.0 and r["tsr"] == 100.0, r  # the scripted expert
+        assert r["steps"] <= r["horizon"] and r["queries"] == r["steps"]
+        assert r["server"]["rtt_ms"] > 0 and r["server"]["infer_ms"] is not None
+        assert r["memory"]["bank"] == "append_only" or r["memory"]["bank"]
+        assert r["memory"]["zeroed"] is (r["arm"] == "zeroed")  # the per-request zeroing switch reached DynaMem
+        assert r["memory"]["writes"] >= 1 and r["memory"]["anchors"] >= 1
+    # same seed, same expert: zeroing memory the expert does not read changes nothing
+    by = {(r["arm"], r["task"]): r for r in recs}
+    for task in ("PickPlace", "PressButtonN"):
+        assert by[("memory", task)]["completion_steps"] == by[("zeroed", task)]["completion_steps"]
+    assert "PickPlace" in res.stdout and "CSR" in res.stdout  # the summary table
+    report = (run / "report" / "report.md").read_text()
+    assert "## PressButtonN" in report and "| zeroed |" in report
+    assert (run / "report" / "plots" / "memory.png").exists()
+    mp4s = list((run / "report" / "videos").rglob("*-first-success.mp4"))
+    assert len(mp4s) == 4 and all(p.stat().st_size > 1000 for p in mp4s)
+    # an existing run is not overwritten silently
+    again = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--arms",
+                            "memory,zeroed", "--tasks", "PickPlace,PressButtonN", "--seeds", "7", *SMALL,
+                            "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=60)
+    assert again.returncode != 0 and "--resume" in again.stderr
+
+
+def test_kill9_then_resume_loses_and_redoes_nothing(tmp_path):
+    sp = start_server("scripted", "--workers", "2")
+    run = tmp_path / "run"
+    args = [sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--tasks", "PressButtonN",
+            "--seeds", "100-104", "--horizon", "30", *SMALL, "--video", "none", "--shard", "0/1",
+            "--connect", sp.endpoint, "--namespace", sp.namespace, "--progress", "jsonl", "-o", str(run)]
+    try:
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=ENV)
+        seen = 0
+        deadline = time.monotonic() + 120
+        for line in proc.stdout:
+            if line.startswith("{") and json.loads(line).get("event") == "episode":
+                seen += 1
+                if seen == 2:
+                    break
+            assert time.monotonic() < deadline
+        time.sleep(0.3)  # inside the third episode
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        assert proc.returncode == -signal.SIGKILL
+        shard_file = run / "results" / "shard-0-of-1.jsonl"
+        before = shard_file.read_bytes()
+        done_before = [(r["task"], r["seed"]) for r in _records(run)]
+        assert 2 <= len(done_before) < 5
+
+        res = subprocess.run([*args, "--resume"], capture_output=True,
+                             text=True, env=ENV, timeout=180)
+        assert res.returncode == 0, res.stderr[-3000:]
+        start = next(json.loads(x) for x in res.stdout.splitlines() if x.startswith('{"event": "start"'))
+        assert start["done"] == len(done_before) and start["todo"] == 5 - len(done_before)
+    finally:
+        sp.stop()
+    after = shard_file.read_bytes()
+    assert after.startswith(before)  # nothing rewritten
+    keys = [(r["task"], r["seed"]) for r in _records(run)]
+    assert sorted(keys) == [("PressButtonN", s) for s in range(100, 105)]  # nothing lost, nothing doubled
+    assert keys[: len(done_before)] == done_before
