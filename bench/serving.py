@@ -1,0 +1,260 @@
+"""Serving benchmark: dynamem over Zenoh vs an openpi-style websockets server and a raw TCP server.
+
+Prints ONE JSON object. Every ratio compares figures measured in this same run on this machine:
+
+- ``zenoh_rtt_ms_400k`` / ``ws_rtt_ms_400k`` / ``tcp_rtt_ms_400k``: median round trip of one act call with a
+  400 KB observation (two 256x256x3 uint8 images + an 8-float state) against a no-op backbone; ``*_10k``: the
+  same with two 40x40 images. The websockets baseline is openpi's own shape: openpi-client's
+  ``WebsocketClientPolicy`` and msgpack_numpy codec against an asyncio websockets server that sends metadata on
+  connect and answers each observation with ``{"actions": (10, 7)}``. The TCP baseline is a length-prefixed
+  msgpack socket with a thread per connection (the floor for a TCP request/response).
+- ``throughput_*``: acts per second with 1, 4, 16 concurrent client processes (noop backbone), Zenoh vs ws.
+- ``batching_speedup_16``: throughput of 16 client processes against the compute-bound built-in backbone
+  (a 6-layer 3072-wide tanh MLP, ~220 MB of fp32 weights: memory-bound at batch 1, like a real VLA), dynamic
+  batching on (max_batch 16) vs off (max_batch 1), same workers.
+
+Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import statistics
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_obs(kb: int) -> dict:
+    side = 256 if kb >= 400 else 40
+    rng = np.random.default_rng(0)
+    return {"observation/image": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+            "observation/wrist_image": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+            "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": "pick up the block"}
+
+
+# ------------------------------------------------------------------ baseline servers (subprocess roles)
+def run_ws_server(port: int) -> None:
+    """openpi-style: metadata on connect, then obs -> {"actions"} on the event loop."""
+    import websockets.asyncio.server as wss
+    from openpi_client import msgpack_numpy
+
+    actions = np.zeros((10, 7), np.float32)
+    packer = msgpack_numpy.Packer()
+
+    async def handler(ws):
+        await ws.send(packer.pack({"backbone": "noop"}))
+        async for msg in ws:
+            msgpack_numpy.unpackb(msg)
+            await ws.send(packer.pack({"actions": actions}))
+
+    async def main():
+        async with wss.serve(handler, "127.0.0.1", port, compression=None, max_size=None):
+            print("ready", flush=True)
+            await asyncio.Future()
+
+    asyncio.run(main())
+
+
+def _recv_exact(conn, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = conn.recv(n - len(buf))
+        if not chunk:
+            raise ConnectionError
+        buf += chunk
+    return bytes(buf)
+
+
+def run_tcp_server(port: int) -> None:
+    from dynamem.protocol import packb, unpackb
+
+    reply = packb({"actions": np.zeros((10, 7), np.float32)})
+    srv = socket.create_server(("127.0.0.1", port))
+    print("ready", flush=True)
+
+    def serve(conn):
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            while True:
+                (n,) = struct.unpack("<I", _recv_exact(conn, 4))
+                unpackb(_recv_exact(conn, n))
+                conn.sendall(struct.pack("<I", len(reply)) + reply)
+        except (ConnectionError, OSError):
+            conn.close()
+
+    while True:
+        conn, _ = srv.accept()
+        threading.Thread(target=serve, args=(conn,), daemon=True).start()
+
+
+# ------------------------------------------------------------------ clients
+class TcpClient:
+    def __init__(self, port: int):
+        from dynamem.protocol import packb, unpackb
+
+        self.packb, self.unpackb = packb, unpackb
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def infer(self, obs):
+        data = self.packb(obs)
+        self.sock.sendall(struct.pack("<I", len(data)) + data)
+        (n,) = struct.unpack("<I", _recv_exact(self.sock, 4))
+        return self.unpackb(_recv_exact(self.sock, n))
+
+
+def make_client(kind: str, target: str):
+    if kind == "ws":
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+        return WebsocketClientPolicy("127.0.0.1", int(target))
+    if kind == "tcp":
+        return TcpClient(int(target))
+    from dynamem.client import PolicyClient
+    from dynamem.protocol.transport import ZenohOptions
+
+    endpoint, ns, name = target.split(",")
+    c = PolicyClient(name, namespace=ns, zenoh=ZenohOptions(mode="client", connect=(endpoint,)), timeout_s=30)
+    c.begin()
+    return c
+
+
+def run_load(kind: str, target: str, kb: int, start_at: float, duration: float) -> None:
+    client = make_client(kind, target)
+    obs = make_obs(kb)
+    client.infer(obs)  # warm
+    while time.time() < start_at:
+        time.sleep(0.001)
+    n, end = 0, start_at + duration
+    while time.time() < end:
+        client.infer(obs)
+        n += 1
+    print(json.dumps({"calls": n}), flush=True)
+
+
+def rtt(kind: str, target: str, kb: int, calls: int) -> float:
+    client = make_client(kind, target)
+    obs = make_obs(kb)
+    for _ in range(10):
+        client.infer(obs)
+    ts = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        client.infer(obs)
+        ts.append((time.perf_counter() - t) * 1e3)
+    if hasattr(client, "close"):
+        client.close()
+    return statistics.median(ts)
+
+
+def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int = 10) -> float:
+    start_at = time.time() + 3.0 + 0.15 * n_clients  # every process connected and warm before the clock starts
+    procs = [subprocess.Popen([sys.executable, __file__, "--role", "load", "--kind", kind, "--target", target,
+                               "--kb", str(kb), "--start-at", str(start_at), "--duration", str(duration)],
+                              stdout=subprocess.PIPE, text=True) for _ in range(n_clients)]
+    total = 0
+    for p in procs:
+        out, _ = p.communicate(timeout=120)
+        total += json.loads(out.strip().splitlines()[-1])["calls"]
+    return total / duration
+
+
+# ------------------------------------------------------------------ servers
+def start(cmd: list[str], ready: str | None = "ready"):
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    if ready:
+        line = p.stdout.readline()
+        if ready not in line:
+            raise RuntimeError(f"{cmd} did not start: {line!r}")
+    return p
+
+
+def start_dynamem(backbone: str, *extra: str) -> tuple[subprocess.Popen, str]:
+    port, ns = free_port(), f"bench{uuid.uuid4().hex[:6]}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    p = start([sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", endpoint, "--namespace", ns,
+               "--name", "bench", "--log-format", "json", *extra], ready="serving")
+    return p, f"{endpoint},{ns},bench"
+
+
+def stop(p: subprocess.Popen) -> None:
+    p.terminate()
+    try:
+        p.wait(15)
+    except subprocess.TimeoutExpired:
+        p.kill()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--role", choices=("bench", "ws-server", "tcp-server", "load"), default="bench")
+    ap.add_argument("--port", type=int)
+    ap.add_argument("--kind")
+    ap.add_argument("--target")
+    ap.add_argument("--kb", type=int, default=10)
+    ap.add_argument("--start-at", type=float)
+    ap.add_argument("--duration", type=float, default=4.0)
+    ap.add_argument("--calls", type=int, default=200)
+    ap.add_argument("--quick", action="store_true", help="fewer calls and shorter load phases")
+    a = ap.parse_args()
+    if a.role == "ws-server":
+        return run_ws_server(a.port)
+    if a.role == "tcp-server":
+        return run_tcp_server(a.port)
+    if a.role == "load":
+        return run_load(a.kind, a.target, a.kb, a.start_at, a.duration)
+
+    calls, dur = (50, 2.0) if a.quick else (a.calls, a.duration)
+    out: dict = {}
+    ws_port, tcp_port = free_port(), free_port()
+    ws = start([sys.executable, __file__, "--role", "ws-server", "--port", str(ws_port)])
+    tcp = start([sys.executable, __file__, "--role", "tcp-server", "--port", str(tcp_port)])
+    zen, target = start_dynamem("noop")
+    try:
+        for kb, tag in ((400, "400k"), (10, "10k")):
+            out[f"zenoh_rtt_ms_{tag}"] = rtt("zenoh", target, kb, calls)
+            out[f"ws_rtt_ms_{tag}"] = rtt("ws", str(ws_port), kb, calls)
+            out[f"tcp_rtt_ms_{tag}"] = rtt("tcp", str(tcp_port), kb, calls)
+            out[f"ratio_vs_ws_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"ws_rtt_ms_{tag}"]
+            out[f"ratio_vs_tcp_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"tcp_rtt_ms_{tag}"]
+        for n in (1, 4, 16):
+            out[f"throughput_zenoh_{n}"] = throughput("zenoh", target, n, dur)
+            out[f"throughput_ws_{n}"] = throughput("ws", str(ws_port), n, dur)
+            out[f"throughput_ratio_vs_ws_{n}"] = out[f"throughput_zenoh_{n}"] / out[f"throughput_ws_{n}"]
+    finally:
+        for p in (ws, tcp, zen):
+            stop(p)
+    compute = ("--arg", "width=3072", "--arg", "depth=6", "--workers", "2")
+    for tag, mb in (("unbatched", "1"), ("batched", "16")):
+        srv, target = start_dynamem("builtin", *compute, "--max-batch", mb, "--max-wait-ms", "5")
+        try:
+            out[f"compute_throughput_{tag}_16"] = throughput("zenoh", target, 16, dur * 1.5)
+        finally:
+            stop(srv)
+    out["batching_speedup_16"] = out["compute_throughput_batched_16"] / out["compute_throughput_unbatched_16"]
+    out["targets"] = {"ratio_vs_ws_400k": "<= 0.8", "throughput_ratio_vs_ws_16": ">= 1.0",
+                      "batching_speedup_16": ">= 3"}
+    out["machine"] = {"cpus": os.cpu_count()}
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()
