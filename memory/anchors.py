@@ -26,8 +26,12 @@ per-step work in plain-Python float arithmetic (numpy on 8 scalars costs more in
 Feed it floats (``state.tolist()``); see ``bench/memory.py`` for the figure against a vectorised NumPy re-scan
 (:func:`rescan_anchors_numpy`, also the reference the tests compare against).
 
-Default thresholds are set for a Panda under OSC_POSE at 20 Hz (TASKS.md): a scripted expert moving between
-waypoints travels ~5-15 mm per step and turns the wrist at >= 0.05 rad per step, settling below 1 mm per step.
+Default thresholds are set for a Panda under OSC_POSE at 20 Hz (TASKS.md) and calibrated with
+``bench/anchors.py`` on the sim_eval scripted experts: their P-controllers cruise at 10-20 mm per step and never
+halt between waypoints, but slow below ~8 mm per step when they arrive (grasp, place, press, pull), and button
+presses are reversals with a single slow frame. With a 2 mm/step "stop" threshold only 60% of stage boundaries had
+a write within +-10 frames (5 tasks x 3 seeds); with 8 mm/step, 95%. So "stopped" here means "slower than
+16 cm/s": arrival and departure of a motion segment.
 """
 
 from __future__ import annotations
@@ -49,8 +53,8 @@ class AnchorConfig:
     """Thresholds of rule R5*. All per control step (20 Hz default), all causal.
 
     - ``gripper_threshold``: gripper command above it = closed (commands are -1 open / +1 close; 0 at step 0).
-    - ``motion_threshold``: eef translation per step (m) above which the arm counts as moving (2 mm/step =
-      4 cm/s at 20 Hz; scripted reaches run at ~5-15 mm/step, settling is < 1 mm/step).
+    - ``motion_threshold``: eef translation per step (m) above which the arm counts as moving (8 mm/step =
+      16 cm/s at 20 Hz; see the module docstring for the calibration).
     - ``rotation_threshold``: eef rotation per step (rad) above which the wrist counts as rotating (0.02 rad/step
       = 0.4 rad/s; OSC_POSE rotations by a scripted expert run at >= 0.05 rad/step).
     - ``debounce``: frames a raw change must persist before it is accepted (per channel).
@@ -59,7 +63,7 @@ class AnchorConfig:
     """
 
     gripper_threshold: float = 0.0
-    motion_threshold: float = 0.002
+    motion_threshold: float = 0.008
     rotation_threshold: float = 0.02
     debounce: int = 5
     offset: int = 5

@@ -61,7 +61,7 @@ def designed_events(scale: int = 1) -> dict[str, list[int]]:
 
 
 def synthetic_episode(size: int = 64, seed: int = 0, scale: int = 1, name: str = "demo_0",
-                      speed: float = 0.01, turn_rate: float = 0.06) -> tuple[RecordedEpisode, np.ndarray]:
+                      speed: float = 0.012, turn_rate: float = 0.06) -> tuple[RecordedEpisode, np.ndarray]:
     """-> (episode, actions (T, 7)); frames (T, size, size, 3); ``seed`` perturbs the start and the noise."""
     rng = np.random.default_rng(seed)
     pos = np.array([0.0, 0.0, 0.9]) + rng.normal(0, 0.02, 3)
