@@ -92,7 +92,9 @@ class BinFillTask(MemoryTask):
         m = self.sim.model
         self.cube_bid = [m.body_name2id(c.root_body) for c in self.cubes]
         self.cube_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.cube_bid]
-        self.cube_rgba = [np.array(m.geom_rgba[g]) for g in self.cube_geoms]
+        if not hasattr(self, "cube_rgba"):
+            # robosuite calls this at every reset, by then with parked (transparent) cubes: keep the first copy.
+            self.cube_rgba = [np.array(m.geom_rgba[g]) for g in self.cube_geoms]
         self.button_qadr = m.get_joint_qpos_addr(self.button.joints[0])
 
     def _sample_layout(self, rng):
@@ -119,11 +121,11 @@ class BinFillTask(MemoryTask):
         used = [*range(layout["n_red"]), *range(MAX_RED, MAX_RED + layout["n_other"])]
         self.on_table = [False] * len(self.cubes)
         for j in range(len(self.cubes)):
-            m.geom_rgba[self.cube_geoms[j]] = self.cube_rgba[j]
             self._park(j)
         for row, j in enumerate(used):
             (x, y), yaw = layout["cube_xy"][row], layout["cube_yaw"][row]
             self.set_free_body(self.cubes[j], [x, y, TABLE_TOP + CUBE_HALF], yaw_quat(yaw))
+            m.geom_rgba[self.cube_geoms[j]] = self.cube_rgba[j]
             self.on_table[j] = True
         objects.place_static(self.sim, self.bin, [*layout["bin_xy"], TABLE_TOP + BIN_SIZE[2] / 2])
         objects.place_static(self.sim, self.button, [*layout["button_xy"], TABLE_TOP])

@@ -1,0 +1,162 @@
+"""BinFill: cubes that land in the bin are counted and taken out of view, the stages run in order, each fail
+condition fires (early press, wrong colour, one cube too many), and the expert succeeds by remembering."""
+
+import numpy as np
+import pytest
+
+from dynamem.sim_eval.experts import ButtonPressSkill, WaypointExpert
+from dynamem.sim_eval.tasks import make_task
+from dynamem.sim_eval.tasks.base import TABLE_TOP
+from dynamem.sim_eval.tasks.bin_fill import CUBE_HALF, MAX_RED, parse_count
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_task("BinFill", cameras=(), n_cubes=2)
+    yield e
+    e.close()
+
+
+class _Idle(WaypointExpert):
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        return np.zeros(7, dtype=np.float32)
+
+
+def step_idle(env, n):
+    info = None
+    for _ in range(n):
+        obs, _, terminated, _, info = env.step(np.zeros(7, dtype=np.float32))
+        if terminated:
+            break
+    return obs, info
+
+
+def drop_into_bin(env, j):
+    """Put cube ``j`` 5 cm above the bin (as if let go there) and let it fall."""
+    task = env.task
+    bx, by = task.layout["bin_xy"]
+    task.set_free_body(task.cubes[j], [bx, by, TABLE_TOP + 0.12])
+    task.sim.forward()
+
+
+def visible(obs):
+    valid = obs["privileged/cube_valid"] > 0.5
+    return int(valid.sum()), int((valid & (obs["privileged/cube_red"] > 0.5)).sum())
+
+
+def run(env, expert, seed):
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    for _ in range(env.horizon):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    return obs, info
+
+
+def test_layout_counts_and_prompt(env):
+    seen_n = set()
+    e = make_task("BinFill", cameras=())
+    try:
+        for seed in range(5):
+            obs, info = e.reset(seed=seed)
+            n = parse_count(obs["prompt"])
+            seen_n.add(n)
+            lay = e.task.layout
+            total, red = visible(obs)
+            assert n == lay["n"] and red == lay["n_red"] and red in (n + 1, n + 2)
+            assert total == lay["n_red"] + lay["n_other"]
+            assert info["num_stages"] == 2 * n + 1
+            # packed rows: every valid row before every padding row
+            v = obs["privileged/cube_valid"]
+            assert np.all(v[:total] == 1) and np.all(v[total:] == 0)
+    finally:
+        e.close()
+    assert len(seen_n) >= 2
+
+
+def test_binned_cube_is_counted_and_hidden(env):
+    obs, info = env.reset(seed=0)
+    total0, red0 = visible(obs)
+    drop_into_bin(env, 0)  # red cube 0
+    obs, info = step_idle(env, 15)
+    task = env.task
+    assert task.binned_red == 1
+    total, red = visible(obs)
+    assert (total, red) == (total0 - 1, red0 - 1)
+    # parked: far off the table and invisible
+    assert np.linalg.norm(task.body_pos(task.cube_bid[0])[:2]) > 1.5
+    assert np.all(task.sim.model.geom_rgba[task.cube_geoms[0], 3] == 0)
+    # it fell from above the lift height: "lifted" completed first, then "in the bin" at a later step
+    assert info["stage"] == 2 and info["stage_steps"][0] < info["stage_steps"][1]
+    assert not info["failed"]
+    # the next reset brings the cube back, visible
+    obs, _ = env.reset(seed=0)
+    assert visible(obs) == (total0, red0)
+    assert np.all(task.sim.model.geom_rgba[task.cube_geoms[0], 3] == 1)
+
+
+def test_wrong_colour_in_bin_fails(env):
+    env.reset(seed=1)
+    drop_into_bin(env, MAX_RED)  # the green cube
+    _, info = step_idle(env, 15)
+    assert env.task.binned_other == 1 and info["failed"]
+
+
+def test_extra_red_cube_fails(env):
+    env.reset(seed=2)  # n_cubes=2, at least 3 red cubes on the table
+    for j in range(3):
+        drop_into_bin(env, j)
+        _, info = step_idle(env, 12)
+    assert env.task.binned_red == 3 and info["failed"]
+
+
+class _PressNow(WaypointExpert):
+    def reset(self):
+        self.skill = ButtonPressSkill()
+
+    def act(self, obs):
+        return self.skill.step(self, obs, obs["privileged/button_pos"], float(obs["privileged/button_q"][0])).astype(
+            np.float32)
+
+
+def test_early_press_fails_with_the_real_button(env):
+    _, info = run(env, _PressNow(), seed=3)
+    assert env.task.counter.count == 1 and env.task.early_press
+    assert info["failed"] and info["stage"] == 0
+
+
+def test_cubes_rest_on_the_table(env):
+    obs, _ = env.reset(seed=4)
+    obs, _ = step_idle(env, 20)
+    total, _ = visible(obs)
+    z = obs["privileged/cube_pos"][:total, 2]
+    np.testing.assert_allclose(z, TABLE_TOP + CUBE_HALF, atol=0.003)
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_expert_succeeds(env, seed):
+    _, info = run(env, env.make_expert(), seed)
+    assert info["success"], info
+    assert env.task.binned_red == 2
+
+
+def test_memoryless_expert_cannot_count(env):
+    """Without the count it presses after each cube with probability 1/N (N = 2 here). On these seeds it
+    presses after one cube (early press) or bins a third cube (one too many): both fail conditions, with the
+    same pick-and-drop motions that make the expert succeed."""
+    outcomes = []
+    for seed in (0, 1):
+        _, info = run(env, env.make_expert(memoryless=True), seed)
+        outcomes.append((info["failed"], env.task.early_press, env.task.binned_red))
+    assert outcomes == [(True, False, 3), (True, True, 1)], outcomes
+
+
+def test_n_cubes_option_validated():
+    with pytest.raises(ValueError, match="n_cubes"):
+        make_task("BinFill", cameras=(), n_cubes=9)
+    with pytest.raises(ValueError, match="no cube count"):
+        parse_count("put some cubes in")
