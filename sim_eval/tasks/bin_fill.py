@@ -262,6 +262,10 @@ class BinFillExpert(WaypointExpert):
         # wrist then stays near the Panda's home yaw and joint 7 away from its limit on the +y side.
         return super().move(obs, target, grip, yaw + HOME_YAW, max_pos)
 
+    def yaw_error(self, obs, yaw):
+        # Same quarter-turn offset as ``move``, so skills that wait for the wrist to turn see the real error.
+        return super().yaw_error(obs, yaw + HOME_YAW)
+
     @staticmethod
     def _reds(obs) -> np.ndarray:
         valid = np.asarray(obs["privileged/cube_valid"]) > 0.5

@@ -208,6 +208,10 @@ class ReopenDrawerExpert(WaypointExpert):
         # limit over a button on the +y side of the table.
         return super().move(obs, target, grip, yaw + HOME_YAW, max_pos)
 
+    def yaw_error(self, obs, yaw):
+        # Same quarter-turn offset as ``move``, so skills that wait for the wrist to turn see the real error.
+        return super().yaw_error(obs, yaw + HOME_YAW)
+
     def act(self, obs):
         if self.phase == "start":
             q = np.asarray(obs["privileged/drawer_q"], float)
