@@ -20,7 +20,6 @@ episode stream at a time (not thread-safe); many clients may share one Zenoh ses
 from __future__ import annotations
 
 import logging
-import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -116,9 +115,11 @@ class PolicyClient(BasePolicy):
         self._keys: ServerKeys | None = None
         self._meta: Meta | None = None
         self._alive: dict[str, bool] = {}
-        self._alive_lock = threading.Lock()
+        # A channel, not a Python callback: a callback subscriber runs a non-daemon Python thread that keeps
+        # the interpreter from exiting until it is undeclared (measured), and costs a thread per client.
         self._sub = self._z.liveliness().declare_subscriber(
-            policy_selector(self.config.namespace, self.config.policy), self._on_liveliness, history=True)
+            policy_selector(self.config.namespace, self.config.policy), zenoh.handlers.FifoChannel(1024),
+            history=True)
         self.episode_id: str | None = None
         self.step = 0
         self._lost = False
@@ -126,15 +127,16 @@ class PolicyClient(BasePolicy):
         self._closed = False
 
     # ---------------------------------------------------------------- discovery
-    def _on_liveliness(self, sample) -> None:
-        try:
-            keys = ServerKeys.from_token(str(sample.key_expr))
-        except ValueError:
-            return
-        with self._alive_lock:
+    def _poll_liveliness(self) -> None:
+        while (sample := self._sub.try_recv()) is not None:
+            try:
+                keys = ServerKeys.from_token(str(sample.key_expr))
+            except ValueError:
+                continue
             self._alive[keys.server_id] = sample.kind == _PUT
 
     def _server_alive(self) -> bool:
+        self._poll_liveliness()
         return self._keys is not None and self._alive.get(self._keys.server_id, True)
 
     def connect(self, timeout_s: float | None = None) -> Meta:
@@ -156,8 +158,8 @@ class PolicyClient(BasePolicy):
             time.sleep(0.1)
         # spread clients over servers: each client picks by its own random id
         self._keys = servers[uuid.uuid4().int % len(servers)]
-        with self._alive_lock:
-            self._alive[self._keys.server_id] = True
+        self._poll_liveliness()
+        self._alive[self._keys.server_id] = True
         self._meta = self._request("meta", b"", Meta)
         if self._expect is not None:
             self._check_spec(self._meta.spec)
@@ -277,11 +279,12 @@ class PolicyClient(BasePolicy):
         return self.meta.to_wire()
 
     # ---------------------------------------------------------------- lifecycle
-    def close(self) -> None:
+    def close(self, end_episode: bool = True) -> None:
+        """End the current episode (if any), undeclare the liveliness subscriber, close our Zenoh session."""
         if self._closed:
             return
         try:
-            if self.episode_id is not None and not self._lost and self._server_alive():
+            if end_episode and self.episode_id is not None and not self._lost and self._server_alive():
                 self.end()
         except Exception:  # noqa: BLE001 - closing anyway
             pass
