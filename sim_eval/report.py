@@ -117,7 +117,9 @@ def _fmt(x: float, nd: int = 1) -> str:
 
 
 def _ci(lo: float, hi: float) -> str:
-    return "" if math.isnan(lo) else f" [{lo:.0f}, {hi:.0f}]"
+    # a t interval over episodes that all scored the same is degenerate ([x, x]): show none rather than a
+    # false certainty
+    return "" if math.isnan(lo) or lo == hi else f" [{lo:.0f}, {hi:.0f}]"
 
 
 def build_summary(records: Sequence[Mapping]) -> dict:
@@ -185,7 +187,8 @@ def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: M
            f"Runs: {', '.join(str(r) for r in runs)} — {n} episodes, arms {', '.join(arms)}"
            + (f"; {dups} duplicate record(s) merged" if dups else "") + ".", "",
            "CSR = % of stages completed in order (mean over episodes; 95% Student t interval); "
-           "TSR = % of episodes with every stage and no fail (95% Wilson interval).", ""]
+           "TSR = % of episodes with every stage and no fail (95% Wilson interval). No interval is shown where "
+           "every episode scored the same (a t interval is degenerate there).", ""]
     for task in tasks:
         out += [f"## {task}", "", "| arm | policy | episodes | CSR % [95% CI] | TSR % [95% CI] | steps | rtt ms |",
                 "|---|---|---:|---|---|---:|---:|"]
@@ -214,7 +217,8 @@ def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: M
                 v = row[metric]
 
                 def d(x):
-                    return f"{x[0]:+.1f}" + ("" if len(x) < 3 or math.isnan(x[1]) else f" [{x[1]:+.0f}, {x[2]:+.0f}]")
+                    return f"{x[0]:+.1f}" + ("" if len(x) < 3 or math.isnan(x[1]) or x[1] == x[2]
+                                             else f" [{x[1]:+.0f}, {x[2]:+.0f}]")
 
                 out.append(f"| {name} | {v['control']:.1f} | {v['memory']:.1f} | {v['zeroed']:.1f} | "
                            f"{d(row[f'd_mc_{metric}'])} | {d(row[f'd_mz_{metric}'])} |")

@@ -1,0 +1,101 @@
+"""Evaluation throughput: 1 shard vs 2 shards, and the serving share of a step. Prints one JSON object.
+
+    .venv/bin/python bench/eval.py [--episodes 4] [--image-size 128] [--memory dynamem|none]
+
+Both runs are real `dynamem eval` invocations (embedded `scripted` server, peer-mode Zenoh on loopback,
+worker processes with PolicyClient + ActionChunkBroker) over the same work: PickPlace and PressButtonN
+(n_presses=1), ``--episodes`` seeds each, one 128 px agentview camera.
+
+Keys:
+- ``episodes_per_hour_1shard`` / ``_2shards``: steady state, from the episodes' own wall times (per shard:
+  episodes / summed episode wall time; 2 shards: total episodes over the slowest shard's summed time) —
+  excludes process start-up and env construction, which a long run amortises;
+- ``..._incl_startup``: episodes over the whole invocation's wall time;
+- ``shard_scaling``: episodes_per_hour_2shards / episodes_per_hour_1shard (same run, same machine);
+- ``serving_share_of_step``: of the per-step wall time (policy call + env step), the fraction spent in the
+  client -> server -> client path (client-measured act round trips), 1-shard run; ``..._2shards`` too;
+- ``rtt_ms_mean``, ``server_total_ms_mean``, ``env_ms_per_step``: where a step's time goes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _records(run: Path) -> list[dict]:
+    out = []
+    for p in sorted((run / "results").glob("*.jsonl")):
+        out += [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+    return out
+
+
+def _run(shards: int, out: Path, args) -> tuple[list[dict], float]:
+    cmd = [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--policy", "scripted",
+           "--tasks", "PickPlace,PressButtonN", "--seeds", f"100-{99 + args.episodes}",
+           "--task-option", "PressButtonN.n_presses=1", "--image-size", str(args.image_size),
+           "--cameras", "agentview", "--video", "none", "--shards", str(shards), "--progress", "none",
+           "--namespace", f"bench{os.getpid()}s{shards}", "-o", str(out)]
+    if args.memory != "none":
+        cmd += ["--serve-flags", f"--memory {args.memory}"]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"eval with {shards} shard(s) failed:\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}")
+    return _records(out), wall
+
+
+def _steady_eph(recs: list[dict]) -> float:
+    per_shard: dict[str, float] = {}
+    for r in recs:
+        per_shard[r["shard"]] = per_shard.get(r["shard"], 0.0) + r["wall_s"]
+    return 3600.0 * len(recs) / max(per_shard.values())
+
+
+def _serving_share(recs: list[dict]) -> float:
+    serving = sum(r["server"]["serving_s"] for r in recs)
+    step = sum(r["steps"] * (r["env_ms_per_step"] + r["policy_ms_per_step"]) / 1e3 for r in recs)
+    return serving / step
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=4, help="seeds per task (2 tasks)")
+    ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--memory", default="none", help="server memory middleware (none, dynamem, ...)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="dynamem-bench-eval-") as tmp:
+        r1, w1 = _run(1, Path(tmp) / "s1", args)
+        r2, w2 = _run(2, Path(tmp) / "s2", args)
+    n = len(r1)
+    e1, e2 = _steady_eph(r1), _steady_eph(r2)
+    out = {
+        "episodes_per_hour_1shard": round(e1, 1),
+        "episodes_per_hour_2shards": round(e2, 1),
+        "shard_scaling": round(e2 / e1, 3),
+        "serving_share_of_step": round(_serving_share(r1), 4),
+        "serving_share_of_step_2shards": round(_serving_share(r2), 4),
+        "episodes_per_hour_1shard_incl_startup": round(3600.0 * n / w1, 1),
+        "episodes_per_hour_2shards_incl_startup": round(3600.0 * len(r2) / w2, 1),
+        "rtt_ms_mean": round(float(np.mean([r["server"]["rtt_ms"] for r in r1])), 3),
+        "server_total_ms_mean": round(float(np.mean([r["server"]["total_ms"] for r in r1])), 3),
+        "env_ms_per_step": round(float(np.mean([r["env_ms_per_step"] for r in r1])), 2),
+        "episodes": n, "success_rate_1shard": float(np.mean([r["success"] for r in r1])),
+        "image_size": args.image_size, "memory": args.memory, "cpus": os.cpu_count(),
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
