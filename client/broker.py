@@ -55,6 +55,15 @@ class ActionChunkBroker(BasePolicy):
     def infer(self, obs) -> dict:
         return {"actions": self.step(obs)}
 
+    def begin(self, *args, **kwargs):
+        """Episode start: drop the buffered chunk, forward to the inner policy (a PolicyClient)."""
+        self._chunk, self._i = None, 0
+        return self.policy.begin(*args, **kwargs)
+
+    def end(self):
+        self._chunk, self._i = None, 0
+        return self.policy.end()
+
     def reset(self, ctx: EpisodeContext | None = None, **kwargs) -> None:
         self._chunk, self._i = None, 0
         self.policy.reset(ctx, **kwargs)

@@ -60,9 +60,11 @@ def test_openpi_face_over_zenoh(builtin_server):
         c.reset()
         assert c.episode_id != first
         broker = ActionChunkBroker(c, replan=5)
+        broker.begin(task="t", seed=3)
         for _ in range(6):
             assert broker.infer(obs)["actions"].shape == (7,)
         assert broker.queries == 2
+        assert broker.end()["steps"] == 2
         assert c.get_server_metadata()["policy"] == builtin_server.name
     finally:
         c.close()
