@@ -161,6 +161,7 @@ def write_cache(path: str, caches: list[EpisodeCache], config: MemoryConfig, enc
         f.attrs["config"] = config.to_json()
         f.attrs["encoder"] = encoder_fp
         f.attrs["source"] = source
+        f.attrs["built_with"] = _build_env()    # bitwise equality is per machine + library build
         root = f.create_group("episodes")
         for c in caches:
             g = root.create_group(c.name)
@@ -174,6 +175,17 @@ def write_cache(path: str, caches: list[EpisodeCache], config: MemoryConfig, enc
             for k, a in c.states.items():
                 kw = {"compression": "gzip", "compression_opts": 1} if a.ndim >= 3 else {}
                 s.create_dataset(k, data=a, **kw)
+
+
+def _build_env() -> str:
+    import json
+    import platform
+    import sys
+
+    torch = sys.modules.get("torch")
+    return json.dumps({"numpy": np.__version__, "torch": getattr(torch, "__version__", None),
+                       "python": platform.python_version(), "machine": platform.machine(),
+                       "processor": platform.processor()})
 
 
 def read_cache(path: str) -> tuple[dict, list[EpisodeCache]]:

@@ -129,7 +129,7 @@ def register(subparsers) -> None:
     c.add_argument("-o", "--output", required=True, metavar="CACHE.h5")
     c.add_argument("--episodes", default=None, help="comma-separated episode positions (default: all)")
     c.add_argument("--quiet", action="store_true")
-    _add_memory_args(c, default_memory="dynamem")
+    _add_memory_args(c, default_memory=None)      # None: the bank of --memory-config (default dynamem)
     c.set_defaults(func=_cmd_cache)
     i = sub.add_parser("inspect", help="PNG of an episode's anchor timeline over proprio, and the stored frames")
     i.add_argument("cache", metavar="CACHE.h5")

@@ -71,3 +71,18 @@ def test_memory_config_file_and_toml_table(tmp_path):
     assert w.config.bank.name == "slot" and w.config.zero_memory and w.config.window == 9
     with pytest.raises(ValueError, match="unknown key"):
         cli.config_from_args(argparse.Namespace(memory=None, memory_config=None, _memory_table={"nope": 1}))
+
+
+def test_cache_verb_takes_the_servers_meta_config(episode_file, tmp_path):
+    """sim_eval's replay builds its cache from the server's meta.memory (minus mode and fingerprint)."""
+    from dynamem.memory.config import EncoderConfig, MemoryConfig
+
+    cfg = MemoryConfig(bank=MultiBankConfig(n_banks=2, n_slots=4), encoder=EncoderConfig(width=16))
+    meta = DynaMem(RecordingBackbone(None), cfg).describe()["memory"]
+    f = tmp_path / "meta.json"
+    f.write_text(json.dumps({k: v for k, v in meta.items() if k not in ("mode", "encoder_fingerprint")}))
+    run_cli("memory", "cache", episode_file, "-o", str(tmp_path / "c.h5"), "--memory-config", str(f), "--quiet",
+            "--episodes", "0")
+    attrs, _ = read_cache(str(tmp_path / "c.h5"))
+    assert MemoryConfig.from_json(attrs["config"]) == cfg
+    assert attrs["encoder"] == meta["encoder_fingerprint"]
