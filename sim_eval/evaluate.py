@@ -188,10 +188,8 @@ def write_or_check_plan(run_dir: Path, plan: EvalPlan, resume: bool, shard: tupl
         if done and not resume:
             raise SystemExit(f"{run_dir} already holds {done} finished episodes; pass --resume to continue the "
                              "run (nothing is redone), or use a new -o directory")
-        # refresh the connect endpoints (they may change between a run and its resume)
-        path.write_text(json.dumps(plan.to_json(), indent=2))
-        return
-    tmp = path.with_suffix(".tmp")
+    # (re)write atomically: the connect endpoints may change between a run and its resume
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(plan.to_json(), indent=2))
     os.replace(tmp, path)
 
@@ -416,6 +414,12 @@ def run_eval(plan: EvalPlan, run_dir: str | Path, num_shards: int, *, serve: Seq
     servers: list[EmbeddedServer] = []
     workers: list[subprocess.Popen] = []
     t0 = time.perf_counter()
+
+    def _terminate(signum, frame):  # SIGTERM: stop workers and servers too (the finally below)
+        raise SystemExit(128 + signum)
+
+    main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _terminate) if main else None
     try:
         if serve:
             connect = dict(plan.connect)
@@ -487,6 +491,8 @@ def run_eval(plan: EvalPlan, run_dir: str | Path, num_shards: int, *, serve: Seq
             w._dynamem_log.close()
         for s in servers:
             s.stop()
+        if main:
+            signal.signal(signal.SIGTERM, old_term)
     records = [r for _, r in read_run(run_dir)]
     print(format_summary(summarize(records), wall_s=time.perf_counter() - t0, num_shards=num_shards))
     missing = len(items) - len({episode_key(r) for r in records} & {(a, t, s) for t, s, a in items})

@@ -122,6 +122,23 @@ def _ci(lo: float, hi: float) -> str:
     return "" if math.isnan(lo) or lo == hi else f" [{lo:.0f}, {hi:.0f}]"
 
 
+def _stage_names(rs: Sequence[Mapping]) -> list[str] | None:
+    """The task's stage names when every episode has the same ones, else None (PressButtonN's stages depend
+    on its N, so stage k means different things in different episodes and is not tabulated)."""
+    names = {tuple(r.get("stage_names") or ()) for r in rs}
+    return list(names.pop()) if len(names) == 1 and () not in names else None
+
+
+def _stage_rates(rs: Sequence[Mapping]) -> list[float]:
+    """% of episodes that completed stage k (strict order: stages_completed > k), over episodes having it."""
+    n = max(r.get("num_stages", 0) for r in rs)
+    out = []
+    for k in range(n):
+        have = [r for r in rs if r.get("num_stages", 0) > k]
+        out.append(100.0 * sum(r["stages_completed"] > k for r in have) / len(have) if have else float("nan"))
+    return out
+
+
 def build_summary(records: Sequence[Mapping]) -> dict:
     """Per arm and task: n, CSR/TSR with intervals, steps, server timing; per arm: overall and serving share."""
     arms: list[str] = list(dict.fromkeys(r["arm"] for r in records))
@@ -141,6 +158,8 @@ def build_summary(records: Sequence[Mapping]) -> dict:
             "steps": float(np.mean([r["steps"] for r in rs])),
             "rtt_ms": float(np.mean(rtts)) if rtts else None,
             "seeds": sorted(int(r["seed"]) for r in rs),
+            "stage_names": _stage_names(rs),
+            "stage_rates": _stage_rates(rs),
             "csr_values": csr, "success_values": [bool(r["success"]) for r in rs],
         }
     overall = {}
@@ -198,6 +217,18 @@ def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: M
                 continue
             out.append(f"| {arm} | {c['policy']} | {c['n']} | {_fmt(c['csr'])}{_ci(*c['csr_ci'])} | "
                        f"{_fmt(c['tsr'])}{_ci(*c['tsr_ci'])} | {_fmt(c['steps'], 0)} | {_fmt(c['rtt_ms'], 2)} |")
+        present = [a for a in arms if task in cells.get(a, {})]
+        per_arm = {tuple(cells[a][task]["stage_names"] or ()) for a in present}
+        names = list(per_arm.pop()) if len(per_arm) == 1 else []
+        if names:
+            out += ["", "Stage-level completion (% of episodes that completed each stage, in order):", "",
+                    "| stage | " + " | ".join(present) + " |", "|---|" + "---:|" * len(present)]
+            for k, name in enumerate(names):
+                vals = []
+                for a in present:
+                    rates = cells[a][task]["stage_rates"]
+                    vals.append(_fmt(rates[k], 0) if k < len(rates) else "–")
+                out.append(f"| {k + 1}. {name} | " + " | ".join(vals) + " |")
         vids = [(arm, kind, v) for (arm, t, kind), v in videos.items() if t == task]
         if vids:
             out.append("")

@@ -47,7 +47,7 @@ def test_two_shards_embedded_server_memory_and_zeroed_arms(tmp_path):
         assert r["success"] and r["csr"] == 100.0 and r["tsr"] == 100.0, r  # the scripted expert
         assert r["steps"] <= r["horizon"] and r["queries"] == r["steps"]
         assert r["server"]["rtt_ms"] > 0 and r["server"]["infer_ms"] is not None
-        assert r["memory"]["bank"] == "append_only" or r["memory"]["bank"]
+        assert r["memory"]["bank"]  # DynaMem info travelled with every reply
         assert r["memory"]["zeroed"] is (r["arm"] == "zeroed")  # the per-request zeroing switch reached DynaMem
         assert r["memory"]["writes"] >= 1 and r["memory"]["anchors"] >= 1
     # same seed, same expert: zeroing memory the expert does not read changes nothing
