@@ -9,9 +9,10 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   connect and answers each observation with ``{"actions": (10, 7)}``. The TCP baseline is a length-prefixed
   msgpack socket with a thread per connection (the floor for a TCP request/response).
 - ``throughput_*``: acts per second with 1, 4, 16 concurrent client processes (noop backbone), Zenoh vs ws.
-- ``batching_speedup_16``: throughput of 16 client processes against the compute-bound built-in backbone
-  (a 6-layer 3072-wide tanh MLP, ~220 MB of fp32 weights: memory-bound at batch 1, like a real VLA), dynamic
-  batching on (max_batch 16) vs off (max_batch 1), same workers.
+- ``batching_speedup_16``: throughput of 16 client processes against the compute-bound ``mlp`` backbone (a torch
+  MLP, 4 x 2048 wide, 12.8 M parameters, one intra-op thread per worker, 2 workers), dynamic batching on
+  (max_batch 16) vs off (max_batch 1). At batch 1 each forward pass streams all weights for one observation;
+  batched, one pass serves up to 16 (measured here single-threaded: 12 ms at batch 1, 33 ms at batch 16).
 
 Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick]``
 """
@@ -242,9 +243,9 @@ def main() -> None:
     finally:
         for p in (ws, tcp, zen):
             stop(p)
-    compute = ("--arg", "width=3072", "--arg", "depth=6", "--workers", "2")
+    compute = ("--arg", "width=2048", "--arg", "depth=4", "--arg", "threads=1", "--workers", "2")
     for tag, mb in (("unbatched", "1"), ("batched", "16")):
-        srv, target = start_dynamem("builtin", *compute, "--max-batch", mb, "--max-wait-ms", "5")
+        srv, target = start_dynamem("mlp", *compute, "--max-batch", mb, "--max-wait-ms", "5")
         try:
             out[f"compute_throughput_{tag}_16"] = throughput("zenoh", target, 16, dur * 1.5)
         finally:

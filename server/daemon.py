@@ -3,14 +3,17 @@
 Threads (a Zenoh callback queryable runs every handler on ONE Python thread, so handlers never do work in the
 callback; each queryable is fed by a FIFO channel read by its own receiver thread)::
 
-    act receiver ──decode, validate, look up session──> ActQueue ──batcher──> worker pool ──act_batch──> replies
+    act receiver ──decode, validate, look up session──> ActQueue ──> workers (batch collector in turn)
+                                                                       └─ act_batch ──> replies
     reset / meta / health receivers ── answer directly (cheap)
     janitor ── evicts sessions idle past the TTL
 
-The batcher takes a free worker first, then the oldest eligible request, then waits up to ``max_wait_ms`` for
-more requests of *other* episodes (an episode is never twice in flight), but only while some live episode could
-still send one: a lone client is never delayed. While every worker is busy, requests accumulate into bigger
-batches. A slow batch holds one worker; the others keep serving.
+Idle workers take turns as the batch collector: the collector takes the oldest eligible request, then waits up
+to ``max_wait_ms`` for more requests of *other* episodes (an episode is never twice in flight), but only while
+some live episode could still send one, so a lone client is never delayed. While every worker is busy,
+requests accumulate into bigger batches. A slow batch holds one worker; the others keep serving. (Workers pull
+from the queue themselves: one thread hand-off between receipt and inference, measured ~0.1 ms cheaper per
+request than a separate batcher thread feeding an executor.)
 
 Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
 SIGTERM/SIGINT: withdraw the liveliness token, stop taking queries, answer everything already received, close.
@@ -28,7 +31,6 @@ import socket
 import threading
 import time
 import uuid
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -183,8 +185,7 @@ class PolicyServer:
         self.sessions = SessionStore(policy, config.session_ttl_s, config.max_sessions)
         b = config.batching
         self._queue = _ActQueue(b.queue_capacity)
-        self._slots = threading.Semaphore(b.workers)
-        self._pool = ThreadPoolExecutor(b.workers, thread_name_prefix="dynamem-worker")
+        self._collector = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = time.monotonic()
@@ -218,7 +219,8 @@ class PolicyServer:
             q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
             self._queryables[name] = q
             self._spawn(f"recv-{name}", self._receive, q, fn)
-        self._spawn("batcher", self._batcher)
+        for i in range(self.config.batching.workers):
+            self._spawn(f"worker-{i}", self._worker)
         self._spawn("janitor", self._janitor)
         self._token = z.liveliness().declare_token(self.keys.token)
         log.info("server started", extra={"event": "start", "server_id": self.keys.server_id,
@@ -259,11 +261,10 @@ class PolicyServer:
         for t in self._threads:
             if t.name.startswith("dynamem-recv"):
                 t.join(max(0.0, deadline - time.monotonic()))
-        self._queue.close()
+        self._queue.close()  # workers answer what is queued, then exit
         for t in self._threads:
-            if t.name == "dynamem-batcher":
+            if t.name.startswith("dynamem-worker"):
                 t.join(max(0.0, deadline - time.monotonic()))
-        self._pool.shutdown(wait=True)
         self.sessions.clear()
         self._zsession.close()
         log.info("server stopped", extra={"event": "stopped", **self._counts()})
@@ -355,16 +356,15 @@ class PolicyServer:
                              "add servers")
 
     # ---------------------------------------------------------------- batching
-    def _batcher(self) -> None:
+    def _worker(self) -> None:
         b = self.config.batching
         live = self.sessions.__len__
         while True:
-            self._slots.acquire()
-            batch = self._queue.take_batch(b.max_batch, b.max_wait_ms / 1000.0, live)
+            with self._collector:  # one idle worker at a time forms a batch
+                batch = self._queue.take_batch(b.max_batch, b.max_wait_ms / 1000.0, live)
             if not batch:
-                self._slots.release()
                 return
-            self._pool.submit(self._run_batch, batch)
+            self._run_batch(batch)
 
     def _run_batch(self, batch: list[_Pending]) -> None:
         t_start = time.perf_counter()
@@ -399,7 +399,6 @@ class PolicyServer:
                 if p.session.lock.locked():
                     p.session.lock.release()
             self._queue.done(p.req.episode_id for p in batch)
-            self._slots.release()
 
     def _answer(self, p: _Pending, res, t_start: float, t_end: float, batch_size: int) -> None:
         if isinstance(res, RemoteError):
