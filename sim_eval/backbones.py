@@ -22,15 +22,24 @@ Backbones that read privileged simulator state say so in their spec with the opt
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
-
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
 
-__all__ = ["ScriptedPolicy", "ReplayPolicy", "make_scripted", "make_scripted_memoryless", "make_replay",
-           "PRIVILEGED_MARKER", "wants_privileged", "load_demo_actions", "list_demos"]
+__all__ = [
+    "PRIVILEGED_MARKER",
+    "ReplayPolicy",
+    "ScriptedPolicy",
+    "list_demos",
+    "load_demo_actions",
+    "make_replay",
+    "make_scripted",
+    "make_scripted_memoryless",
+    "wants_privileged",
+]
 
 PRIVILEGED_MARKER = "privileged/"
 ACTION_DIM = 7

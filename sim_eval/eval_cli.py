@@ -35,7 +35,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-__all__ = ["register", "parse_arms", "build_plan"]
+__all__ = ["build_plan", "parse_arms", "register"]
 
 _EVAL_DEFAULTS = {"shards": 1, "image_size": 128, "replan": 5, "video": "first", "namespace": "default",
                   "timeout": 30.0, "progress": None}

@@ -31,15 +31,28 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 from .results import ResultsWriter, episode_key, read_results, read_run
 from .rollout import ArmSpec, EpisodeRunner, RolloutConfig, video_dir, write_video
 
-__all__ = ["EvalPlan", "ServeSpec", "work_items", "shard_items", "parse_seeds", "parse_shard", "run_shard",
-           "run_eval", "EmbeddedServer", "summarize", "format_summary", "PLAN_FILE"]
+__all__ = [
+    "PLAN_FILE",
+    "EmbeddedServer",
+    "EvalPlan",
+    "ServeSpec",
+    "format_summary",
+    "parse_seeds",
+    "parse_shard",
+    "run_eval",
+    "run_shard",
+    "shard_items",
+    "summarize",
+    "work_items",
+]
 
 PLAN_FILE = "run.json"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -99,7 +112,7 @@ class EvalPlan:
                 "connect": {k: list(v) for k, v in self.connect.items()}, "timeout_s": self.timeout_s}
 
     @classmethod
-    def from_json(cls, m: Mapping) -> "EvalPlan":
+    def from_json(cls, m: Mapping) -> EvalPlan:
         return cls(tasks=tuple(m["tasks"]), seeds=tuple(int(s) for s in m["seeds"]),
                    arms=tuple(ArmSpec.from_json(a) for a in m["arms"]),
                    rollout=RolloutConfig.from_json(m["rollout"]), namespace=str(m.get("namespace", "default")),

@@ -19,13 +19,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ReplayConfig", "run_replay", "replay_demos", "compare_bank"]
+__all__ = ["ReplayConfig", "compare_bank", "replay_demos", "run_replay"]
 
 
 @dataclass(frozen=True)

@@ -19,15 +19,24 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from .results import merge_records, read_run
 
-__all__ = ["wilson", "t_interval", "newcombe_diff", "welch_diff", "load_records", "build_summary",
-           "render_markdown", "write_report", "THREE_ARMS"]
+__all__ = [
+    "THREE_ARMS",
+    "build_summary",
+    "load_records",
+    "newcombe_diff",
+    "render_markdown",
+    "t_interval",
+    "welch_diff",
+    "wilson",
+    "write_report",
+]
 
 Z95 = 1.959963984540054
 THREE_ARMS = ("control", "memory", "zeroed")

@@ -15,11 +15,21 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
-__all__ = ["ResultsWriter", "read_results", "read_run", "episode_key", "results_files", "MergeConflict",
-           "merge_records", "OUTCOME_FIELDS", "RESULTS_DIR"]
+__all__ = [
+    "OUTCOME_FIELDS",
+    "RESULTS_DIR",
+    "MergeConflict",
+    "ResultsWriter",
+    "episode_key",
+    "merge_records",
+    "read_results",
+    "read_run",
+    "results_files",
+]
 
 RESULTS_DIR = "results"
 # Fields that define an episode's outcome: two records of one key that differ here conflict.

@@ -17,13 +17,14 @@ import logging
 import os
 import time
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ArmSpec", "RolloutConfig", "EpisodeRunner", "write_video", "ARM_OPTIONS"]
+__all__ = ["ARM_OPTIONS", "ArmSpec", "EpisodeRunner", "RolloutConfig", "write_video"]
 
 log = logging.getLogger("dynamem.sim_eval")
 
@@ -43,7 +44,7 @@ class ArmSpec:
         return {"name": self.name, "policy": self.policy, "options": dict(self.options)}
 
     @classmethod
-    def from_json(cls, m: Mapping) -> "ArmSpec":
+    def from_json(cls, m: Mapping) -> ArmSpec:
         return cls(str(m["name"]), str(m["policy"]), dict(m.get("options", {})))
 
 
@@ -83,7 +84,7 @@ class RolloutConfig:
                 "task_options": {k: dict(v) for k, v in self.task_options.items()}, "video": self.video}
 
     @classmethod
-    def from_json(cls, m: Mapping) -> "RolloutConfig":
+    def from_json(cls, m: Mapping) -> RolloutConfig:
         return cls(image_size=int(m["image_size"]), cameras=tuple(m["cameras"]), replan=int(m["replan"]),
                    horizon=m.get("horizon"), horizons=dict(m.get("horizons", {})),
                    task_options={k: dict(v) for k, v in m.get("task_options", {}).items()},

@@ -7,9 +7,13 @@ import sys
 
 import numpy as np
 import pytest
-
 from dynamem.protocol import BadRequest, EpisodeContext
-from dynamem.sim_eval.backbones import PRIVILEGED_MARKER, make_scripted, make_scripted_memoryless, wants_privileged
+from dynamem.sim_eval.backbones import (
+    PRIVILEGED_MARKER,
+    make_scripted,
+    make_scripted_memoryless,
+    wants_privileged,
+)
 
 tasks = pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from _eval_helpers import start_server
 
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")

@@ -7,12 +7,11 @@ import os
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from dynamem.sim_eval.evaluate import EvalPlan, parse_seeds, parse_shard, shard_items, work_items
 from dynamem.sim_eval.results import ResultsWriter, merge_records, read_results
 from dynamem.sim_eval.rollout import ArmSpec
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 def _plan(n_tasks, n_seeds, n_arms):

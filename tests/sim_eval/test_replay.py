@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from _eval_helpers import start_server
 
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")

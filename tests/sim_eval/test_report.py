@@ -9,8 +9,14 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from dynamem.sim_eval.report import build_summary, load_records, newcombe_diff, welch_diff, wilson, write_report
+from dynamem.sim_eval.report import (
+    build_summary,
+    load_records,
+    newcombe_diff,
+    welch_diff,
+    wilson,
+    write_report,
+)
 from dynamem.sim_eval.results import MergeConflict
 
 FIXED = Path(__file__).parent / "data" / "eval_fixed"
