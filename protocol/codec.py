@@ -84,30 +84,43 @@ def packb(obj: Any) -> bytes:
 
 
 class _Decoder:
+    """``object_hook`` for msgpack's C unpacker: turns array/scalar maps into numpy, normalises keys."""
+
     def __init__(self, limits: Limits):
         self.limits = limits
 
+    def hook(self, m: dict) -> Any:
+        if _ND in m or "__ndarray__" in m:
+            return self.array(_bytes_keys(m))
+        if _NG in m or "__npgeneric__" in m:
+            return self.generic(_bytes_keys(m))
+        for k in m:
+            if type(k) is not str:
+                return _str_keys(m)
+        return m
+
     def array(self, m: dict) -> np.ndarray:
         try:
-            dtype = np.dtype(m[b"dtype"] if not isinstance(m[b"dtype"], bytes) else m[b"dtype"].decode())
-            shape = tuple(int(s) for s in m[b"shape"])
-            data = m[b"data"]
+            dtype = np.dtype(m[b"dtype"])
+            shape, data = m[b"shape"], m[b"data"]
         except (KeyError, TypeError, ValueError) as exc:
             raise BadRequest(f"malformed array header ({exc}); expected keys __ndarray__, data, dtype, shape") from None
         if dtype.kind in _REFUSED_KINDS:
             raise BadRequest(f"array dtype {dtype} is refused (object/void/complex); send a numeric dtype")
-        if any(s < 0 for s in shape):
-            raise BadRequest(f"array shape {shape} has a negative dimension")
-        n = math.prod(shape)
-        if n > self.limits.max_array_elements:
-            raise TooLarge(f"array of shape {shape} has {n} elements, over the limit of "
+        if not isinstance(data, bytes) or not isinstance(shape, list):
+            raise BadRequest("array 'data' must be bytes and 'shape' a list of ints")
+        try:  # a view over the received bytes; numpy checks the buffer is large enough
+            arr = np.ndarray(shape, dtype, buffer=data)
+        except (TypeError, ValueError) as exc:
+            raise BadRequest(f"array shape {shape} / dtype {dtype} do not fit its {len(data)} data bytes "
+                             f"({exc})") from None
+        if arr.nbytes != len(data):
+            raise BadRequest(f"array data is {len(data)} bytes but shape {tuple(shape)} and dtype {dtype} need "
+                             f"{arr.nbytes}")
+        if arr.size > self.limits.max_array_elements:
+            raise TooLarge(f"array of shape {arr.shape} has {arr.size} elements, over the limit of "
                            f"{self.limits.max_array_elements}")
-        if not isinstance(data, (bytes, bytearray)):
-            raise BadRequest("array 'data' must be bytes")
-        if len(data) != n * dtype.itemsize:
-            raise BadRequest(f"array data is {len(data)} bytes but shape {shape} and dtype {dtype} need "
-                             f"{n * dtype.itemsize}")
-        return np.frombuffer(data, dtype=dtype).reshape(shape)
+        return arr
 
     def generic(self, m: dict) -> np.generic:
         try:
@@ -121,35 +134,42 @@ class _Decoder:
         except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise BadRequest(f"malformed numpy scalar ({exc})") from None
 
-    def walk(self, obj: Any, depth: int) -> Any:
-        if depth > self.limits.max_depth:
-            raise TooLarge(f"payload nesting is deeper than {self.limits.max_depth} levels")
-        if isinstance(obj, dict):
-            if "__ndarray__" in obj or "__npgeneric__" in obj:  # same layout sent with str keys
-                obj = {(k.encode() if isinstance(k, str) else k): v for k, v in obj.items()}
-            if _ND in obj:
-                return self.array(obj)
-            if _NG in obj:
-                return self.generic(obj)
-            out = {}
-            for k, v in obj.items():
-                if isinstance(k, bytes):
-                    k = k.decode("utf-8", "replace")
-                elif not isinstance(k, (str, int)):
-                    raise BadRequest(f"map keys must be strings, got {type(k).__name__}")
-                out[k] = self.walk(v, depth + 1)
-            return out
-        if isinstance(obj, list):
-            return [self.walk(v, depth + 1) for v in obj]
-        return obj
+
+def _bytes_keys(m: dict) -> dict:
+    return {(k.encode() if isinstance(k, str) else k): v for k, v in m.items()}
+
+
+def _str_keys(m: dict) -> dict:
+    out = {}
+    for k, v in m.items():
+        if isinstance(k, bytes):
+            k = k.decode("utf-8", "replace")
+        elif not isinstance(k, (str, int)) or isinstance(k, bool):
+            raise BadRequest(f"map keys must be strings, got {type(k).__name__}")
+        out[k] = v
+    return out
+
+
+def _depth(obj: Any, limit: int, depth: int = 0) -> None:
+    if depth > limit:
+        raise TooLarge(f"payload nesting is deeper than {limit} levels")
+    if type(obj) is dict:
+        for v in obj.values():
+            if type(v) in (dict, list):
+                _depth(v, limit, depth + 1)
+    elif type(obj) is list:
+        for v in obj:
+            if type(v) in (dict, list):
+                _depth(v, limit, depth + 1)
 
 
 def unpackb(data: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMITS) -> Any:
     """Decode msgpack bytes under ``limits``. Map keys sent as bytes (openpi style) come back as str."""
     limits.check_payload(len(data))
     try:
-        raw = msgpack.unpackb(
+        obj = msgpack.unpackb(
             data,
+            object_hook=_Decoder(limits).hook,
             raw=False,
             strict_map_key=False,
             max_bin_len=limits.max_payload_bytes,
@@ -160,10 +180,13 @@ def unpackb(data: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMIT
         )
     except msgpack.ExtraData:
         raise BadRequest("payload has trailing bytes after one msgpack object") from None
+    except msgpack.StackError:
+        raise TooLarge("payload nesting is too deep") from None
     except (ValueError, msgpack.UnpackException, TypeError) as exc:
         if "exceeds max" in str(exc) or "recursion" in str(exc).lower() or "depth" in str(exc).lower():
             raise TooLarge(f"payload over a decoding limit: {exc}") from None
         raise BadRequest(f"payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
     except RecursionError:
         raise TooLarge("payload nesting is too deep") from None
-    return _Decoder(limits).walk(raw, 0)
+    _depth(obj, limits.max_depth)
+    return obj

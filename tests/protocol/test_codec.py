@@ -102,7 +102,7 @@ def test_garbage_is_bad_request(raw):
 def test_lying_array_header():
     raw = msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 7, b"dtype": "<f4", b"shape": [2]},
                         use_bin_type=True)
-    with pytest.raises(BadRequest, match="bytes but shape"):
+    with pytest.raises(BadRequest, match="data bytes|bytes but shape"):
         unpackb(raw)
 
 
