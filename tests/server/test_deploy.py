@@ -1,0 +1,72 @@
+"""Deployment shapes: a Zenoh router between clients and servers; user/password auth through --zenoh-config."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import free_port, start_server
+from dynamem.client import PolicyClient
+from dynamem.protocol import NoServerFound
+from dynamem.protocol.transport import ZenohOptions
+
+OBS = {"observation/state": np.zeros(8, np.float32)}
+
+
+def test_clients_reach_servers_through_a_router(server_factory):
+    rport = free_port()
+    router = subprocess.Popen([sys.executable, "-m", "dynamem.cli", "router", "--listen", f"tcp/127.0.0.1:{rport}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "zenoh router" in router.stdout.readline()
+        ns = "routed"
+        # two servers that know only the router; the client knows only the router
+        s1 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns, wait=False)
+        s2 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns, wait=False)
+        seen = set()
+        deadline = time.monotonic() + 30
+        while len(seen) < 2 and time.monotonic() < deadline:
+            c = PolicyClient("builtin", namespace=ns, zenoh=ZenohOptions(mode="client",
+                             connect=(f"tcp/127.0.0.1:{rport}",)), discover_timeout_s=10)
+            try:
+                c.begin()
+                assert c.act(OBS).actions.shape == (10, 7)
+                seen.add(c.server_id)
+            finally:
+                c.close()
+        assert len(seen) == 2, "clients spread over both servers behind the router"
+        assert s1.proc.poll() is None and s2.proc.poll() is None
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
+def test_user_password_auth_via_zenoh_config(server_factory, tmp_path):
+    (tmp_path / "creds.txt").write_text("robot:s3cret\nserver:srvpass\n")
+
+    def conf(name, user, pw, dictionary=False):
+        usrpwd = {"user": user, "password": pw}
+        if dictionary:
+            usrpwd["dictionary_file"] = str(tmp_path / "creds.txt")
+        path = tmp_path / f"{name}.json5"
+        path.write_text(json.dumps({"transport": {"auth": {"usrpwd": usrpwd}}}))
+        return str(path)
+
+    sp = server_factory("builtin", "--zenoh-config", conf("srv", "server", "srvpass", True), wait=False)
+    time.sleep(2.0)
+    good = PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=15, zenoh=ZenohOptions(
+        mode="client", connect=(sp.endpoint,), config_file=conf("good", "robot", "s3cret")))
+    try:
+        good.begin()
+        assert good.act(OBS).actions.shape == (10, 7)
+    finally:
+        good.close()
+    with pytest.raises((RuntimeError, NoServerFound)):
+        bad = PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=2, zenoh=ZenohOptions(
+            mode="client", connect=(sp.endpoint,), config_file=conf("bad", "robot", "wrong")))
+        bad.connect()
