@@ -51,7 +51,12 @@ def _stream(T: int, seed: int = 0):
 
 
 def bench_detector(T: int, rescan_T: int) -> dict:
-    from dynamem.memory.anchors import AnchorConfig, AnchorDetector, rescan_anchors_numpy, rescan_fires_now_numpy
+    from dynamem.memory.anchors import (
+        AnchorConfig,
+        AnchorDetector,
+        rescan_anchors_numpy,
+        rescan_fires_now_numpy,
+    )
 
     states, grip = _stream(T)
     rows, gl = states.tolist(), grip.tolist()

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["AnchorConfig", "AnchorDetector", "CHANNELS", "rescan_anchors_numpy", "anchors_for_episode"]
+__all__ = ["CHANNELS", "AnchorConfig", "AnchorDetector", "anchors_for_episode", "rescan_anchors_numpy"]
 
 CHANNELS = ("gripper", "motion", "wrist")
 """Event channel names; ``AnchorDetector.events`` holds ``(event_frame, channel_index)``."""
@@ -99,10 +99,32 @@ class AnchorDetector:
     for every accepted event (channel indexes :data:`CHANNELS`); ``last_anchor_step`` is the last step that fired.
     """
 
-    __slots__ = ("config", "t", "events", "last_anchor_step", "_pending",
-                 "_px", "_py", "_pz", "_qw", "_qx", "_qy", "_qz",
-                 "_g_acc", "_g_n", "_m_acc", "_m_n", "_r_acc", "_r_n",
-                 "_g_thr", "_m_thr2", "_r_thr", "_deb", "_off", "_grid")
+    __slots__ = (
+        "_deb",
+        "_g_acc",
+        "_g_n",
+        "_g_thr",
+        "_grid",
+        "_m_acc",
+        "_m_n",
+        "_m_thr2",
+        "_off",
+        "_pending",
+        "_px",
+        "_py",
+        "_pz",
+        "_qw",
+        "_qx",
+        "_qy",
+        "_qz",
+        "_r_acc",
+        "_r_n",
+        "_r_thr",
+        "config",
+        "events",
+        "last_anchor_step",
+        "t",
+    )
 
     def __init__(self, config: AnchorConfig | None = None):
         self.config = config or AnchorConfig()

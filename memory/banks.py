@@ -28,9 +28,20 @@ from typing import ClassVar
 
 import numpy as np
 
-__all__ = ["BankRead", "MemoryBank", "AppendOnlyBank", "MultiBank", "TokenMergeBank", "SlotMemory",
-           "AppendOnlyConfig", "MultiBankConfig", "TokenMergeConfig", "SlotMemoryConfig", "BANK_CONFIGS",
-           "BankConfig"]
+__all__ = [
+    "BANK_CONFIGS",
+    "AppendOnlyBank",
+    "AppendOnlyConfig",
+    "BankConfig",
+    "BankRead",
+    "MemoryBank",
+    "MultiBank",
+    "MultiBankConfig",
+    "SlotMemory",
+    "SlotMemoryConfig",
+    "TokenMergeBank",
+    "TokenMergeConfig",
+]
 
 
 @dataclass(frozen=True)

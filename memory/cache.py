@@ -29,8 +29,8 @@ Cache file layout (HDF5; no pickle)::
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 
@@ -39,8 +39,17 @@ from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
 from .middleware import write_anchor
 from .window import SlidingWindowEncoder, episode_window
 
-__all__ = ["RecordedEpisode", "EpisodeCache", "read_episodes", "build_episode_cache", "write_cache",
-           "read_cache", "build_cache_file", "diff_states", "CACHE_FORMAT"]
+__all__ = [
+    "CACHE_FORMAT",
+    "EpisodeCache",
+    "RecordedEpisode",
+    "build_cache_file",
+    "build_episode_cache",
+    "diff_states",
+    "read_cache",
+    "read_episodes",
+    "write_cache",
+]
 
 CACHE_FORMAT = "dynamem-memory-cache/1"
 
@@ -202,7 +211,7 @@ def read_cache(path: str) -> tuple[dict, list[EpisodeCache]]:
             out.append(EpisodeCache(
                 name=name, **{k: g[k][()] for k in ("anchor", "version", "write_steps", "latents", "events",
                                                       "proprio", "gripper", "stored_frames")},
-                states={k: g["state"][k][()] for k in g["state"].keys()},
+                states={k: g["state"][k][()] for k in g["state"]},
                 stage_steps=np.asarray(g.attrs["stage_steps"]) if "stage_steps" in g.attrs else None))
     return attrs, out
 

@@ -13,7 +13,7 @@ import sys
 
 from .config import EncoderConfig, MemoryConfig
 
-__all__ = ["add_serve_args", "wrap_from_args", "merge_config", "config_from_args", "register", "main"]
+__all__ = ["add_serve_args", "config_from_args", "main", "merge_config", "register", "wrap_from_args"]
 
 MEMORY_CHOICES = ("dynamem", "multibank", "tokenmerge", "slot", "none")
 
@@ -107,13 +107,13 @@ def _cmd_inspect(args) -> int:
     from .cache import read_cache
     from .inspect import plot_episode
 
-    attrs, caches = read_cache(args.cache)
+    _, caches = read_cache(args.cache)
     if not 0 <= args.episode < len(caches):
         raise SystemExit(f"--episode {args.episode}: {args.cache} has {len(caches)} episode(s)")
     c = caches[args.episode]
     out = args.output or f"{c.name}_anchors.png"
     plot_episode(c, out)
-    print(json.dumps({"episode": c.name, "steps": int(len(c.anchor)), "writes": [int(s) for s in c.write_steps],
+    print(json.dumps({"episode": c.name, "steps": len(c.anchor), "writes": [int(s) for s in c.write_steps],
                       "events": [[int(e), int(ch)] for e, ch in c.events], "output": out}))
     return 0
 

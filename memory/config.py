@@ -7,13 +7,14 @@ both were built from equal configs (and equal encoder fingerprints).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, Mapping
+from typing import Any
 
 from .anchors import AnchorConfig
 from .banks import BANK_CONFIGS, AppendOnlyConfig, BankConfig
 
-__all__ = ["EncoderConfig", "MemoryConfig", "IMAGE_KEY", "STATE_KEY", "PREV_ACTION_KEY"]
+__all__ = ["IMAGE_KEY", "PREV_ACTION_KEY", "STATE_KEY", "EncoderConfig", "MemoryConfig"]
 
 IMAGE_KEY = "observation/image"
 STATE_KEY = "observation/state"
@@ -38,7 +39,7 @@ class EncoderConfig:
     seed: int = 0
 
     @classmethod
-    def parse(cls, text: str) -> "EncoderConfig":
+    def parse(cls, text: str) -> EncoderConfig:
         """The CLI spelling: ``builtin`` | ``cosmos:PATH``."""
         if text == "builtin":
             return cls()
@@ -103,7 +104,7 @@ class MemoryConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "MemoryConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> MemoryConfig:
         d = dict(d)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
@@ -128,8 +129,8 @@ class MemoryConfig:
         return cls(**kw)
 
     @classmethod
-    def from_json(cls, text: str) -> "MemoryConfig":
+    def from_json(cls, text: str) -> MemoryConfig:
         return cls.from_dict(json.loads(text))
 
-    def with_(self, **kw) -> "MemoryConfig":
+    def with_(self, **kw) -> MemoryConfig:
         return replace(self, **kw)

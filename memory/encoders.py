@@ -30,8 +30,16 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("dynamem.memory encoders need torch: pip install 'dynamem[torch]'") from exc
 
-__all__ = ["LATENT_CHANNELS", "TEMPORAL_STRIDE", "SPATIAL_STRIDE", "VideoEncoder", "BuiltinCausalEncoder",
-           "CosmosTokenizerEncoder", "check_clip", "torch_threads"]
+__all__ = [
+    "LATENT_CHANNELS",
+    "SPATIAL_STRIDE",
+    "TEMPORAL_STRIDE",
+    "BuiltinCausalEncoder",
+    "CosmosTokenizerEncoder",
+    "VideoEncoder",
+    "check_clip",
+    "torch_threads",
+]
 
 LATENT_CHANNELS = 16
 TEMPORAL_STRIDE = 4
@@ -60,7 +68,7 @@ def torch_threads(n: int):
                 torch.set_num_threads(old)
 
 
-def check_clip(video: "torch.Tensor") -> None:
+def check_clip(video: torch.Tensor) -> None:
     if video.ndim != 5 or video.shape[0] != 1 or video.shape[1] != 3:
         raise ValueError(f"video must be (1, 3, T, H, W) (batch size 1), got {tuple(video.shape)}")
     t, h, w = video.shape[2:]
@@ -74,7 +82,7 @@ class VideoEncoder(abc.ABC):
     """``encode((1,3,T,H,W) in [-1,1]) -> (1,16,1+(T-1)//4,H/8,W/8) float32``; frozen, batch size 1."""
 
     @abc.abstractmethod
-    def encode(self, video: "torch.Tensor") -> "torch.Tensor": ...
+    def encode(self, video: torch.Tensor) -> torch.Tensor: ...
 
     @property
     @abc.abstractmethod
@@ -85,7 +93,7 @@ class VideoEncoder(abc.ABC):
         return (LATENT_CHANNELS, h // SPATIAL_STRIDE, w // SPATIAL_STRIDE)
 
 
-def _causal_pad(x: "torch.Tensor", p: int) -> "torch.Tensor":
+def _causal_pad(x: torch.Tensor, p: int) -> torch.Tensor:
     """Pad the time axis (dim 2) on the past side by repeating the first frame ``p`` times."""
     if p == 0:
         return x
@@ -104,7 +112,7 @@ class _CausalNet(nn.Module):
         self.out = nn.Conv3d(width, LATENT_CHANNELS, kernel_size=1)
         self.act = nn.GELU(approximate="tanh")
 
-    def forward(self, x: "torch.Tensor") -> "torch.Tensor":
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.act(self.patch(x))
         x = self.act(self.t1(_causal_pad(x, 2))) + x
         x = self.act(self.t2(_causal_pad(x, 3)))
@@ -137,7 +145,7 @@ class BuiltinCausalEncoder(VideoEncoder):
     def fingerprint(self) -> str:
         return self._fp
 
-    def encode(self, video: "torch.Tensor") -> "torch.Tensor":
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
         check_clip(video)
         with torch.inference_mode():
             return self.net(video.to(self._dt)).float()
@@ -172,13 +180,13 @@ class CosmosTokenizerEncoder(VideoEncoder):
     def fingerprint(self) -> str:
         return self._fp
 
-    def _call(self, x: "torch.Tensor") -> "torch.Tensor":
+    def _call(self, x: torch.Tensor) -> torch.Tensor:
         out = self.module(x)
         if isinstance(out, (tuple, list)):
             out = out[0]
         return out
 
-    def encode(self, video: "torch.Tensor") -> "torch.Tensor":
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
         check_clip(video)
         x = video.to(device=self.device, dtype=self._dt)
         with torch.inference_mode():

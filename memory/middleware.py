@@ -9,6 +9,8 @@ in the form the inner backbone's spec asks for, delegate::
                                   (+ memory/times (S,) float32 and memory/bank_ids (S,) int16 for the multi-bank)
     spec.memory is None       ->  nothing attached; the bank is still maintained (replay, inspection)
 
+(``*entry`` is (16, H/8, W/8) for the latent banks and (D,) = (512,) for the slot memory, whose slots are vectors.)
+
 Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: created by ``reset(ctx)`` (episode
 begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
 batch size 1.
@@ -26,10 +28,9 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
-
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
 
 from .anchors import AnchorDetector
@@ -37,7 +38,7 @@ from .banks import MemoryBank, MultiBank
 from .config import MemoryConfig
 from .window import RollingFrameBuffer, SlidingWindowEncoder
 
-__all__ = ["DynaMem", "MemorySession", "write_anchor", "STATE_NAME"]
+__all__ = ["STATE_NAME", "DynaMem", "MemorySession", "write_anchor"]
 
 STATE_NAME = "dynamem"
 
@@ -54,8 +55,18 @@ class MemorySession:
     """One episode's memory state: detector, rolling frame buffer, bank (built at the first frame, when the image
     size is known), and the projected tokens cached per bank version."""
 
-    __slots__ = ("config", "detector", "buffer", "bank", "t", "writes", "tokens", "tokens_version",
-                 "last_anchor", "encode_ms")
+    __slots__ = (
+        "bank",
+        "buffer",
+        "config",
+        "detector",
+        "encode_ms",
+        "last_anchor",
+        "t",
+        "tokens",
+        "tokens_version",
+        "writes",
+    )
 
     def __init__(self, config: MemoryConfig):
         self.config = config
@@ -144,15 +155,15 @@ class DynaMem(BasePolicy):
         chunks = self.inner.act_batch([p[0] for p in prepared], ctxs)
         return [self._finish(ch, info, dbg) for ch, (_, info, dbg) in zip(chunks, prepared)]
 
-    def to(self, device: str) -> "DynaMem":
+    def to(self, device: str) -> DynaMem:
         self.inner.to(device)
         return self
 
-    def eval(self) -> "DynaMem":
+    def eval(self) -> DynaMem:
         self.inner.eval()
         return self
 
-    def train(self) -> "DynaMem":
+    def train(self) -> DynaMem:
         self.inner.train()
         return self
 

@@ -69,7 +69,7 @@ class MemoryProjector(nn.Module):
                  torch.tensor(read.bank_ids.astype(np.int64)))
         return t.numpy().astype(np.float32, copy=True)
 
-    def load_npz(self, path: str) -> "MemoryProjector":
+    def load_npz(self, path: str) -> MemoryProjector:
         with np.load(path, allow_pickle=False) as z:
             w, b = z["weight"], z["bias"]
             if w.shape != (self.token_dim, self.in_dim) or b.shape != (self.token_dim,):

@@ -14,7 +14,7 @@ import numpy as np
 
 from .cache import RecordedEpisode
 
-__all__ = ["synthetic_episode", "write_episode_file", "designed_events"]
+__all__ = ["designed_events", "synthetic_episode", "write_episode_file"]
 
 
 def _qmul(a, b):

@@ -12,11 +12,11 @@ same pinned torch thread count) -> the same bits out.
 from __future__ import annotations
 
 from collections import deque
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["WINDOW", "window_indices", "episode_window", "RollingFrameBuffer", "SlidingWindowEncoder"]
+__all__ = ["WINDOW", "RollingFrameBuffer", "SlidingWindowEncoder", "episode_window", "window_indices"]
 
 WINDOW = 17
 """Frames per encoding window (1 + 4*4, a legal Cosmos clip length)."""
@@ -39,7 +39,7 @@ class RollingFrameBuffer:
 
     Frames are copied on push: callers (eval loops, decoded request buffers) may reuse their arrays."""
 
-    __slots__ = ("window", "_frames", "_first", "t")
+    __slots__ = ("_first", "_frames", "t", "window")
 
     def __init__(self, window: int = WINDOW):
         self.window = int(window)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from dynamem.protocol import ActionChunk, BasePolicy, PolicySpec
 
 
@@ -14,7 +13,7 @@ class TorchTokensBackbone(BasePolicy):
 
     def __init__(self, dim: int = 32, chunk_len: int = 4, seed: int = 0):
         g = torch.Generator().manual_seed(seed)
-        r = lambda *s: torch.randn(*s, generator=g) / s[0] ** 0.5  # noqa: E731
+        r = lambda *s: torch.randn(*s, generator=g) / s[0] ** 0.5
         self.dim, self.chunk_len = dim, chunk_len
         self.w_img, self.w_state = r(48, dim), r(8, dim)
         self.wq, self.wk, self.wv = r(dim, dim), r(dim, dim), r(dim, dim)

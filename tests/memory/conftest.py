@@ -7,9 +7,9 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from dynamem.memory.encoders import BuiltinCausalEncoder  # noqa: E402
-from dynamem.memory.synthetic import synthetic_episode, write_episode_file  # noqa: E402
-from dynamem.memory.window import SlidingWindowEncoder  # noqa: E402
+from dynamem.memory.encoders import BuiltinCausalEncoder
+from dynamem.memory.synthetic import synthetic_episode, write_episode_file
+from dynamem.memory.window import SlidingWindowEncoder
 
 SIZE = 64
 

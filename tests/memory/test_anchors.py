@@ -8,13 +8,16 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from dynamem.memory.anchors import (
-    CHANNELS, AnchorConfig, AnchorDetector, anchors_for_episode, rescan_anchors_numpy,
+    CHANNELS,
+    AnchorConfig,
+    AnchorDetector,
+    anchors_for_episode,
+    rescan_anchors_numpy,
 )
 from dynamem.memory.synthetic import designed_events, synthetic_episode
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 def test_events_land_on_the_designed_frames():

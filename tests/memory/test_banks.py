@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from dynamem.memory.banks import (
-    AppendOnlyBank, AppendOnlyConfig, MultiBank, MultiBankConfig, SlotMemory, SlotMemoryConfig, TokenMergeBank,
+    AppendOnlyBank,
+    AppendOnlyConfig,
+    MultiBank,
+    MultiBankConfig,
+    SlotMemory,
+    SlotMemoryConfig,
+    TokenMergeBank,
     TokenMergeConfig,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 E = (16, 4, 4)
 

@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from backbones import RecordingBackbone
 from dynamem.memory import cli
 from dynamem.memory.banks import MultiBankConfig

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from memhelpers import random_frames
 from dynamem.memory.encoders import BuiltinCausalEncoder, CosmosTokenizerEncoder
 from dynamem.memory.window import RollingFrameBuffer, SlidingWindowEncoder, episode_window, window_indices
+from memhelpers import random_frames
 
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from backbones import RecordingBackbone
 from dynamem.memory.banks import AppendOnlyConfig, MultiBankConfig, SlotMemoryConfig, TokenMergeConfig
 from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes

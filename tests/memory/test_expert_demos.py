@@ -8,7 +8,6 @@ import json
 import os
 
 import pytest
-
 from memhelpers import Served
 
 pytest.importorskip("robosuite", reason="needs the sim extra: pip install 'dynamem[sim]'")

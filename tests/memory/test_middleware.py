@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from backbones import RecordingBackbone
 from dynamem.memory.banks import MultiBankConfig
 from dynamem.memory.config import MemoryConfig

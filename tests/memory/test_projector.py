@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from backbones import TorchTokensBackbone
 from dynamem.memory.banks import AppendOnlyBank
 from dynamem.memory.config import MemoryConfig

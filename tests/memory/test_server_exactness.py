@@ -8,9 +8,8 @@ import json
 
 import numpy as np
 import pytest
-
-from memhelpers import Served
 from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
+from memhelpers import Served
 
 BANKS = {
     "dynamem": {"type": "dynamem", "capacity": 6},
