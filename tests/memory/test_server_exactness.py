@@ -64,3 +64,47 @@ def test_zero_memory_through_the_server(episode_file, tmp_path):
         server.stop()
     assert all(i["zeroed"] for i in infos)
     assert np.sum([i["anchor"] for i in infos]) >= 2 and infos[-1]["slots_used"] >= 2   # the bank still ran
+
+
+def test_concurrent_episodes_batched_stay_exact(episode_file, tmp_path):
+    """Two clients replay two episodes at once; the server batches their acts (act_batch across sessions, worker
+    threads sharing one encoder) and each bank still equals its cache."""
+    import threading
+
+    cfg_path = tmp_path / "memory.json"
+    cfg_path.write_text(json.dumps({"bank": BANKS["multibank"], "encoder": {"width": 16}}))
+    from dynamem.memory.config import MemoryConfig
+
+    build_cache_file(episode_file, str(tmp_path / "cache.h5"), MemoryConfig.from_json(cfg_path.read_text()))
+    _, caches = read_cache(str(tmp_path / "cache.h5"))
+    eps = list(read_episodes(episode_file))
+    server = Served("noop", "--memory-config", str(cfg_path), "--max-batch", "8", "--max-wait-ms", "5",
+                    "--workers", "2")
+    errors, batched = [], []
+    try:
+        clients = [server.client() for _ in eps]
+
+        def run(i):
+            try:
+                c, ep, cache = clients[i], eps[i], caches[i]
+                c.begin(f"conc-{i}")
+                for t in range(len(ep)):
+                    chunk = c.act(ep.obs(t), options={"debug_memory": True})
+                    batched.append(chunk.info["batch_size"])
+                    problems = diff_states(chunk.info["memory_state"], cache.state_at(t))
+                    if problems:
+                        errors.append((i, t, problems))
+                        return
+                c.end()
+            except Exception as exc:  # noqa: BLE001
+                errors.append((i, -1, repr(exc)))
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(len(eps))]
+        [t.start() for t in threads]
+        [t.join(120) for t in threads]
+        [c.close() for c in clients]
+    finally:
+        server.stop()
+    assert not errors, errors[:3]
+    assert len(batched) == sum(len(e) for e in eps)
+    assert max(batched) >= 2                          # the batched path (act_batch over sessions) really ran
