@@ -6,7 +6,8 @@
   ``detector_us_per_step_from_arrays`` adds the ``state.tolist()`` the middleware does per act;
   ``detector_ratio_vs_numpy``: a straightforward vectorised NumPy re-scan of the history at every step
   (:func:`rescan_fires_now_numpy`) divided by the incremental detector, same stream, same run (both must agree on
-  every anchor). The thesis's NumPy detector: 11.6 us/step. Target: <= 2 us/step.
+  every anchor). ``numpy_per_step_us`` / ``detector_ratio_vs_numpy_per_step``: the same incremental rule with
+  its per-step maths in NumPy (the thesis's "pure NumPy" detector: 11.6 us/step). Target: <= 2 us/step.
 - ``encode_ms_128`` / ``encode_ms_256``: one memory write's encode (17-frame window, built-in encoder, batch 1,
   torch pinned to 1 thread), median; ``write_ms_128`` adds the bank append. Target: <= 50 ms at 128^2.
 - ``inject_ms_per_act``: the middleware's per-act memory time on steps without an anchor (detector, frame buffer,
@@ -50,6 +51,49 @@ def _stream(T: int, seed: int = 0):
     return np.asarray(states[:T], np.float32), np.asarray(grip[:T], np.float32)
 
 
+class NumpyStepDetector:
+    """The same incremental rule with its per-step maths in NumPy (the thesis's detector was 'pure NumPy',
+    11.6 us/step): a second baseline, so the ratio is not only about O(t) re-scanning."""
+
+    def __init__(self, c):
+        self.c, self.t = c, -1
+        self.prev_p = np.zeros(3)
+        self.prev_q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.acc = np.zeros(3, dtype=bool)
+        self.n = np.zeros(3, dtype=np.int64)
+        self.r_thr = 1.0 - np.cos(c.rotation_threshold / 2.0)
+        self.pending: list[int] = []
+
+    def step(self, state: np.ndarray, grip: float) -> bool:
+        c = self.c
+        self.t += 1
+        t = self.t
+        s = np.asarray(state, dtype=np.float64)
+        th = np.linalg.norm(s[3:6])
+        if th > 1e-12:
+            q = np.concatenate([[np.cos(th / 2)], np.sin(th / 2) / th * s[3:6]])
+        else:
+            q = np.array([1.0, 0.0, 0.0, 0.0])
+        raw = np.array([grip > c.gripper_threshold,
+                        t > 0 and np.sum((s[:3] - self.prev_p) ** 2) > c.motion_threshold ** 2,
+                        t > 0 and 1.0 - abs(np.dot(q, self.prev_q)) > self.r_thr])
+        self.prev_p, self.prev_q = s[:3], q
+        diff = raw != self.acc
+        self.n = np.where(diff, self.n + 1, 0)
+        flip = self.n >= c.debounce
+        confirmed = bool(flip[0] or flip[1] or (flip[2] and raw[2]))
+        self.acc = np.where(flip, raw, self.acc)
+        self.n = np.where(flip, 0, self.n)
+        if confirmed:
+            w = c.write_step(t - c.debounce + 1)
+            if not self.pending or self.pending[-1] != w:
+                self.pending.append(w)
+        if self.pending and self.pending[0] == t:
+            self.pending.pop(0)
+            return True
+        return False
+
+
 def bench_detector(T: int, rescan_T: int) -> dict:
     from dynamem.memory.anchors import (
         AnchorConfig,
@@ -76,8 +120,15 @@ def bench_detector(T: int, rescan_T: int) -> dict:
         for s, p in zip(states, grip):
             det.step_obs(s, (p,))
         best_arr = min(best_arr, (time.perf_counter() - t0) / T)
-    # the baseline: at every step, re-scan the whole history with vectorised numpy
     c = AnchorConfig()
+    best_np_step = float("inf")
+    for _ in range(3):
+        nd = NumpyStepDetector(c)
+        t0 = time.perf_counter()
+        f_np = [nd.step(st, g) for st, g in zip(states, gl)]
+        best_np_step = min(best_np_step, (time.perf_counter() - t0) / T)
+    assert f_np == fired, "incremental detector and the NumPy-per-step variant disagree"
+    # the baseline: at every step, re-scan the whole history with vectorised numpy
     n = min(T, rescan_T)
     t0 = time.perf_counter()
     fired_np = [rescan_fires_now_numpy(states[: t + 1], grip[: t + 1], c) for t in range(n)]
@@ -89,6 +140,8 @@ def bench_detector(T: int, rescan_T: int) -> dict:
             "numpy_rescan_us_per_step": round(np_per_step * 1e6, 1),
             "numpy_rescan_steps": n,
             "detector_ratio_vs_numpy": round(np_per_step / best, 1),
+            "numpy_per_step_us": round(best_np_step * 1e6, 2),
+            "detector_ratio_vs_numpy_per_step": round(best_np_step / best, 1),
             "detector_episode_steps": T, "detector_anchors": int(sum(fired))}
 
 
