@@ -106,6 +106,9 @@ class WaypointExpert(ScriptedExpert):
 
     pos_gain = 1.0 / 0.025  # action 1.0 at 2.5 cm error (the DESIGN.md figure that succeeded 20/20)
     rot_gain = 1.0 / 0.5 * 0.6
+    # Large rotation commands on top of full-speed translation drive the Panda's redundant joints into odd
+    # postures (joint 5/6 limits) from which OSC cannot recover; cap the rotation command.
+    max_rot = 0.4
     max_pos = 1.0
 
     @staticmethod
@@ -123,9 +126,16 @@ class WaypointExpert(ScriptedExpert):
         a[:3] = np.clip(err * self.pos_gain, -lim, lim)
         c, s = np.cos(yaw), np.sin(yaw)
         target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN_ROTATION
-        a[3:6] = np.clip(rotation_error(rot, target_rot) * self.rot_gain, -1.0, 1.0)
+        a[3:6] = np.clip(rotation_error(rot, target_rot) * self.rot_gain, -self.max_rot, self.max_rot)
         a[6] = grip
         return a
+
+    def yaw_error(self, obs: Mapping[str, Any], yaw: float) -> float:
+        """Angle (rad) between the gripper's orientation and "down, rotated by ``yaw``"."""
+        _, rot, _ = self.eef(obs)
+        c, s = np.cos(yaw), np.sin(yaw)
+        target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN_ROTATION
+        return float(np.linalg.norm(rotation_error(rot, target_rot)))
 
     def reached(self, obs: Mapping[str, Any], target: np.ndarray, tol: float = 0.01) -> bool:
         pos, _, _ = self.eef(obs)
@@ -174,7 +184,8 @@ class PickPlaceSkill:
         p = self.phase
         if p == "hover":
             tgt = cube_pos + [0, 0, self.hover]
-            if ex.reached(obs, tgt, 0.015) and self.t > 3:
+            # descend only once the wrist is turned to the cube: turning while low tilts the cube
+            if (ex.reached(obs, tgt, 0.015) and ex.yaw_error(obs, yaw) < 0.08) or self.t > 80:
                 self._next("descend")
             return ex.move(obs, tgt, OPEN, yaw)
         if p == "descend":

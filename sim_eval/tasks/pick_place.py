@@ -49,8 +49,9 @@ class PickPlaceTask(MemoryTask):
 
     def _sample_layout(self, rng):
         while True:
-            block_xy = rng.uniform([-0.12, -0.18], [0.12, 0.18])
-            target_xy = rng.uniform([-0.12, -0.18], [0.12, 0.18])
+            # x >= -0.06: closer to the base the Panda's wrist (joint 6) runs into its limit
+            block_xy = rng.uniform([-0.06, -0.18], [0.14, 0.18])
+            target_xy = rng.uniform([-0.06, -0.18], [0.14, 0.18])
             if np.linalg.norm(block_xy - target_xy) > 0.15:
                 break
         return {"block_xy": block_xy, "block_yaw": float(rng.uniform(-np.pi / 4, np.pi / 4)),

@@ -52,8 +52,8 @@ class PutBackBlockTask(MemoryTask):
 
     def _sample_layout(self, rng):
         shift = rng.uniform([-0.03, -0.03], [0.03, 0.03])
-        mats = np.array([[0.10, y] for y in (-0.225, -0.075, 0.075, 0.225)]) + shift
-        centre = np.array([-0.08, 0.0]) + shift
+        mats = np.array([[0.12, y] for y in (-0.225, -0.075, 0.075, 0.225)]) + shift
+        centre = np.array([-0.03, 0.0]) + shift
         side = 1.0 if rng.random() < 0.5 else -1.0
         button = centre + [0.0, side * 0.17]
         i = int(rng.integers(NUM_MATS))
