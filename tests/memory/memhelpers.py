@@ -1,4 +1,5 @@
-"""Helpers for the memory tests (kept out of conftest.py so imports are unambiguous next to tests/conftest.py)."""
+"""Fixtures and helpers for the memory tests. Not a conftest.py: other packages' tests do ``from conftest import
+...`` and must find tests/conftest.py; test modules here import the fixtures they use from this module."""
 
 from __future__ import annotations
 
@@ -10,6 +11,16 @@ import time
 import uuid
 
 import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)
+
+from dynamem.memory.encoders import BuiltinCausalEncoder
+from dynamem.memory.synthetic import synthetic_episode, write_episode_file
+from dynamem.memory.window import SlidingWindowEncoder
+
+SIZE = 64
 
 
 def random_frames(n, size=64, seed=0):
@@ -62,3 +73,23 @@ class Served:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
+
+
+
+@pytest.fixture(scope="session")
+def small_encoder() -> SlidingWindowEncoder:
+    return SlidingWindowEncoder(BuiltinCausalEncoder(width=16, seed=0))
+
+
+@pytest.fixture(scope="session")
+def episodes():
+    """Two recorded synthetic episodes (episode, actions), 180 steps of 64x64 frames each."""
+    return [synthetic_episode(size=SIZE, seed=i, name=f"demo_{i}") for i in range(2)]
+
+
+@pytest.fixture(scope="session")
+def episode_file(tmp_path_factory, episodes):
+    p = tmp_path_factory.mktemp("eps") / "episodes.h5"
+    write_episode_file(str(p), episodes)
+    return str(p)
+

@@ -8,11 +8,12 @@ import subprocess
 import sys
 
 import pytest
-from backbones import RecordingBackbone
 from dynamem.memory import cli
 from dynamem.memory.banks import MultiBankConfig
 from dynamem.memory.cache import read_cache
 from dynamem.memory.middleware import DynaMem
+from membackbones import RecordingBackbone
+from memhelpers import episode_file, episodes  # noqa: F401 (fixtures)
 
 
 def run_cli(*args):

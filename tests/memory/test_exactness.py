@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from backbones import RecordingBackbone
 from dynamem.memory.banks import AppendOnlyConfig, MultiBankConfig, SlotMemoryConfig, TokenMergeConfig
 from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
 from dynamem.memory.config import EncoderConfig, MemoryConfig
 from dynamem.memory.middleware import DynaMem
 from dynamem.protocol import EpisodeContext
+from membackbones import RecordingBackbone
+from memhelpers import episode_file, episodes  # noqa: F401 (fixtures)
 
 BANKS = {
     "dynamem": AppendOnlyConfig(capacity=6),          # small capacities so truncation/merging happen in 180 steps

@@ -6,12 +6,13 @@ import json
 
 import numpy as np
 import pytest
-from backbones import RecordingBackbone
 from dynamem.memory.banks import MultiBankConfig
 from dynamem.memory.config import MemoryConfig
 from dynamem.memory.middleware import DynaMem
 from dynamem.memory.window import SlidingWindowEncoder
 from dynamem.protocol import BadRequest, EpisodeContext
+from membackbones import RecordingBackbone
+from memhelpers import episodes, small_encoder  # noqa: F401 (fixtures)
 
 
 class CountingEncoder:

@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from backbones import TorchTokensBackbone
 from dynamem.memory.banks import AppendOnlyBank
 from dynamem.memory.config import MemoryConfig
 from dynamem.memory.middleware import DynaMem
 from dynamem.memory.projector import MemoryProjector
 from dynamem.protocol import EpisodeContext
+from membackbones import TorchTokensBackbone
+from memhelpers import episodes, small_encoder  # noqa: F401 (fixtures)
 
 
 def run(policy, ep, ctx=None, options=None):

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
-from memhelpers import Served
+from memhelpers import Served, episode_file, episodes  # noqa: F401 (fixtures)
 
 BANKS = {
     "dynamem": {"type": "dynamem", "capacity": 6},
