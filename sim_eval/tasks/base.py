@@ -130,6 +130,20 @@ class TaskConfig:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
 
 
+def _look_at_quat(pos, target) -> np.ndarray:
+    """MuJoCo camera quaternion (w, x, y, z) looking from ``pos`` at ``target`` with world z up."""
+    import mujoco
+
+    p, t = np.asarray(pos, float), np.asarray(target, float)
+    z = (p - t) / np.linalg.norm(p - t)  # a MuJoCo camera looks along its -z axis
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.stack([x, y, z], axis=1).flatten())
+    return q
+
+
 # --------------------------------------------------------------------------------------------- registry
 _REGISTRY: dict[str, type["MemoryTask"]] = {}
 
@@ -184,6 +198,10 @@ class MemoryTask(ManipulationEnv):
 
     task_name: ClassVar[str] = ""
     default_horizon: ClassVar[int] = 300
+    # The stock robosuite agentview (0.5, 0, 1.35) crops the near edge of the table at 128 px; this pose sees
+    # the whole workspace and the robot. A task may override both (world frame, m).
+    agentview_pos: ClassVar[tuple[float, float, float]] = (0.6, 0.0, 1.55)
+    agentview_target: ClassVar[tuple[float, float, float]] = (-0.05, 0.0, 0.8)
 
     def __init__(self, config: TaskConfig | None = None, **options: Any):
         from robosuite.controllers import load_composite_controller_config
@@ -273,6 +291,10 @@ class MemoryTask(ManipulationEnv):
 
     def _initialize_sim(self, xml_string=None):
         super()._initialize_sim(xml_string)
+        m = self.sim.model
+        cid = m.camera_name2id("agentview")
+        m._model.cam_pos[cid] = self.agentview_pos
+        m._model.cam_quat[cid] = _look_at_quat(self.agentview_pos, self.agentview_target)
         if self.config.fast_render:
             # Shadows and reflections double the llvmpipe render cost and carry no task information.
             self.sim.model._model.light_castshadow[:] = 0
