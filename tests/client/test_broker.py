@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import make_client
+from serverprocs import make_client
 from dynamem.client import ActionChunkBroker
 from dynamem.protocol import ActionChunk, BasePolicy, PolicySpec
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import free_port, start_server
+from serverprocs import free_port, start_server
 from dynamem.client import PolicyClient
 from dynamem.protocol import NoServerFound
 from dynamem.protocol.transport import ZenohOptions

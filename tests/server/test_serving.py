@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from conftest import make_client, start_server
+from serverprocs import make_client, start_server
 from dynamem.client import discover_servers
 from dynamem.protocol import (
     PROTOCOL_VERSION, ActRequest, BadRequest, ErrorReply, RequestTimeout, ResetRequest, ServerGone, ServerKeys,
