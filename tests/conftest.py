@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from serverprocs import start_server
+from serverprocs import ServerProc, free_port, make_client, start_server, wait_discoverable  # noqa: F401 (re-exported)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
