@@ -5,7 +5,7 @@
 
 Every figure comes from the same run: PickPlace driven by its scripted expert (re-reset when an episode
 ends), each measurement in a fresh process after a warm-up. ``ms_per_camera`` is (1/sps_1cam - 1/sps_0cam)
-at 128 px with the fast render settings; ``ms_per_camera_shadows`` is the same with shadows and reflections
+at 128 px with the fast render settings (``cpu_ms_per_camera``: the same from the process's CPU time); ``ms_per_camera_shadows`` is the same with shadows and reflections
 left on, so ``fast_render_speedup`` is the saving measured here. ``scaling_2_workers`` is the total throughput
 of two simultaneous worker processes (1 camera, 128 px) over one worker alone (``LP_NUM_THREADS=1`` so that
 llvmpipe does not fight the other worker for cores). The machine is shared: ``load_avg_1m`` is printed so a
@@ -48,17 +48,21 @@ def _measure(kwargs: dict, steps: int, barrier=None, out=None) -> float:
     run(10)  # warm-up: first renders allocate buffers
     if barrier is not None:
         barrier.wait()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run(steps)
     sps = steps / (time.perf_counter() - t0)
+    cpu_ms = 1000.0 * (time.process_time() - c0) / steps
     env.close()
     if out is not None:
-        out.put(sps)
+        out.put((sps, cpu_ms))
     return sps
 
 
-def _in_process(kwargs: dict, steps: int, n_proc: int = 1) -> float:
-    """Total steps/s of ``n_proc`` simultaneous processes."""
+CPU_MS: dict[str, float] = {}
+
+
+def _in_process(kwargs: dict, steps: int, n_proc: int = 1, label: str | None = None) -> float:
+    """Total steps/s of ``n_proc`` simultaneous processes (CPU ms per step of the first kept in CPU_MS)."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     barrier = ctx.Barrier(n_proc)
@@ -68,7 +72,9 @@ def _in_process(kwargs: dict, steps: int, n_proc: int = 1) -> float:
     vals = [q.get(timeout=900) for _ in procs]
     for p in procs:
         p.join()
-    return float(sum(vals))
+    if label:
+        CPU_MS[label] = vals[0][1]
+    return float(sum(v[0] for v in vals))
 
 
 def main(argv=None) -> int:
@@ -78,11 +84,12 @@ def main(argv=None) -> int:
     n = args.steps
     cam1, cam2 = ("agentview",), ("agentview", "robot0_eye_in_hand")
     r: dict[str, float] = {}
-    r["steps_per_s_0cam"] = _in_process({"cameras": ()}, n * 2)
-    r["steps_per_s_1cam_128"] = _in_process({"cameras": cam1, "image_size": 128}, n)
-    r["steps_per_s_2cam_128"] = _in_process({"cameras": cam2, "image_size": 128}, n)
-    r["steps_per_s_1cam_256"] = _in_process({"cameras": cam1, "image_size": 256}, n)
-    r["steps_per_s_1cam_128_shadows"] = _in_process({"cameras": cam1, "image_size": 128, "fast_render": False}, n)
+    r["steps_per_s_0cam"] = _in_process({"cameras": ()}, n * 2, label="0cam")
+    r["steps_per_s_1cam_128"] = _in_process({"cameras": cam1, "image_size": 128}, n, label="1cam")
+    r["steps_per_s_2cam_128"] = _in_process({"cameras": cam2, "image_size": 128}, n, label="2cam")
+    r["steps_per_s_1cam_256"] = _in_process({"cameras": cam1, "image_size": 256}, n, label="256")
+    r["steps_per_s_1cam_128_shadows"] = _in_process({"cameras": cam1, "image_size": 128, "fast_render": False}, n,
+                                                    label="shadows")
     two = _in_process({"cameras": cam1, "image_size": 128}, n, n_proc=2)
     r["steps_per_s_2workers_1cam_128"] = two
     r["scaling_2_workers"] = two / r["steps_per_s_1cam_128"]
@@ -96,6 +103,12 @@ def main(argv=None) -> int:
     r["ms_per_camera_256"] = ms(r["steps_per_s_1cam_256"])
     r["ms_per_camera_shadows"] = ms(r["steps_per_s_1cam_128_shadows"])
     r["fast_render_speedup"] = r["ms_per_camera_shadows"] / r["ms_per_camera"]
+    # CPU time of the measuring process: less sensitive than wall time to other jobs on a shared machine
+    r["cpu_ms_per_camera"] = CPU_MS["1cam"] - CPU_MS["0cam"]
+    r["cpu_ms_per_camera_2cam"] = (CPU_MS["2cam"] - CPU_MS["0cam"]) / 2
+    r["cpu_ms_per_camera_256"] = CPU_MS["256"] - CPU_MS["0cam"]
+    r["cpu_ms_per_camera_shadows"] = CPU_MS["shadows"] - CPU_MS["0cam"]
+    r["cpu_ms_per_step_physics"] = CPU_MS["0cam"]
     r["load_avg_1m"] = os.getloadavg()[0]
     r["cpus"] = os.cpu_count()
     r["steps"] = n
