@@ -106,21 +106,15 @@ def test_expert_succeeds(env, seed):
     assert info["success"], info
 
 
-def test_memoryless_expert_guesses():
-    """The memoryless expert closes and presses like the expert, then picks a drawer without memory: over a few
-    seeds it opens a wrong drawer at least once (fail) and the right one at least once."""
-    e = make_task("ReopenDrawer", cameras=())
-    try:
-        outcomes = []
-        for seed in range(6):
-            _, info = run(e, e.make_expert(memoryless=True), seed)
-            assert info["stage"] >= 2, info  # close + press never need memory
-            outcomes.append(info["success"])
-            if not info["success"]:
-                assert info["failed"]  # it opened a drawer that was never open
-        assert any(outcomes) and not all(outcomes), outcomes
-    finally:
-        e.close()
+def test_memoryless_expert_guesses(env):
+    """The memoryless expert closes and presses like the expert, then picks a drawer without memory: on seed 0
+    its guess is right, on seed 1 it opens a drawer that was never open (fail)."""
+    outcomes = []
+    for seed in (0, 1):
+        _, info = run(env, env.make_expert(memoryless=True), seed)
+        assert info["stage"] >= 2, info  # close + press never need memory
+        outcomes.append((info["success"], info["failed"]))
+    assert outcomes == [(True, False), (False, True)], outcomes
 
 
 def test_cabinet_xml_geometry():
