@@ -5,7 +5,8 @@ Concretely, stage ``k`` completes at the first step ``t`` at which its predicate
 than the completion step of stage ``k - 1`` (stage 0 may complete at any step). A predicate that held
 before its turn does not count. An episode ends at the first step where either every stage is complete
 or the fail predicate holds; nothing after that step counts (a live ``TaskEnv`` terminates there, and the
-recorded-sequence scorer cuts there too, so both give the same answer).
+recorded-sequence scorer cuts there too, so both give the same answer). A stage that completes at the
+very step the fail predicate first holds still counts (and if it was the last stage, the episode succeeded).
 
 - CSR (checkpoint success rate) = 100 x completed stages / total stages, averaged over episodes.
 - TSR (task success rate) = % of episodes that completed every stage without failing.

@@ -86,3 +86,40 @@ def test_aggregate_csr_tsr():
     assert agg["csr"] == pytest.approx((100 + 50 + 50) / 3)
     assert agg["tsr"] == pytest.approx(100 / 3)
     assert np.isnan(aggregate([])["tsr"])
+
+
+def _reference(flags, fail):
+    """Direct transcription of the rule: stage k = first t after stage k-1's step with flags[t, k]."""
+    T, K = flags.shape
+    fail_t = next((t for t in range(T) if fail[t]), T)
+    steps, prev = [], -1
+    for k in range(K):
+        t = next((t for t in range(prev + 1, T) if flags[t, k]), None)
+        if t is None or t > fail_t:
+            break
+        steps.append(t)
+        prev = t
+    # a stage completing at the fail step still counts; a fail after the last stage is ignored
+    failed = fail_t < T and not (len(steps) == K and steps[-1] <= fail_t)
+    return tuple(steps), failed
+
+
+try:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from hypothesis.extra.numpy import arrays
+except ImportError:  # pragma: no cover - hypothesis is in the dev extra
+    given = None
+
+if given is not None:
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.integers(1, 5).flatmap(lambda k: st.tuples(
+        arrays(bool, st.tuples(st.integers(1, 25), st.just(k))), st.data())))
+    def test_scorer_matches_reference_rule(args):
+        flags, data = args
+        fail = data.draw(arrays(bool, (flags.shape[0],)))
+        s = score_flags(flags, fail)
+        steps, failed = _reference(flags, fail)
+        assert s.completion_steps == steps
+        assert s.failed == failed
