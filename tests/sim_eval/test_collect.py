@@ -127,3 +127,56 @@ def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
             _check_demo_valid(d)
     assert len(seeds) == len(set(seeds)) == 8 == summary["demos"]
     assert {d.seed for d in killed} <= set(seeds)
+
+
+_APPENDER = r'''
+import sys
+from pathlib import Path
+import numpy as np
+from dynamem.sim_eval.collect import CollectConfig, DemoFile, ExpertEpisode, write_part_file
+from dynamem.sim_eval.scoring import EpisodeScore
+
+out = Path(sys.argv[1])
+cfg = CollectConfig(task="PickPlace", episodes=10**6, out=str(out), image_size=32, cameras=("agentview",))
+df = DemoFile(out, cfg)
+seed = max(df.done_seeds | {0}) + 1
+rng = np.random.default_rng(seed)
+while True:  # append synthetic demos as fast as possible until killed
+    T = 60
+    ep = ExpertEpisode(seed=seed, score=EpisodeScore(2, 2, (5, 20), False), steps=T, instruction="x",
+                       stage_names=("a", "b"))
+    ep.obs = {"observation/image": list(rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8))}
+    ep.actions, ep.states = list(np.zeros((T, 7), np.float32)), list(np.zeros((T, 20)))
+    ep.rewards, ep.stage, ep.fail = [0.0] * T, [0] * T, [False] * T
+    ep.stage_flags = list(np.zeros((T, 2), bool))
+    part = Path(str(out) + ".parts") / f"seed_{seed}.h5"
+    part.parent.mkdir(exist_ok=True)
+    write_part_file(part, ep)
+    df.append_part(part)
+    seed += 1
+'''
+
+
+def test_sigkill_during_appends_never_corrupts_the_file(tmp_path):
+    """The parent's append path (copy, flush, mark complete) killed at random moments, several times."""
+    out = tmp_path / "main.h5"
+    cfg = CollectConfig(task="PickPlace", episodes=10**6, out=str(out), image_size=32, cameras=("agentview",))
+    rng = np.random.default_rng(0)
+    total_dropped = 0
+    for _ in range(6):
+        proc = subprocess.Popen([sys.executable, "-c", _APPENDER, str(out)])
+        time.sleep(0.8 + float(rng.uniform(0, 0.8)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        from dynamem.sim_eval.collect import DemoFile
+
+        df = DemoFile(out, cfg)  # drops an interrupted append
+        total_dropped += len(df.dropped)
+        for part in sorted((tmp_path / "main.h5.parts").glob("seed_*.h5")):
+            df.append_part(part)  # the demo being appended is still in its part file
+        with DemoReader(out) as r:
+            seeds = [d.seed for d in r]
+            for d in r:
+                assert d.actions.shape == (60, 7) and d.obs["observation/image"].shape == (60, 32, 32, 3)
+        assert len(seeds) == len(set(seeds)) == df.count
+    assert df.count > 6
