@@ -249,7 +249,8 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--serve-arg", action="append", type=_kv, metavar="KEY=VALUE",
                    help="backbone argument for the embedded servers (repeatable)")
     p.add_argument("--serve-flags", action="append", metavar="FLAGS",
-                   help="extra `dynamem serve` flags for the embedded servers, e.g. '--memory dynamem'")
+                   help="extra `dynamem serve` flags for the embedded servers, e.g. '--memory dynamem' (a single "
+                   "flag needs the = form: --serve-flags=--zero-memory)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint of the servers (default "
                    "tcp/127.0.0.1:7447)")
     p.add_argument("--namespace", help="key namespace (default: default)")
