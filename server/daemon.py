@@ -8,9 +8,11 @@ callback; each queryable is fed by a FIFO channel read by its own receiver threa
     reset / meta / health receivers ── answer directly (cheap)
     janitor ── evicts sessions idle past the TTL
 
-Idle workers take turns as the batch collector: the collector takes the oldest eligible request, then waits up
-to ``max_wait_ms`` for more requests of *other* episodes (an episode is never twice in flight), but only while
-some live episode could still send one, so a lone client is never delayed. While every worker is busy,
+Idle workers take turns as the batch collector: the collector takes the oldest eligible request, then waits for
+more requests of *other* episodes (an episode is never twice in flight) for at most ``max_wait_ms`` and at most
+one recent backbone call's duration (waiting longer than a call costs is worse than running two batches: a
+cheap backbone is never held up by the window), and only while some live episode could still send one, so a
+lone client is never delayed. While every worker is busy,
 requests accumulate into bigger batches. A slow batch holds one worker; the others keep serving. (Workers pull
 from the queue themselves: one thread hand-off between receipt and inference, measured ~0.1 ms cheaper per
 request than a separate batcher thread feeding an executor.)
@@ -186,6 +188,7 @@ class PolicyServer:
         b = config.batching
         self._queue = _ActQueue(b.queue_capacity)
         self._collector = threading.Lock()
+        self._call_s = b.max_wait_ms / 1000.0  # EMA of one backbone call's duration (bounds the batch window)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = time.monotonic()
@@ -361,7 +364,8 @@ class PolicyServer:
         live = self.sessions.__len__
         while True:
             with self._collector:  # one idle worker at a time forms a batch
-                batch = self._queue.take_batch(b.max_batch, b.max_wait_ms / 1000.0, live)
+                window = min(b.max_wait_ms / 1000.0, self._call_s)
+                batch = self._queue.take_batch(b.max_batch, window, live)
             if not batch:
                 return
             self._run_batch(batch)
@@ -389,6 +393,7 @@ class PolicyServer:
                         except Exception as e:  # noqa: BLE001
                             results.append(e)
             t_end = time.perf_counter()
+            self._call_s = 0.8 * self._call_s + 0.2 * (t_end - t_start)
             self._batch_sizes[len(batch)] += 1
             for p, res in zip(batch, results):
                 self._answer(p, res, t_start, t_end, len(batch))
