@@ -183,6 +183,15 @@ def build_summary(records: Sequence[Mapping]) -> dict:
                         "serving_share_of_step": serving / step_s if step_s else None,
                         "episode_wall_s_mean": wall / len(rs), "steps": steps}
     three = None
+    identical = None
+    if "memory" in cells and "zeroed" in cells:
+        # the seed-000 "is the memory used?" diagnostic at episode level: same seed, memory vs masked memory
+        mem = {(r["task"], r["seed"]): r for r in records if r["arm"] == "memory"}
+        zer = {(r["task"], r["seed"]): r for r in records if r["arm"] == "zeroed"}
+        pairs = sorted(set(mem) & set(zer))
+        same = [k for k in pairs if (mem[k]["steps"], mem[k].get("completion_steps"), mem[k]["success"])
+                == (zer[k]["steps"], zer[k].get("completion_steps"), zer[k]["success"])]
+        identical = {"pairs": len(pairs), "identical": len(same)}
     if all(a in cells for a in THREE_ARMS):
         three = {}
         for task in tasks:
@@ -205,7 +214,8 @@ def build_summary(records: Sequence[Mapping]) -> dict:
                                   "d_mz_csr": (macro["memory"] - macro["zeroed"],),
                                   "d_mc_tsr": (macro_t["memory"] - macro_t["control"],),
                                   "d_mz_tsr": (macro_t["memory"] - macro_t["zeroed"],)}
-    return {"arms": arms, "tasks": tasks, "cells": cells, "overall": overall, "three_arm": three}
+    return {"arms": arms, "tasks": tasks, "cells": cells, "overall": overall, "three_arm": three,
+            "memory_vs_zeroed": identical}
 
 
 def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: Mapping, plots: Mapping) -> str:
@@ -263,6 +273,13 @@ def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: M
                 out.append(f"| {name} | {v['control']:.1f} | {v['memory']:.1f} | {v['zeroed']:.1f} | "
                            f"{d(row[f'd_mc_{metric}'])} | {d(row[f'd_mz_{metric}'])} |")
             out.append("")
+    mz = summary.get("memory_vs_zeroed")
+    if mz and mz["pairs"]:
+        out += ["## Is the memory used? (memory vs zeroed, same seeds)", "",
+                f"{mz['identical']} of {mz['pairs']} (task, seed) pairs ran identically with the memory masked "
+                "(same steps, same stage completion steps, same outcome)"
+                + (": masking the memory changes nothing — this policy does not read its memory bank."
+                   if mz["identical"] == mz["pairs"] else "."), ""]
     out += ["## Per arm", "", "| arm | episodes | CSR % | TSR % | serving share of step | s per episode |",
             "|---|---:|---:|---:|---:|---:|"]
     for arm, o in summary["overall"].items():

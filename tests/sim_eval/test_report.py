@@ -49,6 +49,7 @@ def test_summary_from_fixed_jsonl():
     assert round(three["__macro__"]["csr"]["memory"], 2) == 94.44
     assert round(three["__macro__"]["d_mc_csr"][0], 2) == 22.22
     assert round(three["__macro__"]["d_mz_csr"][0], 2) == 13.89
+    assert s["memory_vs_zeroed"] == {"pairs": 6, "identical": 3}
     # serving share of step = 0.4 s serving / (steps * 45 ms)
     o = s["overall"]["control"]
     assert 0 < o["serving_share_of_step"] < 1
@@ -62,6 +63,7 @@ def test_report_files(tmp_path):
     assert "Three-arm comparison (CSR" in text and "Three-arm comparison (TSR" in text
     assert "| PressButtonN | 44.4 | 88.9 | 77.8 | +44.4" in text
     assert "**macro mean** | 72.2 | 94.4 | 80.6 | +22.2 | +13.9 |" in text
+    assert "3 of 6 (task, seed) pairs ran identically with the memory masked" in text
     for arm in ("memory", "zeroed", "control"):
         png = tmp_path / "rep" / "plots" / f"{arm}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
