@@ -148,10 +148,31 @@ def _stage_rates(rs: Sequence[Mapping]) -> list[float]:
     return out
 
 
-def build_summary(records: Sequence[Mapping]) -> dict:
+def _plan_order(run_dirs: Sequence[Path]) -> tuple[list[str], list[str]]:
+    """Task and arm order of the runs' plans (run.json), so the report follows the order they were asked in."""
+    tasks: list[str] = []
+    arms: list[str] = []
+    for d in run_dirs:
+        p = Path(d) / "run.json"
+        if p.exists():
+            try:
+                m = json.loads(p.read_text())
+            except ValueError:
+                continue
+            tasks += [t for t in m.get("tasks", []) if t not in tasks]
+            arms += [a["name"] for a in m.get("arms", []) if a.get("name") not in arms]
+    return tasks, arms
+
+
+def _ordered(found: Sequence[str], order: Sequence[str]) -> list[str]:
+    return [x for x in order if x in found] + [x for x in found if x not in order]
+
+
+def build_summary(records: Sequence[Mapping], task_order: Sequence[str] = (),
+                  arm_order: Sequence[str] = ()) -> dict:
     """Per arm and task: n, CSR/TSR with intervals, steps, server timing; per arm: overall and serving share."""
-    arms: list[str] = list(dict.fromkeys(r["arm"] for r in records))
-    tasks: list[str] = list(dict.fromkeys(r["task"] for r in records))
+    arms: list[str] = _ordered(list(dict.fromkeys(r["arm"] for r in records)), arm_order)
+    tasks: list[str] = _ordered(list(dict.fromkeys(r["task"] for r in records)), task_order)
     by: dict[tuple[str, str], list] = {}
     for r in records:
         by.setdefault((r["arm"], r["task"]), []).append(r)
@@ -344,7 +365,7 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: 
         raise ValueError(f"no finished episodes in {', '.join(map(str, run_dirs))}")
     out_dir = Path(out_dir) if out_dir else run_dirs[0] / "report"
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = build_summary(records)
+    summary = build_summary(records, *_plan_order(run_dirs))
     plots = {}
     for arm in summary["arms"]:
         rel = Path("plots") / f"{arm}.png"
