@@ -299,8 +299,11 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
     video = plan.rollout.video
     errors = 0
     ran = 0
+    parent = os.getppid()
     try:
         for task, seed, arm_name in todo:
+            if progress == "jsonl" and os.getppid() != parent:
+                break  # our eval parent is gone: stop rather than race a resumed run
             arm = arms[arm_name]
             have = _existing_videos(run_dir, arm_name, task) if video == "first" else set()
             record = video == "all" or (video == "first" and not {"success", "failure"} <= have)
@@ -340,6 +343,18 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
 
 
 # --------------------------------------------------------------------------------------------- servers
+def _die_with_parent() -> None:
+    """preexec_fn: have the kernel SIGTERM this child when the eval parent dies (even by kill -9), so no
+    orphaned worker keeps recording episodes that a resumed run also does, and no embedded server lingers."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:  # not Linux: the workers' own parent check still stops them between episodes
+        pass
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -363,7 +378,8 @@ class EmbeddedServer:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(log_path, "ab")
         env = {**os.environ, "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=_die_with_parent)
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         from dynamem.client import discover_servers
@@ -415,7 +431,8 @@ def _spawn_worker(plan_path: Path, run_dir: Path, shard: int, n: int, log_dir: P
     err = open(log_dir / f"shard-{shard}-of-{n}.log", "ab")
     env = {**os.environ, "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1"),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1)
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1,
+                         preexec_fn=_die_with_parent)
     p._dynamem_log = err  # closed by the parent when the worker ends
     return p
 

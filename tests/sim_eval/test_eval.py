@@ -24,9 +24,11 @@ SMALL = ["--image-size", "64", "--cameras", "agentview", "--task-option", "Press
 
 
 def _records(run: Path) -> list[dict]:
+    from dynamem.sim_eval.results import read_results  # tolerates the torn last line of a file being written
+
     out = []
     for p in sorted((run / "results").glob("*.jsonl")):
-        out += [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+        out += read_results(p)
     return out
 
 
@@ -103,3 +105,45 @@ def test_kill9_then_resume_loses_and_redoes_nothing(tmp_path):
     keys = [(r["task"], r["seed"]) for r in _records(run)]
     assert sorted(keys) == [("PressButtonN", s) for s in range(100, 105)]  # nothing lost, nothing doubled
     assert keys[: len(done_before)] == done_before
+
+
+def _procs_mentioning(text: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
+            except OSError:
+                continue
+            if text in cmd:
+                out.append(int(d.name))
+    return out
+
+
+def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp_path):
+    """kill -9 of `dynamem eval --shards 2` itself: its workers and embedded server go too (no orphan keeps
+    recording behind a resumed run's back), and --resume finishes the plan with every episode exactly once."""
+    run = tmp_path / "run"
+    ns = f"k{os.getpid()}"
+    args = [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--policy", "scripted",
+            "--tasks", "PressButtonN", "--seeds", "100-105", "--horizon", "30", *SMALL, "--video", "none",
+            "--shards", "2", "--namespace", ns, "--progress", "none", "-o", str(run)]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    deadline = time.monotonic() + 150
+    while len(_records(run)) < 2 if (run / "results").is_dir() else True:
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    deadline = time.monotonic() + 20
+    while _procs_mentioning(str(run)) or _procs_mentioning(f"--namespace {ns}"):
+        assert time.monotonic() < deadline, "workers or the embedded server outlived their eval parent"
+        time.sleep(0.2)
+    before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
+    n_before = len(_records(run))
+    res = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=ENV, timeout=180)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for name, data in before.items():
+        assert (run / "results" / name).read_bytes().startswith(data)
+    keys = [(r["task"], r["seed"]) for r in _records(run)]
+    assert sorted(keys) == [("PressButtonN", s) for s in range(100, 106)] and n_before < 6
