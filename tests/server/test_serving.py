@@ -277,3 +277,31 @@ def test_unknown_backbone_is_a_clear_error():
     r = subprocess.run([sys.executable, "-m", "dynamem.cli", "serve", "bulitin", "--listen", "tcp/127.0.0.1:1"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "Did you mean 'builtin'" in r.stderr
+
+
+def test_full_queue_answers_overloaded(server_factory):
+    from dynamem.protocol import Overloaded
+
+    sp = server_factory("builtin", "--arg", "allow_sleep=true", "--workers", "1", "--queue-capacity", "1")
+    codes, lock = [], threading.Lock()
+
+    def run(i):
+        with make_client(sp, timeout_s=10.0) as c:
+            c.begin()
+            try:
+                c.act({**obs_for(i), "debug/sleep_ms": np.array(800.0)})
+                out = "ok"
+            except Overloaded as exc:
+                out = "overloaded"
+                assert "retry" in str(exc)
+            with lock:
+                codes.append(out)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+        time.sleep(0.15)
+    [t.join(30) for t in threads]
+    assert "overloaded" in codes and "ok" in codes, codes
+    with make_client(sp) as c:  # and it still serves
+        assert c.act(obs_for(9)).actions.shape == (10, 7)
