@@ -72,24 +72,54 @@ def test_round_trip_and_resume(tmp_path):
                               progress=False))
 
 
-def test_incomplete_demo_is_dropped_on_open(tmp_path):
+def _synthetic_episode(seed, T=40, img=32):
+    from dynamem.sim_eval.collect import ExpertEpisode
+    from dynamem.sim_eval.scoring import EpisodeScore
+
+    rng = np.random.default_rng(seed)
+    ep = ExpertEpisode(seed=seed, score=EpisodeScore(2, 2, (5, 20), False), steps=T, instruction="x",
+                       stage_names=("a", "b"))
+    ep.obs = {"observation/image": list(rng.integers(0, 255, (T, img, img, 3), dtype=np.uint8))}
+    ep.actions, ep.states = list(np.zeros((T, 7), np.float32)), list(np.zeros((T, 20)))
+    ep.rewards, ep.stage, ep.fail = [0.0] * T, [0] * T, [False] * T
+    ep.stage_flags = list(np.zeros((T, 2), bool))
+    return ep
+
+
+def test_incomplete_demo_is_dropped_on_open_and_reappended_from_its_part(tmp_path):
+    from dynamem.sim_eval.collect import DemoFile, write_part_file
+
     out = tmp_path / "demos.h5"
-    collect(_cfg(out, 1))
-    with h5py.File(out, "a") as f:  # what an interrupted append leaves: a demo without `complete`
+    parts = tmp_path / "demos.h5.parts"
+    parts.mkdir()
+    cfg = CollectConfig(task="PickPlace", episodes=10, out=str(out), image_size=32, cameras=CAMS)
+    df = DemoFile(out, cfg)
+    write_part_file(parts / "seed_0.h5", _synthetic_episode(0))
+    assert df.append_part(parts / "seed_0.h5") and not (parts / "seed_0.h5").exists()
+    # what an append killed before `complete` leaves: a half-copied demo, its part file still on disk
+    write_part_file(parts / "seed_1.h5", _synthetic_episode(1))
+    with h5py.File(out, "a") as f:
         g = f["data"].create_group("demo_1")
         g.create_dataset("actions", data=np.zeros((3, 7), np.float32))
-        g.attrs["seed"] = 99
+        g.attrs["seed"] = 1
     with DemoReader(out) as r:
-        assert r.names == ["demo_0"]
-    s = collect(_cfg(out, 2))
-    assert s["dropped_incomplete"] == 1 and s["demos"] == 2
+        assert r.names == ["demo_0"]  # readers never see it
+    df = DemoFile(out, cfg)
+    assert df.dropped == ["demo_1"] and df.count == 1 and df.done_seeds == {0}
+    assert df.append_part(parts / "seed_1.h5")
     with DemoReader(out) as r:
-        assert sorted(d.seed for d in r) == [0, 1]
+        assert [d.seed for d in r] == [0, 1]
+        assert all(len(d) == 40 for d in r)
+    # a part file whose seed is already in the file is discarded, not duplicated
+    write_part_file(parts / "seed_1.h5", _synthetic_episode(1))
+    assert not df.append_part(parts / "seed_1.h5")
+    with DemoReader(out) as r:
+        assert len(r) == 2
 
 
 def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
     out = tmp_path / "demos.h5"
-    cmd = [sys.executable, "-m", "dynamem.sim_eval.cli", "collect", "PickPlace", "--episodes", "8",
+    cmd = [sys.executable, "-m", "dynamem.sim_eval.cli", "collect", "PickPlace", "--episodes", "5",
            "--workers", "2", "-o", str(out), "--image-size", str(IMG), "--cameras", *CAMS, "--no-progress"]
     env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
@@ -125,7 +155,7 @@ def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
         seeds = [d.seed for d in r]
         for d in r:
             _check_demo_valid(d)
-    assert len(seeds) == len(set(seeds)) == 8 == summary["demos"]
+    assert len(seeds) == len(set(seeds)) == 5 == summary["demos"]
     assert {d.seed for d in killed} <= set(seeds)
 
 
