@@ -1,7 +1,8 @@
 """Shared MJCF objects for the memory tasks: spring buttons, flat marks (mats, pads, targets), blocks.
 
-Everything that builds MJCF imports robosuite inside the factory function, so this module imports without
-robosuite; :class:`PressCounter` (the RMBench press rule) is plain Python and is unit-tested on its own.
+The factories import robosuite inside the function; :class:`PressCounter` (the RMBench press rule) is plain
+Python and is unit-tested on its own. (Importing this module still imports the ``tasks`` package, which
+registers every task and therefore needs robosuite.)
 
 Spring button (TASKS.md): a fixed housing with a cap on a vertical slide joint. The joint has a spring
 (``stiffness``, ``springref=0``) and damping, so the cap returns by itself when released. The joint range is
