@@ -4,12 +4,16 @@
     MUJOCO_GL=egl .venv/bin/python bench/sim.py --steps 100
 
 Every figure comes from the same run: PickPlace driven by its scripted expert (re-reset when an episode
-ends), each measurement in a fresh process after a warm-up. ``ms_per_camera`` is (1/sps_1cam - 1/sps_0cam)
-at 128 px with the fast render settings (``cpu_ms_per_camera``: the same from the process's CPU time); ``ms_per_camera_shadows`` is the same with shadows and reflections
-left on, so ``fast_render_speedup`` is the saving measured here. ``scaling_2_workers`` is the total throughput
-of two simultaneous worker processes (1 camera, 128 px) over one worker alone (``LP_NUM_THREADS=1`` so that
-llvmpipe does not fight the other worker for cores). The machine is shared: ``load_avg_1m`` is printed so a
-reader can judge the figures.
+ends), each measurement in a fresh process after a warm-up.
+
+- ``ms_per_camera``: (1/sps_1cam - 1/sps_0cam) at 128 px with our default render settings (no shadows, no
+  reflections, no multisampling); ``cpu_ms_per_camera*``: the same from the process's CPU time, which other
+  jobs on a shared machine disturb much less than wall time.
+- ``ms_per_camera_shadows``: robosuite's default look (shadows, reflections, 4x MSAA), so
+  ``fast_render_speedup`` is the saving measured here; ``ms_per_camera_antialias`` is our settings with MSAA on.
+- ``scaling_2_workers``: total throughput of two simultaneous worker processes (1 camera, 128 px) over one
+  worker alone (``LP_NUM_THREADS=1`` so llvmpipe does not fight the other worker for cores). It needs two idle
+  cores to mean anything: ``load_avg_1m`` is printed so a reader can judge.
 """
 
 from __future__ import annotations
@@ -88,8 +92,10 @@ def main(argv=None) -> int:
     r["steps_per_s_1cam_128"] = _in_process({"cameras": cam1, "image_size": 128}, n, label="1cam")
     r["steps_per_s_2cam_128"] = _in_process({"cameras": cam2, "image_size": 128}, n, label="2cam")
     r["steps_per_s_1cam_256"] = _in_process({"cameras": cam1, "image_size": 256}, n, label="256")
-    r["steps_per_s_1cam_128_shadows"] = _in_process({"cameras": cam1, "image_size": 128, "fast_render": False}, n,
-                                                    label="shadows")
+    r["steps_per_s_1cam_128_shadows"] = _in_process({"cameras": cam1, "image_size": 128, "fast_render": False,
+                                                     "antialias": True}, n, label="shadows")
+    r["steps_per_s_1cam_128_antialias"] = _in_process({"cameras": cam1, "image_size": 128, "antialias": True}, n,
+                                                      label="antialias")
     two = _in_process({"cameras": cam1, "image_size": 128}, n, n_proc=2)
     r["steps_per_s_2workers_1cam_128"] = two
     r["scaling_2_workers"] = two / r["steps_per_s_1cam_128"]
@@ -102,12 +108,15 @@ def main(argv=None) -> int:
     r["ms_per_camera_2cam"] = ms(r["steps_per_s_2cam_128"], cams=2)
     r["ms_per_camera_256"] = ms(r["steps_per_s_1cam_256"])
     r["ms_per_camera_shadows"] = ms(r["steps_per_s_1cam_128_shadows"])
+    r["ms_per_camera_antialias"] = ms(r["steps_per_s_1cam_128_antialias"])
     r["fast_render_speedup"] = r["ms_per_camera_shadows"] / r["ms_per_camera"]
     # CPU time of the measuring process: less sensitive than wall time to other jobs on a shared machine
     r["cpu_ms_per_camera"] = CPU_MS["1cam"] - CPU_MS["0cam"]
     r["cpu_ms_per_camera_2cam"] = (CPU_MS["2cam"] - CPU_MS["0cam"]) / 2
     r["cpu_ms_per_camera_256"] = CPU_MS["256"] - CPU_MS["0cam"]
     r["cpu_ms_per_camera_shadows"] = CPU_MS["shadows"] - CPU_MS["0cam"]
+    r["cpu_ms_per_camera_antialias"] = CPU_MS["antialias"] - CPU_MS["0cam"]
+    r["cpu_fast_render_speedup"] = r["cpu_ms_per_camera_shadows"] / r["cpu_ms_per_camera"]
     r["cpu_ms_per_step_physics"] = CPU_MS["0cam"]
     r["load_avg_1m"] = os.getloadavg()[0]
     r["cpus"] = os.cpu_count()

@@ -61,9 +61,10 @@ qpos 2 (from the OSC reference site ``grip_site``); ``observation/joint_pos`` (7
 ``observation/prev_action`` (7,) float32 (the previously *executed*, i.e. clipped, action; zeros at step 0);
 ``prompt`` str; ``privileged/*`` float32 when ``TaskConfig.privileged``.
 
-Rendering is the cost on a CPU (~30 ms per camera with shadows and reflections off, ~55-60 with them):
-``TaskConfig.fast_render`` turns both off, and cameras are rendered by us once per step (not through
-robosuite's observables) and flipped right side up.
+Rendering is the cost on a CPU (~30 ms per 128 px camera with shadows and reflections off, ~55-60 with
+them, ~16 with multisampling off too): ``TaskConfig.fast_render`` turns shadows and reflections off,
+``TaskConfig.antialias=False`` (default) turns off 4x MSAA, and cameras are rendered by us once per step (not
+through robosuite's observables) and flipped right side up.
 """
 
 from __future__ import annotations
@@ -114,6 +115,8 @@ class TaskConfig:
         horizon: steps before truncation (None: the task's ``default_horizon``).
         privileged: include ``privileged/*`` keys (experts need them; policies should not see them).
         fast_render: turn off shadows and reflections (half the render cost, nothing a task needs).
+        antialias: keep robosuite's 4x multisampling. Off by default: it costs ~45% of a 128 px render on
+            llvmpipe (~30 -> ~16 ms) and only softens edges.
         initialization_noise: robosuite's joint noise magnitude at reset (drawn from the episode seed).
     """
 
@@ -122,6 +125,7 @@ class TaskConfig:
     horizon: int | None = None
     privileged: bool = True
     fast_render: bool = True
+    antialias: bool = False
     initialization_noise: float = 0.02
 
     def __post_init__(self):
@@ -303,6 +307,9 @@ class MemoryTask(ManipulationEnv):
             # Shadows and reflections double the llvmpipe render cost and carry no task information.
             self.sim.model._model.light_castshadow[:] = 0
             self.sim.model._model.mat_reflectance[:] = 0.0
+        if not self.config.antialias:
+            # Read when the offscreen context is created (robosuite does that in the first reset, after this).
+            self.sim.model._model.vis.quality.offsamples = 0
 
     def _setup_references(self):
         super()._setup_references()

@@ -150,5 +150,6 @@ def test_fast_render_turns_off_shadows_and_reflections():
     try:
         m = env.task.sim.model._model
         assert not m.light_castshadow.any() and not m.mat_reflectance.any()
+        assert m.vis.quality.offsamples == 0  # antialias off by default
     finally:
         env.close()
