@@ -28,7 +28,8 @@ def show_task(task: str, out_dir: str | Path, seed: int = 0, image_size: int = 2
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_task(task, image_size=image_size, **(task_kwargs or {}))
+    # for people, not policies: keep multisampling on (policies get the cheaper default)
+    env = make_task(task, image_size=image_size, antialias=True, **(task_kwargs or {}))
     ep = run_expert_episode(env, env.make_expert(), seed=seed, record=True)
     env.close()
     agent = np.stack(ep.obs["observation/image"])
