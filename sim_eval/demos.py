@@ -15,9 +15,10 @@ Needs h5py (the ``sim`` extra); no robosuite.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Self
 
 import numpy as np
 
@@ -113,7 +114,7 @@ class DemoReader:
     def close(self) -> None:
         self._f.close()
 
-    def __enter__(self) -> "DemoReader":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

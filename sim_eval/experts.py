@@ -21,21 +21,22 @@ Action convention (CONTRIBUTING.md): OSC_POSE delta, 3 position (1.0 = 5 cm goal
 from __future__ import annotations
 
 import abc
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 __all__ = [
+    "CLOSE",
+    "DOWN_ROTATION",
+    "OPEN",
+    "ButtonPressSkill",
+    "PickPlaceSkill",
     "ScriptedExpert",
     "WaypointExpert",
-    "PickPlaceSkill",
-    "ButtonPressSkill",
     "axis_angle_to_matrix",
     "matrix_to_axis_angle",
     "rotation_error",
-    "DOWN_ROTATION",
-    "OPEN",
-    "CLOSE",
 ]
 
 OPEN = -1.0

@@ -21,17 +21,17 @@ Numpy only: importable without robosuite.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import numpy as np
 
 __all__ = [
     "EpisodeScore",
     "StageTracker",
+    "aggregate",
     "score_flags",
     "score_progress",
-    "aggregate",
 ]
 
 
@@ -112,7 +112,7 @@ class StageTracker:
         if bool(flags[k]) and (k == 0 or t > self.completion_steps[-1]):
             self.completion_steps.append(t)
             newly = 1
-        if fail and not (self.completed == self.num_stages):
+        if fail and self.completed != self.num_stages:
             self.failed = True
             self.fail_step = t
         return newly

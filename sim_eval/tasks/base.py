@@ -71,8 +71,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -83,15 +84,15 @@ except ImportError as exc:  # pragma: no cover - the sim extra is missing
     raise ImportError("dynamem.sim_eval.tasks needs robosuite: pip install 'dynamem[sim]'") from exc
 
 __all__ = [
-    "TaskConfig",
-    "MemoryTask",
-    "TaskEnv",
-    "register_task",
-    "make_task",
-    "task_names",
-    "get_task_class",
-    "TABLE_TOP",
     "CAMERA_KEYS",
+    "TABLE_TOP",
+    "MemoryTask",
+    "TaskConfig",
+    "TaskEnv",
+    "get_task_class",
+    "make_task",
+    "register_task",
+    "task_names",
 ]
 
 TABLE_OFFSET = np.array([0.0, 0.0, 0.8])
@@ -153,7 +154,7 @@ def _look_at_quat(pos, target) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- registry
-_REGISTRY: dict[str, type["MemoryTask"]] = {}
+_REGISTRY: dict[str, type[MemoryTask]] = {}
 
 
 def register_task(name: str) -> Callable[[type], type]:
@@ -176,7 +177,7 @@ def task_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_task_class(name: str) -> type["MemoryTask"]:
+def get_task_class(name: str) -> type[MemoryTask]:
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -185,7 +186,7 @@ def get_task_class(name: str) -> type["MemoryTask"]:
         raise ValueError(f"Task {name!r} does not exist.{hint} Registered tasks: {task_names()}") from None
 
 
-def make_task(name: str, render_mode: str | None = None, **kwargs: Any) -> "TaskEnv":
+def make_task(name: str, render_mode: str | None = None, **kwargs: Any) -> TaskEnv:
     """Build the gymnasium env of task ``name``.
 
     ``kwargs`` are split: fields of :class:`TaskConfig` (``image_size``, ``cameras``, ``horizon``, ...) go to
@@ -384,7 +385,7 @@ def _gym():
 class TaskEnv(_gym().Env):
     """gymnasium face of a :class:`MemoryTask` (the robosuite env is ``self.task``)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task_cls: type[MemoryTask], config: TaskConfig | None = None,
                  options: dict[str, Any] | None = None, render_mode: str | None = None):

@@ -1,4 +1,8 @@
-"""Fixtures for the sim_eval tests: real robosuite envs, small images, short horizons."""
+"""Fixtures for the sim_eval tests: real robosuite envs, small images, short horizons.
+
+Tests do not ``from conftest import`` anything: with several conftest.py files in the suite that name resolves
+to whichever was imported first.
+"""
 
 import logging
 import os

@@ -10,7 +10,6 @@ import time
 import h5py
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.collect import CollectConfig, collect
 from dynamem.sim_eval.demos import DemoReader
 from dynamem.sim_eval.scoring import score_flags
@@ -148,7 +147,7 @@ def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
     for d in killed:
         _check_demo_valid(d)
     # resuming finishes the job without redoing or duplicating any seed
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=200)
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=200, check=False)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     with DemoReader(out) as r:

@@ -5,18 +5,18 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ALL_TASKS
-
 from dynamem.protocol.codec import packb, unpackb
 from dynamem.sim_eval.experts import axis_angle_to_matrix, matrix_to_axis_angle, rotation_error
-from dynamem.sim_eval.tasks import make_task
+from dynamem.sim_eval.tasks import make_task, task_names
+
+ALL_TASKS = task_names()
 
 
 def test_light_modules_do_not_import_robosuite():
     code = ("import sys, dynamem.sim_eval.experts, dynamem.sim_eval.scoring, dynamem.sim_eval.demos, "
             "dynamem.sim_eval.cli, dynamem.sim_eval.collect, dynamem.sim_eval.show, dynamem.client; "
             "sys.exit(int('robosuite' in sys.modules))")
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
 @pytest.mark.parametrize("name", ALL_TASKS)

@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from conftest import ALL_TASKS, IMG
-
 from dynamem.sim_eval.tasks import TaskConfig, get_task_class, make_task, register_task, task_names
 from dynamem.sim_eval.tasks.base import MemoryTask
+
+ALL_TASKS = task_names()
+IMG = 64  # the pixel_env fixture (conftest.py) renders at this size
 
 REQUIRED = {
     "observation/image": ((IMG, IMG, 3), np.uint8),

@@ -1,7 +1,6 @@
 """Spring button: the press rule (hysteresis) and the real MuJoCo spring."""
 
 import numpy as np
-
 from dynamem.sim_eval.tasks import make_task
 from dynamem.sim_eval.tasks.objects import PRESS_BELOW, REARM_ABOVE, PressCounter
 

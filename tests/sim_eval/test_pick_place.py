@@ -1,7 +1,6 @@
 """PickPlace (control): the expert and its memoryless version both succeed."""
 
 import pytest
-
 from dynamem.sim_eval.collect import run_expert_episode
 from dynamem.sim_eval.tasks import make_task
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.collect import run_expert_episode
 from dynamem.sim_eval.experts import ButtonPressSkill, WaypointExpert
 from dynamem.sim_eval.tasks import make_task

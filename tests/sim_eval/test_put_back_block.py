@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.collect import run_expert_episode
 from dynamem.sim_eval.tasks import make_task
 
@@ -23,7 +22,6 @@ def test_expert_succeeds(env):
 def test_memoryless_expert_fails_on_a_wrong_mat(env):
     # find a seed where the forgetful guess differs from the true mat (3 in 4 seeds do)
     for seed in range(6):
-        obs, _ = env.reset(seed=seed)
         ex = env.make_expert(memoryless=True)
         ep = run_expert_episode(env, ex, seed=seed)
         true_mat = env.task.layout["mat_index"]

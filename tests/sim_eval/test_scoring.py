@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.scoring import StageTracker, aggregate, score_flags, score_progress
 
 

@@ -1,7 +1,6 @@
 """The sim_eval verbs through the real ``dynamem`` parser: collect, sim show, sim list."""
 
 import json
-import sys
 
 import numpy as np
 
@@ -26,7 +25,6 @@ def test_collect_unknown_task_says_did_you_mean(tmp_path, capsys):
 
 def test_sim_show_writes_png_and_mp4(tmp_path, capsys):
     import imageio.v2 as imageio
-
     from dynamem.sim_eval.cli import main
 
     rc = main(["sim", "show", "PickPlace", "-o", str(tmp_path), "--image-size", "64", "--seed", "2"])
