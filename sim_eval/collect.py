@@ -286,6 +286,10 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     start_count = demos.count
     t0 = time.perf_counter()
     if demos.count >= cfg.episodes:
+        try:
+            parts.rmdir()
+        except OSError:
+            pass
         return _summary(demos, cfg, recovered, start_count, t0)
 
     ctx = mp.get_context("spawn")
@@ -338,7 +342,10 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
                 p.terminate()
         if bar is not None:
             bar.close()
-    # Extra demos from the last in-flight seeds stay as part files and are picked up by a larger rerun.
+    try:
+        parts.rmdir()  # only when empty: nothing left to recover
+    except OSError:
+        pass
     return _summary(demos, cfg, recovered, start_count, t0)
 
 
