@@ -33,6 +33,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from dynamem.protocol.bank_state import diff_bank_states
 
 from .anchors import anchors_for_episode
 from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
@@ -233,18 +234,7 @@ def build_cache_file(episodes_path: str, out_path: str, config: MemoryConfig,
 
 def diff_states(online: dict, cached: dict) -> list[str]:
     """Byte-for-byte comparison of two bank states; [] when equal, else what differs."""
-    out = []
-    ko, kc = set(online) - {"step"}, set(cached) - {"step"}
-    if ko != kc:
-        out.append(f"keys differ: online {sorted(ko)} cache {sorted(kc)}")
-    for k in sorted(ko & kc):
-        a, b = np.asarray(online[k]), np.asarray(cached[k])
-        if a.dtype != b.dtype or a.shape != b.shape:
-            out.append(f"{k}: online {a.dtype}{a.shape} vs cache {b.dtype}{b.shape}")
-        elif np.ascontiguousarray(a).tobytes() != np.ascontiguousarray(b).tobytes():
-            n = int(np.sum(a != b)) if a.dtype.kind != "b" else int(np.sum(a ^ b))
-            out.append(f"{k}: {n} element(s) differ")
-    return out
+    return diff_bank_states(online, cached, ("online", "cache"))
 
 
 def config_from_cache(attrs: dict) -> MemoryConfig:

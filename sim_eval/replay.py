@@ -44,17 +44,9 @@ class ReplayConfig:
 
 def compare_bank(online: Mapping[str, Any], cached: Mapping[str, np.ndarray]) -> list[str]:
     """[] when the server's bank state equals the cached one byte for byte (dtype, shape, bytes), else diffs."""
-    out = []
-    ko, kc = set(online) - {"step"}, set(cached) - {"step"}
-    if ko != kc:
-        out.append(f"keys differ: server {sorted(ko)} vs cache {sorted(kc)}")
-    for k in sorted(ko & kc):
-        a, b = np.asarray(online[k]), np.asarray(cached[k])
-        if a.dtype != b.dtype or a.shape != b.shape:
-            out.append(f"{k}: server {a.dtype}{a.shape} vs cache {b.dtype}{b.shape}")
-        elif np.ascontiguousarray(a).tobytes() != np.ascontiguousarray(b).tobytes():
-            out.append(f"{k}: bytes differ")
-    return out
+    from dynamem.protocol.bank_state import diff_bank_states
+
+    return diff_bank_states(online, cached, ("server", "cache"))
 
 
 class _Cache:
