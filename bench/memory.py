@@ -185,7 +185,7 @@ def bench_middleware(size: int, token_dim: int) -> dict:
     mw = DynaMem(Tokens(), MemoryConfig())
     ep, _ = synthetic_episode(size=size, scale=2)
     ctx = EpisodeContext("bench")
-    mw.reset(ctx)
+    mw.setup_episode(ctx)
     quiet, every = [], []
     for t in range(len(ep)):
         ctx.step = t

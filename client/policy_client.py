@@ -238,7 +238,11 @@ class PolicyClient(BasePolicy):
 
     def act(self, obs: Mapping[str, Any], ctx: EpisodeContext | None = None, *,
             options: Mapping[str, Any] | None = None) -> ActionChunk:
-        """One observation -> (H, D) float32 chunk. ``info`` holds timing, memory, batch size, rtt_ms."""
+        """One observation -> (H, D) float32 chunk. ``info`` holds timing, memory, batch size, rtt_ms.
+
+        ``ctx`` (from a chunk broker): ``ctx.step`` is the control step index of ``obs`` (else the client counts
+        one step per act) and ``ctx.observed`` the executed steps since the previous act, sent with this request
+        so that the server's memory sees every control step."""
         if self.episode_id is None:
             if self._lost:
                 raise EpisodeLost("the server holding this episode went away; call begin() for a new episode")
@@ -248,7 +252,9 @@ class PolicyClient(BasePolicy):
         opts = dict(self.config.request_options)
         if options:
             opts.update(options)
-        payload = packb(ActRequest(eid, self.step, dict(obs), opts).to_wire())
+        step = ctx.step if ctx is not None and ctx.step >= 0 else self.step
+        observed = tuple(ctx.observed) if ctx is not None else ()
+        payload = packb(ActRequest(eid, step, dict(obs), opts, observed).to_wire())
         t0 = time.perf_counter()
         try:
             rep: ActReply = self._request("act", payload, ActReply)
@@ -256,7 +262,7 @@ class PolicyClient(BasePolicy):
             self._lost, self.episode_id = True, None
             raise
         rtt = (time.perf_counter() - t0) * 1e3
-        self.step += 1
+        self.step = step + 1
         return ActionChunk(rep.actions, {"timing": {**rep.timing, "rtt_ms": rtt}, "memory": dict(rep.memory),
                                          "batch_size": rep.batch_size, "server_id": self.server_id, **rep.info})
 

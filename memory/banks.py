@@ -152,18 +152,18 @@ class AppendOnlyBank(MemoryBank):
             self._steps[-1] = step
 
     def _build_read(self):
-        # the slots are kept in time order in place, so a read is a (read-only) view: no per-read copy of up to
-        # K x 64 KB; it reflects the bank at this version and changes with the next write
+        # a copy, made once per version (reads are cached): a served read must never change with a later write
         mask = np.arange(self.capacity) < self._n
         times = np.where(mask, self._steps, 0).astype(np.float64)
-        return BankRead(self._lat[:], mask, times, np.zeros(self.capacity, dtype=np.int16))
+        return BankRead(self._lat.copy(), mask, times, np.zeros(self.capacity, dtype=np.int16))
 
     def state(self):
         return {"latents": self._lat.copy(), "mask": np.arange(self.capacity) < self._n,
                 "steps": self._steps.copy()}
 
     def nbytes(self):
-        return self._lat.nbytes + self._steps.nbytes * 3
+        n = self._lat.nbytes + self._steps.nbytes * 3
+        return n + (self._read.latents.nbytes if self._read is not None else 0)
 
 
 # -------------------------------------------------------------------------------------------------------------

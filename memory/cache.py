@@ -38,7 +38,7 @@ from dynamem.protocol.bank_state import diff_bank_states
 from .anchors import anchors_for_episode
 from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
 from .middleware import write_anchor
-from .window import SlidingWindowEncoder, episode_window
+from .window import SlidingWindowEncoder, episode_window, latent_shape
 
 __all__ = [
     "CACHE_FORMAT",
@@ -145,7 +145,7 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
     frames = ep.frames
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(f"{ep.name}: frames must be (T, H, W, 3) uint8, got {frames.dtype}{frames.shape}")
-    bank = config.bank.build((16, frames.shape[1] // 8, frames.shape[2] // 8))
+    bank = config.bank.build(latent_shape(frames.shape[1:3]))
     snaps = [bank.state()]
     steps = np.flatnonzero(anchor).astype(np.int64)
     lat = []
@@ -153,7 +153,7 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
         lat.append(write_anchor(encoder, bank, episode_window(frames, int(g), config.window), int(g)))
         snaps.append(bank.state())
     states = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
-    entry = (16, frames.shape[1] // 8, frames.shape[2] // 8)
+    entry = latent_shape(frames.shape[1:3])
     return EpisodeCache(
         name=ep.name, anchor=anchor, version=np.cumsum(anchor).astype(np.int32), write_steps=steps,
         latents=np.stack(lat) if lat else np.zeros((0, *entry), np.float32),

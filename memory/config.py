@@ -11,14 +11,12 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from dynamem.protocol.observation import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY
+
 from .anchors import AnchorConfig
 from .banks import BANK_CONFIGS, AppendOnlyConfig, BankConfig
 
 __all__ = ["IMAGE_KEY", "PREV_ACTION_KEY", "STATE_KEY", "EncoderConfig", "MemoryConfig"]
-
-IMAGE_KEY = "observation/image"
-STATE_KEY = "observation/state"
-PREV_ACTION_KEY = "observation/prev_action"
 
 
 @dataclass(frozen=True)

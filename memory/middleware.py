@@ -1,8 +1,10 @@
 """DynaMem: memory as a BasePolicy wrapping a BasePolicy (seed 000, §4.6).
 
-Per ``act``: run the R5* detector on proprioception, push the frame into the rolling buffer, at anchors (and only
-there) encode the 17-frame causal window and write the latent into the bank, attach the bank to the observation
-in the form the inner backbone's spec asks for, delegate::
+Per control step: run the R5* detector on proprioception, push the frame into the rolling buffer, at anchors (and
+only there) encode the 17-frame causal window and write the latent into the bank. Every control step reaches the
+memory: the steps a chunk broker executed from its buffered chunk arrive with the next act in ``ctx.observed``
+(only the keys ``describe()["memory"]["step_keys"]`` names) and are consumed in order before the act's own step.
+Per ``act``: attach the bank to the observation in the form the inner backbone's spec asks for, delegate::
 
     spec.memory == "tokens"   ->  memory/tokens (S, D) float32 + memory/mask (S,) bool   (zero-init projector)
     spec.memory == "latents"  ->  memory/latents (S, *entry) float32 + memory/mask (S,) bool
@@ -11,16 +13,24 @@ in the form the inner backbone's spec asks for, delegate::
 
 (``*entry`` is (16, H/8, W/8) for the latent banks and (D,) = (512,) for the slot memory, whose slots are vectors.)
 
-Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: created by ``reset(ctx)`` (episode
-begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
+The attached arrays are read-only and never change after they are served (a recorder or an async batcher may
+keep the observation): the bank's read is copied once per bank version.
+
+Steps (``ctx.step``, the control step index; ``strict_steps``): they must arrive in order; a retried request (its
+step is the one just served) returns the same memory without advancing it, and observed steps the memory has
+already consumed are skipped, so a retry never advances the memory twice.
+
+Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: created by ``setup_episode(ctx)``
+(episode begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
 batch size 1.
 
 Zeroing (seed 000, §4.5): ``MemoryConfig.zero_memory`` (server-wide) or ``ctx.request_options["zero_memory"]``
 (per request) attaches all-zero memory with an all-False mask; the detector, buffer and bank keep running, so the
 rest of the pipeline is unchanged and the switch can be flipped mid-episode.
 
-Replies carry ``info["memory"] = {"bank", "slots_used", "anchor", "last_anchor_step", "memory_ms", "zeroed",
-"step", "writes"}``; with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact
+Replies carry ``info["memory"] = {"bank", "slots_used", "anchor", "anchor_steps", "last_anchor_step", "memory_ms",
+"zeroed", "step", "writes", "observed"}`` (``anchor``: at the act's own step; ``anchor_steps``: every step of this
+request, observed ones included, at which an anchor fired; ``observed``: how many observed steps it consumed); with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact
 contents (numpy arrays, :meth:`MemoryBank.state`) plus ``step``, to compare with the offline cache byte for byte.
 """
 
@@ -32,11 +42,12 @@ from collections.abc import Sequence
 
 import numpy as np
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
+from dynamem.protocol.policy import ObservedStep
 
 from .anchors import AnchorDetector
 from .banks import MemoryBank, MultiBank
 from .config import MemoryConfig
-from .window import RollingFrameBuffer, SlidingWindowEncoder
+from .window import RollingFrameBuffer, SlidingWindowEncoder, latent_shape
 
 __all__ = ["STATE_NAME", "DynaMem", "MemorySession", "write_anchor"]
 
@@ -89,10 +100,6 @@ class MemorySession:
         return n
 
 
-def _entry_shape(frame: np.ndarray) -> tuple[int, int, int]:
-    return (16, frame.shape[0] // 8, frame.shape[1] // 8)
-
-
 class DynaMem(BasePolicy):
     """Memory middleware. ``inner``: any BasePolicy; ``config``: :class:`MemoryConfig`; ``encoder``: a
     :class:`SlidingWindowEncoder` or a bare VideoEncoder to share (default: built from ``config.encoder``)."""
@@ -135,9 +142,8 @@ class DynaMem(BasePolicy):
                                                      self.config.encoder.threads)
             return self._encoder
 
-    def reset(self, ctx: EpisodeContext | None = None) -> None:
-        ctx = ctx if ctx is not None else self._local
-        self.inner.reset(ctx)
+    def setup_episode(self, ctx: EpisodeContext) -> None:
+        self.inner.setup_episode(ctx)
         ctx.state[STATE_NAME] = MemorySession(self.config)
 
     def release(self, ctx: EpisodeContext) -> None:
@@ -156,21 +162,32 @@ class DynaMem(BasePolicy):
         return [self._finish(ch, info, dbg) for ch, (_, info, dbg) in zip(chunks, prepared)]
 
     def to(self, device: str) -> DynaMem:
-        self.inner.to(device)
+        """Move a torch backbone (one with ``to``); the memory encoder's device is ``config.encoder.device``."""
+        if hasattr(self.inner, "to"):
+            self.inner.to(device)
         return self
 
     def eval(self) -> DynaMem:
-        self.inner.eval()
+        if hasattr(self.inner, "eval"):
+            self.inner.eval()
         return self
 
     def train(self) -> DynaMem:
-        self.inner.train()
+        if hasattr(self.inner, "train"):
+            self.inner.train()
         return self
+
+    @property
+    def step_keys(self) -> tuple[str, ...]:
+        """The observation keys the memory reads at every control step (what an observed step must carry)."""
+        c = self.config
+        return (c.image_key, c.state_key, c.prev_action_key)
 
     def describe(self) -> dict:
         d = dict(self.inner.describe())
         mem = self.config.to_dict()
         mem["mode"] = self.mode
+        mem["step_keys"] = list(self.step_keys)
         mem["encoder_fingerprint"] = self.encoder.fingerprint
         d["memory"] = mem
         return d
@@ -179,7 +196,7 @@ class DynaMem(BasePolicy):
     def session(self, ctx: EpisodeContext | None = None) -> MemorySession:
         ctx = ctx if ctx is not None else self._local
         sess = ctx.state.get(STATE_NAME)
-        if sess is None:                       # a plain loop that never called reset(): one implicit episode
+        if sess is None:                       # a plain loop that never set up an episode: one implicit one
             sess = ctx.state[STATE_NAME] = MemorySession(self.config)
         return sess
 
@@ -210,11 +227,12 @@ class DynaMem(BasePolicy):
             raise BadRequest(f"{c.state_key!r} has non-finite values")
         return s, float(prev[-1]), frame
 
-    def _step(self, sess: MemorySession, obs) -> bool:
-        """Advance one control step. Returns whether an anchor fired (and the bank was written)."""
-        s, grip, frame = self._read_inputs(obs)
+    def _step(self, sess: MemorySession, inputs) -> bool:
+        """Advance one control step (``inputs`` from :meth:`_read_inputs`). Returns whether an anchor fired (and
+        the bank was written)."""
+        s, grip, frame = inputs
         if sess.bank is None:
-            sess.bank = self.config.bank.build(_entry_shape(frame))
+            sess.bank = self.config.bank.build(latent_shape(frame.shape))
         try:
             sess.buffer.push(frame)
         except ValueError as exc:
@@ -229,18 +247,43 @@ class DynaMem(BasePolicy):
         sess.last_anchor = anchor
         return anchor
 
+    def _advance(self, sess: MemorySession, obs, ctx: EpisodeContext) -> tuple[bool, list[int], int]:
+        """Consume ``ctx.observed`` then the act's own step. Returns (anchor at the act's step, the steps of this
+        request at which an anchor fired, how many observed steps were consumed)."""
+        step = ctx.step if ctx.step is not None else -1
+        observed: Sequence[ObservedStep] = ctx.observed or ()
+        if step >= 0 and step == sess.t:
+            return sess.last_anchor, [], 0     # a retry of the step just served: same memory, no advance
+        if step >= 0:
+            for i, o in enumerate(observed):
+                if o.step != step - len(observed) + i:
+                    raise BadRequest(f"observed steps must be consecutive and end at the act's step - 1 "
+                                     f"({step - 1}); got {[int(x.step) for x in observed]}")
+            first = observed[0].step if observed else step
+            if self.config.strict_steps and (step < sess.t or first > sess.t + 1):
+                raise BadRequest(f"act step {step} (observed from {first}) for episode {ctx.episode_id!r}, but its "
+                                 f"memory is at step {sess.t}: steps must arrive in order (next is {sess.t + 1}); "
+                                 "send every executed step, or reset(begin) to restart an episode")
+            observed = [o for o in observed if o.step > sess.t]   # a retry skips what was consumed
+        # read (and so validate) every input before the first one changes the memory
+        pending = [self._read_inputs(o.obs) for o in observed] + [self._read_inputs(obs)]
+        shape0 = sess.buffer.frame_shape or pending[0][2].shape
+        for _, _, f in pending:
+            if f.shape != shape0:
+                raise BadRequest(f"{self.config.image_key!r}: frame size changed within an episode: {f.shape} "
+                                 f"after {shape0}")
+        fired = []
+        anchor = False
+        for inputs in pending:
+            anchor = self._step(sess, inputs)
+            if anchor:
+                fired.append(int(sess.t))
+        return anchor, fired, len(observed)
+
     def _prepare(self, obs, ctx: EpisodeContext):
         t0 = time.perf_counter()
         sess = self.session(ctx)
-        step = ctx.step if ctx is not None else -1
-        if step is not None and step >= 0 and step == sess.t and sess.t >= 0:
-            anchor = sess.last_anchor          # a retry of the step just served: same memory, no advance
-        else:
-            if step is not None and step >= 0 and self.config.strict_steps and step != sess.t + 1:
-                raise BadRequest(f"act step {step} for episode {ctx.episode_id!r}, but its memory is at step "
-                                 f"{sess.t}: steps must arrive in order (next is {sess.t + 1}); send "
-                                 "reset(begin) to restart an episode")
-            anchor = self._step(sess, obs)
+        anchor, fired, n_observed = self._advance(sess, obs, ctx)
         opts = ctx.request_options or {}
         zeroed = bool(self.config.zero_memory or opts.get("zero_memory", False))
         read = sess.bank.read()
@@ -273,8 +316,8 @@ class DynaMem(BasePolicy):
                     obs2["memory/times"] = read.times.astype(np.float32)
                     obs2["memory/bank_ids"] = read.bank_ids
         info = {"bank": sess.bank.kind, "slots_used": int(read.used), "anchor": bool(anchor),
-                "last_anchor_step": int(sess.detector.last_anchor_step), "step": int(sess.t),
-                "writes": int(sess.writes), "zeroed": zeroed,
+                "anchor_steps": fired, "last_anchor_step": int(sess.detector.last_anchor_step),
+                "step": int(sess.t), "writes": int(sess.writes), "zeroed": zeroed, "observed": n_observed,
                 "memory_ms": (time.perf_counter() - t0) * 1e3}
         dbg = None
         if opts.get("debug_memory", False):

@@ -16,10 +16,19 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["WINDOW", "RollingFrameBuffer", "SlidingWindowEncoder", "episode_window", "window_indices"]
+__all__ = ["WINDOW", "RollingFrameBuffer", "SlidingWindowEncoder", "episode_window", "latent_shape",
+           "window_indices"]
 
 WINDOW = 17
 """Frames per encoding window (1 + 4*4, a legal Cosmos clip length)."""
+
+
+def latent_shape(frame_shape: Sequence[int]) -> tuple[int, int, int]:
+    """The latent of one (H, W, 3) frame: ``(LATENT_CHANNELS, H / SPATIAL_STRIDE, W / SPATIAL_STRIDE)``, i.e.
+    (16, H/8, W/8); the entry shape of every latent bank."""
+    from .encoders import LATENT_CHANNELS, SPATIAL_STRIDE
+
+    return (LATENT_CHANNELS, int(frame_shape[0]) // SPATIAL_STRIDE, int(frame_shape[1]) // SPATIAL_STRIDE)
 
 
 def window_indices(g: int, window: int = WINDOW) -> list[int]:
@@ -57,6 +66,11 @@ class RollingFrameBuffer:
             self._first = f
         self._frames.append(f)
         self.t += 1
+
+    @property
+    def frame_shape(self) -> tuple[int, ...] | None:
+        """The episode's frame shape (fixed by its first frame), ``None`` before the first push."""
+        return None if self._first is None else self._first.shape
 
     def window_frames(self) -> list[np.ndarray]:
         """The window ending at the newest frame (oldest first); the same frames as :func:`episode_window`."""
@@ -112,6 +126,5 @@ class SlidingWindowEncoder:
         """Offline: latents at ``steps`` of a recorded episode, (n, 16, h, w) float32."""
         lat = [self.latent_at(episode_window(frames, int(g), self.window)) for g in steps]
         if not lat:
-            h, w = np.asarray(frames).shape[1:3]
-            return np.zeros((0, 16, h // 8, w // 8), dtype=np.float32)
+            return np.zeros((0, *latent_shape(np.asarray(frames).shape[1:3])), dtype=np.float32)
         return np.stack(lat)

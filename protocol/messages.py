@@ -17,13 +17,13 @@ the keys and their types, raising :class:`BadRequest` that names the field to fi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping, Protocol, Sequence, TypeVar
 
 import numpy as np
 
 from .codec import DEFAULT_LIMITS, Limits, packb, unpackb
 from .errors import BadRequest, RemoteError, VersionMismatch, error_from_code
-from .policy import PolicySpec
+from .policy import ObservedStep, PolicySpec
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -36,12 +36,18 @@ __all__ = [
     "ErrorReply",
     "decode_message",
     "check_version",
+    "MAX_OBSERVED_STEPS",
 ]
 
 PROTOCOL_VERSION = 1
 
+MAX_OBSERVED_STEPS = 256
+"""At most this many observed steps ride on one act request (a chunk broker sends fewer than a chunk's length)."""
 
-def check_version(m: Any, what: str) -> Mapping:
+_Types = type | tuple[type, ...]
+
+
+def check_version(m: Any, what: str) -> Mapping[str, Any]:
     if not isinstance(m, dict):
         raise BadRequest(f"{what} must be a msgpack map, got {type(m).__name__}")
     v = m.get("v")
@@ -54,7 +60,8 @@ def check_version(m: Any, what: str) -> Mapping:
     return m
 
 
-def _get(m: Mapping, key: str, types: type | tuple, what: str, default: Any = ..., allow_none: bool = False):
+def _get(m: Mapping[str, Any], key: str, types: _Types, what: str, default: Any = ...,
+         allow_none: bool = False) -> Any:
     if key not in m:
         if default is ...:
             raise BadRequest(f"{what} is missing key {key!r}")
@@ -69,13 +76,13 @@ def _get(m: Mapping, key: str, types: type | tuple, what: str, default: Any = ..
     return val
 
 
-def _tname(types) -> str:
+def _tname(types: _Types) -> str:
     ts = types if isinstance(types, tuple) else (types,)
     return " or ".join(t.__name__ for t in ts)
 
 
-def _episode_id(m: Mapping, what: str) -> str:
-    eid = _get(m, "episode_id", str, what)
+def _episode_id(m: Mapping[str, Any], what: str) -> str:
+    eid: str = _get(m, "episode_id", str, what)
     if not eid or len(eid) > 256:
         raise BadRequest(f"{what} 'episode_id' must be a non-empty string of at most 256 characters")
     return eid
@@ -92,13 +99,13 @@ class Meta:
     batching: Mapping[str, Any] = field(default_factory=dict)
     limits: Mapping[str, Any] = field(default_factory=dict)
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, "server_id": self.server_id, "policy": self.policy,
                 "backbone": self.backbone, "spec": self.spec.to_wire(), "memory": dict(self.memory),
                 "fingerprint": self.fingerprint, "batching": dict(self.batching), "limits": dict(self.limits)}
 
     @classmethod
-    def from_wire(cls, m: Any) -> "Meta":
+    def from_wire(cls, m: Any) -> Meta:
         m = check_version(m, "meta")
         try:
             spec = PolicySpec.from_wire(m["spec"])
@@ -110,29 +117,77 @@ class Meta:
                    _get(m, "limits", dict, "meta", {}))
 
 
+def _obs_map(obs: Any, what: str) -> dict[str, Any]:
+    if not isinstance(obs, dict):
+        raise BadRequest(f"{what} must be a map of named arrays, got {type(obs).__name__}")
+    for k in obs:
+        if not isinstance(k, str):
+            raise BadRequest(f"{what}: observation keys must be strings, got {k!r}")
+    return obs
+
+
+def _observed(m: Mapping[str, Any], step: int) -> tuple[ObservedStep, ...]:
+    raw = _get(m, "observed", list, "act request", [])
+    if len(raw) > MAX_OBSERVED_STEPS:
+        raise BadRequest(f"act request carries {len(raw)} observed steps, over the limit of {MAX_OBSERVED_STEPS}; "
+                         "send an act request at least once per chunk")
+    out = []
+    for i, entry in enumerate(raw):
+        what = f"act request observed[{i}]"
+        if not isinstance(entry, dict):
+            raise BadRequest(f"{what} must be a map {{'step': int, 'obs': map}}, got {type(entry).__name__}")
+        s = int(_get(entry, "step", (int, np.integer), what))
+        want = step - len(raw) + i
+        if s != want:
+            raise BadRequest(f"{what} has step {s}, expected {want}: observed steps are consecutive and end at the "
+                             f"request's step - 1 ({step - 1})")
+        out.append(ObservedStep(s, _obs_map(_get(entry, "obs", dict, what), what)))
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class ActRequest:
-    """``obs``: dict of named arrays; ``step``: the client's step index; ``options``: per-request switches,
-    e.g. ``{"zero_memory": True}``."""
+    """``obs``: dict of named arrays; ``step``: the control step index of ``obs``; ``options``: per-request
+    switches, e.g. ``{"zero_memory": True}``; ``observed``: the steps executed since the previous act (a chunk
+    broker's buffered actions), consecutive and ending at ``step - 1``, each with the per-step keys the server's
+    memory asks for (``meta.memory["step_keys"]``). On the wire ``observed`` is ``[{"step", "obs"}, ...]`` and is
+    left out when empty, so a request without it is byte-identical to one from a client that predates it."""
 
     episode_id: str
     step: int
     obs: Mapping[str, Any]
     options: Mapping[str, Any] = field(default_factory=dict)
+    observed: Sequence[ObservedStep] = ()
 
-    def to_wire(self) -> dict:
-        return {"v": PROTOCOL_VERSION, "episode_id": self.episode_id, "step": int(self.step), "obs": dict(self.obs),
-                "options": dict(self.options)}
+    def to_wire(self) -> dict[str, Any]:
+        m: dict[str, Any] = {"v": PROTOCOL_VERSION, "episode_id": self.episode_id, "step": int(self.step),
+                             "obs": dict(self.obs), "options": dict(self.options)}
+        if self.observed:
+            m["observed"] = [{"step": int(o.step), "obs": dict(o.obs)} for o in self.observed]
+        return m
+
+    def validate(self, spec: PolicySpec) -> None:
+        """Check ``obs`` and every observed step against the server's spec (an observed step holds only some
+        keys: those present must fit), and that no more steps were observed than one chunk holds."""
+        spec.validate(self.obs)
+        bound = max(spec.chunk_len, 1)
+        if len(self.observed) > bound:
+            raise BadRequest(f"act request carries {len(self.observed)} observed steps; this server's chunks are "
+                             f"{spec.chunk_len} actions long, so at most {bound} steps run between two acts: send "
+                             "an act request at least once per chunk")
+        for o in self.observed:
+            try:
+                spec.validate(o.obs, partial=True)
+            except BadRequest as exc:
+                raise BadRequest(f"observed step {o.step}: {exc.message}") from None
 
     @classmethod
-    def from_wire(cls, m: Any) -> "ActRequest":
+    def from_wire(cls, m: Any) -> ActRequest:
         m = check_version(m, "act request")
-        step = _get(m, "step", (int, np.integer), "act request")
-        obs = _get(m, "obs", dict, "act request")
-        for k in obs:
-            if not isinstance(k, str):
-                raise BadRequest(f"observation keys must be strings, got {k!r}")
-        return cls(_episode_id(m, "act request"), int(step), obs, _get(m, "options", dict, "act request", {}))
+        step = int(_get(m, "step", (int, np.integer), "act request"))
+        obs = _obs_map(_get(m, "obs", dict, "act request"), "act request 'obs'")
+        return cls(_episode_id(m, "act request"), step, obs, _get(m, "options", dict, "act request", {}),
+                   _observed(m, step))
 
 
 @dataclass(frozen=True)
@@ -143,19 +198,19 @@ class ActReply:
 
     episode_id: str
     step: int
-    actions: np.ndarray
+    actions: np.ndarray[Any, Any]
     timing: Mapping[str, float] = field(default_factory=dict)
     memory: Mapping[str, Any] = field(default_factory=dict)
     batch_size: int = 1
     info: Mapping[str, Any] = field(default_factory=dict)
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, "episode_id": self.episode_id, "step": self.step, "actions": self.actions,
                 "timing": dict(self.timing), "memory": dict(self.memory), "batch_size": self.batch_size,
                 "info": dict(self.info)}
 
     @classmethod
-    def from_wire(cls, m: Any) -> "ActReply":
+    def from_wire(cls, m: Any) -> ActReply:
         m = check_version(m, "act reply")
         actions = _get(m, "actions", np.ndarray, "act reply")
         if actions.ndim != 2 or actions.dtype != np.float32:
@@ -175,18 +230,18 @@ class ResetRequest:
     seed: int | None = None
     options: Mapping[str, Any] = field(default_factory=dict)
 
-    EVENTS = ("begin", "end")
+    EVENTS: ClassVar[tuple[str, ...]] = ("begin", "end")
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.event not in self.EVENTS:
             raise BadRequest(f"reset 'event' must be one of {self.EVENTS}, got {self.event!r}")
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, "episode_id": self.episode_id, "event": self.event, "task": self.task,
                 "seed": self.seed, "options": dict(self.options)}
 
     @classmethod
-    def from_wire(cls, m: Any) -> "ResetRequest":
+    def from_wire(cls, m: Any) -> ResetRequest:
         m = check_version(m, "reset request")
         seed = _get(m, "seed", int, "reset request", None, allow_none=True)
         return cls(_episode_id(m, "reset request"), _get(m, "event", str, "reset request"),
@@ -200,11 +255,11 @@ class ResetReply:
     event: str
     info: Mapping[str, Any] = field(default_factory=dict)
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, "episode_id": self.episode_id, "event": self.event, "info": dict(self.info)}
 
     @classmethod
-    def from_wire(cls, m: Any) -> "ResetReply":
+    def from_wire(cls, m: Any) -> ResetReply:
         m = check_version(m, "reset reply")
         return cls(_get(m, "episode_id", str, "reset reply"), _get(m, "event", str, "reset reply"),
                    _get(m, "info", dict, "reset reply", {}))
@@ -222,11 +277,11 @@ class Health:
     batches: int = 0
     mean_batch: float = 0.0
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, **{k: getattr(self, k) for k in self.__dataclass_fields__}}
 
     @classmethod
-    def from_wire(cls, m: Any) -> "Health":
+    def from_wire(cls, m: Any) -> Health:
         m = check_version(m, "health")
         try:
             return cls(**{k: m[k] for k in cls.__dataclass_fields__})
@@ -240,18 +295,18 @@ class ErrorReply:
     message: str
     details: Mapping[str, Any] = field(default_factory=dict)
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"v": PROTOCOL_VERSION, "code": self.code, "message": self.message, "details": dict(self.details)}
 
     @classmethod
-    def from_exception(cls, exc: RemoteError) -> "ErrorReply":
+    def from_exception(cls, exc: RemoteError) -> ErrorReply:
         return cls(exc.code, exc.message, exc.details)
 
     def to_exception(self) -> RemoteError:
         return error_from_code(self.code, self.message, dict(self.details))
 
     @classmethod
-    def from_wire(cls, m: Any) -> "ErrorReply":
+    def from_wire(cls, m: Any) -> ErrorReply:
         # Error replies are read even across versions, so a version_mismatch error is itself readable.
         if not isinstance(m, dict) or "code" not in m:
             raise BadRequest("error reply is not a map with a 'code'")
@@ -261,6 +316,16 @@ class ErrorReply:
         return packb(self.to_wire())
 
 
-def decode_message(data: bytes | bytearray | memoryview, cls, limits: Limits = DEFAULT_LIMITS):
+_T = TypeVar("_T")
+_T_co = TypeVar("_T_co", covariant=True)
+
+
+class _FromWire(Protocol[_T_co]):
+    """A message class: ``from_wire(map) -> message``."""
+
+    def from_wire(self, m: Any, /) -> _T_co: ...
+
+
+def decode_message(data: bytes | bytearray | memoryview, cls: _FromWire[_T], limits: Limits = DEFAULT_LIMITS) -> _T:
     """bytes -> message dataclass, raising typed errors (BadRequest / TooLarge / VersionMismatch)."""
     return cls.from_wire(unpackb(data, limits))

@@ -2,24 +2,42 @@
 
 ``BasePolicy`` is implemented three ways: remotely by ``dynamem.client.PolicyClient``, locally by the server's
 adapters (one per backbone), and by wrappers (DynaMem memory, the chunk broker) that hold another BasePolicy
-and are BasePolicies themselves.
+and are BasePolicies themselves. Its core is small: ``spec``, ``act``, ``act_batch``, ``setup_episode``,
+``release``, ``describe``. Device and train-mode handling belong to the adapters that run torch.
 
 Per-episode state never lives on the policy object: a server hosts one backbone for many concurrent episodes.
-It lives in an :class:`EpisodeContext` that the server creates on ``begin`` and frees on ``end`` (or idle TTL);
-each layer keeps its own entry in ``ctx.state`` under its own name (``ctx.state["dynamem"]`` ...).
+It lives in an :class:`EpisodeContext` that the server creates on ``begin`` (and hands to ``setup_episode``)
+and frees on ``end`` (or idle TTL, through ``release``); each layer keeps its own entry in ``ctx.state`` under
+its own name (``ctx.state["dynamem"]`` ...).
+
+Clients that open and close episodes on a server (``PolicyClient``, and the chunk broker in front of one) are
+an :class:`EpisodeClient`: ``begin`` / ``end``, plus openpi's ``reset()`` (end the episode, begin the next).
+
+Every control step reaches the memory: between two act requests a chunk broker executes buffered actions; the
+observations of those steps travel with the next request as :class:`ObservedStep` entries
+(``ctx.observed``), in order, before the step being acted on (``ctx.step``).
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
 from .errors import BadRequest
 
-__all__ = ["ArraySpec", "PolicySpec", "ActionChunk", "EpisodeContext", "BasePolicy", "Observation"]
+__all__ = [
+    "ActionChunk",
+    "ArraySpec",
+    "BasePolicy",
+    "EpisodeClient",
+    "EpisodeContext",
+    "Observation",
+    "ObservedStep",
+    "PolicySpec",
+]
 
 Observation = dict[str, Any]
 """A dict of named values: RGB images (H, W, 3) uint8, proprio state float32, ``prompt`` str, extra keys."""
@@ -49,12 +67,12 @@ class ArraySpec:
         ):
             raise BadRequest(f"observation key {key!r} has shape {value.shape}, expected {_fmt_shape(self.shape)}")
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {"shape": [(-1 if s is None else s) for s in self.shape], "dtype": self.dtype,
                 "required": self.required}
 
     @classmethod
-    def from_wire(cls, m: Mapping) -> "ArraySpec":
+    def from_wire(cls, m: Mapping[str, Any]) -> ArraySpec:
         return cls(tuple(None if s == -1 else int(s) for s in m["shape"]), str(m["dtype"]), bool(m["required"]))
 
 
@@ -81,24 +99,25 @@ class PolicySpec:
     memory: str | None = None
     memory_token_dim: int = 0
 
-    def validate(self, obs: Any) -> None:
-        """Raise :class:`BadRequest` naming the first key that does not fit."""
+    def validate(self, obs: Any, *, partial: bool = False) -> None:
+        """Raise :class:`BadRequest` naming the first key that does not fit. ``partial``: check only the keys
+        present (an observed step carries just the keys the memory needs per step)."""
         if not isinstance(obs, dict):
             raise BadRequest(f"'obs' must be a map of named arrays, got {type(obs).__name__}")
         missing = [k for k, s in self.observation.items() if s.required and k not in obs]
-        if missing:
+        if missing and not partial:
             raise BadRequest(f"observation is missing required key(s) {missing}; the server's spec requires "
                              f"{sorted(k for k, s in self.observation.items() if s.required)}")
         for k, s in self.observation.items():
             if k in obs:
                 s.check(k, obs[k])
 
-    def check_actions(self, actions: np.ndarray) -> None:
+    def check_actions(self, actions: np.ndarray[Any, Any]) -> None:
         if actions.shape != (self.chunk_len, self.action_dim) or actions.dtype != np.float32:
             raise ValueError(f"backbone returned actions {actions.dtype}{actions.shape}, spec says float32"
                              f"({self.chunk_len}, {self.action_dim})")
 
-    def to_wire(self) -> dict:
+    def to_wire(self) -> dict[str, Any]:
         return {
             "observation": {k: v.to_wire() for k, v in self.observation.items()},
             "action_dim": self.action_dim,
@@ -109,7 +128,7 @@ class PolicySpec:
         }
 
     @classmethod
-    def from_wire(cls, m: Mapping) -> "PolicySpec":
+    def from_wire(cls, m: Mapping[str, Any]) -> PolicySpec:
         return cls(
             observation={k: ArraySpec.from_wire(v) for k, v in m["observation"].items()},
             action_dim=int(m["action_dim"]),
@@ -124,14 +143,23 @@ class PolicySpec:
 class ActionChunk:
     """``actions``: (H, D) float32. ``info``: JSON-able extras that travel in the reply (e.g. ``info["memory"]``)."""
 
-    actions: np.ndarray
-    info: dict = field(default_factory=dict)
+    actions: np.ndarray[Any, Any]
+    info: dict[str, Any] = field(default_factory=dict)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         a = np.asarray(self.actions, dtype=np.float32)
         if a.ndim != 2:
             raise ValueError(f"an action chunk is (H, D); got shape {a.shape}")
         self.actions = a
+
+
+@dataclass(frozen=True)
+class ObservedStep:
+    """One control step the client executed from a buffered chunk without asking the policy: its index and its
+    observation (only the keys the memory needs per step, see ``describe()["memory"]["step_keys"]``)."""
+
+    step: int
+    obs: Observation
 
 
 @dataclass
@@ -139,8 +167,10 @@ class EpisodeContext:
     """Per-episode state, created by the server on ``begin`` and dropped on ``end`` or eviction.
 
     ``state`` is a dict in which each layer (backbone adapter, DynaMem, ...) keeps its own entry under its own
-    name. ``request_options`` are the options of the act request being served (e.g. ``{"zero_memory": True}``);
-    ``step`` is the step index the client sent with it.
+    name. For the act request being served: ``request_options`` are its options (e.g. ``{"zero_memory":
+    True}``); ``step`` is the control step index of its observation (-1: not known); ``observed`` are the steps
+    executed since the previous act, in order, ending at ``step - 1`` (memory layers consume them before
+    ``step``; other layers ignore them).
     """
 
     episode_id: str
@@ -150,6 +180,7 @@ class EpisodeContext:
     state: dict[str, Any] = field(default_factory=dict)
     step: int = -1
     request_options: Mapping[str, Any] = field(default_factory=dict)
+    observed: Sequence[ObservedStep] = ()
 
 
 class BasePolicy(abc.ABC):
@@ -171,21 +202,27 @@ class BasePolicy(abc.ABC):
         """Many episodes' observations at once. Default: a loop; batched backbones override it."""
         return [self.act(o, c) for o, c in zip(obs, ctxs)]
 
-    def reset(self, ctx: EpisodeContext | None = None) -> None:
+    def setup_episode(self, ctx: EpisodeContext) -> None:
         """Episode begin: set up this layer's entry in ``ctx.state``. Default: nothing."""
 
     def release(self, ctx: EpisodeContext) -> None:
-        """Episode end or eviction: free what ``reset`` set up. Default: nothing."""
+        """Episode end or eviction: free what ``setup_episode`` set up. Default: nothing."""
 
-    def to(self, device: str) -> "BasePolicy":
-        return self
-
-    def eval(self) -> "BasePolicy":
-        return self
-
-    def train(self) -> "BasePolicy":
-        return self
-
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         """JSON-able description for ``meta`` (backbone name, fingerprint, memory config)."""
         return {"backbone": type(self).__name__}
+
+
+@runtime_checkable
+class EpisodeClient(Protocol):
+    """Opens and closes episodes on a server: what ``PolicyClient`` (and a broker in front of one) adds to
+    :class:`BasePolicy`."""
+
+    def begin(self, episode_id: str | None = None, *, task: str | None = None, seed: int | None = None,
+              options: Mapping[str, Any] | None = None) -> str:
+        """Start an episode (the server creates its session); returns its id."""
+        ...
+
+    def end(self) -> dict[str, Any]:
+        """End the current episode (the server frees its session); returns the server's episode summary."""
+        ...

@@ -353,7 +353,7 @@ class PolicyServer:
     def _on_act(self, query, t_recv) -> None:
         req = decode_message(self._payload(query), ActRequest, self.config.limits)
         sess = self.sessions.get(req.episode_id)
-        self.policy.spec.validate(req.obs)
+        req.validate(self.policy.spec)
         if not self._queue.put(_Pending(query, req, sess, t_recv)):
             raise Overloaded(f"{self._queue.capacity} act requests are already queued; retry with backoff or "
                              "add servers")
@@ -377,6 +377,7 @@ class PolicyServer:
                 p.session.lock.acquire()
                 p.session.ctx.step = p.req.step
                 p.session.ctx.request_options = p.req.options
+                p.session.ctx.observed = p.req.observed
             ctxs = [p.session.ctx for p in batch]
             try:
                 results: list = list(self.policy.act_batch([p.req.obs for p in batch], ctxs))

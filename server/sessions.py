@@ -29,7 +29,7 @@ class EpisodeSession:
 
 
 class SessionStore:
-    """Thread-safe map episode id -> :class:`EpisodeSession`, with the policy's reset/release hooks."""
+    """Thread-safe map episode id -> :class:`EpisodeSession`, with the policy's setup_episode/release hooks."""
 
     def __init__(self, policy: BasePolicy, ttl_s: float = 300.0, max_sessions: int = 1024):
         self.policy = policy
@@ -54,7 +54,7 @@ class SessionStore:
                                  "episodes or raise max_sessions")
         if old is not None:
             self._release(old)
-        self.policy.reset(ctx)
+        self.policy.setup_episode(ctx)
         sess = EpisodeSession(ctx)
         with self._lock:
             self._sessions[episode_id] = sess

@@ -98,7 +98,7 @@ class ScriptedPolicy(BasePolicy):
         expert.reset()
         return {"task": name, "expert": expert, "steps": 0}
 
-    def reset(self, ctx: EpisodeContext | None = None) -> None:
+    def setup_episode(self, ctx: EpisodeContext | None = None) -> None:
         state = self._new_expert(ctx.task if ctx is not None else None)
         (ctx.state if ctx is not None else self._local)["scripted"] = state
 
@@ -236,7 +236,7 @@ class ReplayPolicy(BasePolicy):
                              f"(task, seed) pairs include {have}")
         return hits[0]
 
-    def reset(self, ctx: EpisodeContext | None = None) -> None:
+    def setup_episode(self, ctx: EpisodeContext | None = None) -> None:
         if ctx is None:
             return
         demo = self.choose(ctx.task, ctx.seed, ctx.options)

@@ -23,7 +23,7 @@ class Counting(BasePolicy):
         rows = np.arange(self._spec.chunk_len, dtype=np.float32)
         return ActionChunk(np.stack([np.full_like(rows, self.calls), rows], axis=1))
 
-    def reset(self, ctx=None):
+    def setup_episode(self, ctx):
         self.resets += 1
 
 
@@ -47,6 +47,96 @@ def test_broker_respects_short_chunks_and_reset():
     assert b.infer({})["actions"].shape == (2,)
     with pytest.raises(ValueError):
         ActionChunkBroker(inner, replan=0)
+
+
+class MemoryLike(Counting):
+    """A local policy that describes per-step memory keys and records what each query brought."""
+
+    def __init__(self, chunk_len=10, fail_at=()):
+        super().__init__(chunk_len)
+        self.got = []
+        self.fail_at = set(fail_at)
+
+    def describe(self):
+        return {"backbone": "memlike", "memory": {"step_keys": ["observation/image", "observation/state"]}}
+
+    def act(self, obs, ctx=None):
+        if ctx.step in self.fail_at:
+            self.fail_at.discard(ctx.step)
+            raise TimeoutError("no reply")
+        self.got.append((ctx.step, [(o.step, sorted(o.obs), int(o.obs["observation/state"][0]))
+                                    for o in ctx.observed], int(obs["observation/state"][0])))
+        return super().act(obs, ctx)
+
+
+def _obs(t):
+    return {"observation/image": np.zeros((4, 4, 3), np.uint8), "observation/state": np.full(8, t, np.float32),
+            "observation/wrist_image": np.zeros((4, 4, 3), np.uint8), "prompt": "go"}
+
+
+def test_broker_hands_every_executed_step_to_the_next_query():
+    inner = MemoryLike(chunk_len=10)
+    b = ActionChunkBroker(inner, replan=5)
+    b.begin(task="t", seed=1)
+    for t in range(12):
+        b.step(_obs(t))
+    assert inner.calls == 3 and b.t == 12
+    steps = [g[0] for g in inner.got]
+    assert steps == [0, 5, 10]
+    assert inner.got[0][1] == []
+    keys = ["observation/image", "observation/state"]            # only the step keys, not the wrist image
+    assert inner.got[1][1] == [(s, keys, s) for s in (1, 2, 3, 4)]
+    assert inner.got[2][1] == [(s, keys, s) for s in (6, 7, 8, 9)]
+    assert [g[2] for g in inner.got] == [0, 5, 10]                # the queried observation is the step's own
+
+
+def test_a_failed_query_keeps_the_observed_steps_for_the_retry():
+    inner = MemoryLike(chunk_len=10, fail_at={5})
+    b = ActionChunkBroker(inner, replan=5)
+    for t in range(5):
+        b.step(_obs(t))
+    with pytest.raises(TimeoutError):
+        b.step(_obs(5))
+    assert b.t == 5
+    b.step(_obs(5))                                               # the caller retries the same step
+    assert inner.got[-1][0] == 5 and [o[0] for o in inner.got[-1][1]] == [1, 2, 3, 4]
+
+
+def test_broker_streams_nothing_to_a_policy_without_memory():
+    seen = []
+
+    class Plain(Counting):
+        def act(self, obs, ctx=None):
+            seen.append((ctx.step, tuple(ctx.observed)))
+            return super().act(obs, ctx)
+
+    b = ActionChunkBroker(Plain(), replan=5)
+    for t in range(7):
+        b.step(_obs(t))
+    assert seen == [(0, ()), (5, ())] and b.step_keys == ()
+
+
+def test_local_episodes_set_up_and_release_a_context():
+    class Tracking(Counting):
+        def __init__(self):
+            super().__init__()
+            self.released, self.ctxs = [], []
+
+        def setup_episode(self, ctx):
+            super().setup_episode(ctx)
+            self.ctxs.append(ctx)
+
+        def release(self, ctx):
+            self.released.append(ctx.episode_id)
+
+    inner = Tracking()
+    b = ActionChunkBroker(inner, replan=5)
+    eid = b.begin("ep-1", task="T", seed=3)
+    assert eid == "ep-1" and inner.ctxs[-1].task == "T" and inner.ctxs[-1].seed == 3
+    b.step(_obs(0))
+    assert b.end() == {} and inner.released == ["ep-1"]
+    b.reset()
+    assert inner.resets == 2 and b.t == 0
 
 
 def test_openpi_face_over_zenoh(builtin_server):

@@ -58,7 +58,7 @@ class RecordingBackbone(BasePolicy):
         self.seen.append(dict(obs))
         return ActionChunk(np.zeros((2, 7), np.float32), {"inner": "kept"})
 
-    def reset(self, ctx=None):
+    def setup_episode(self, ctx=None):
         self.resets.append(ctx.episode_id if ctx else None)
 
     def release(self, ctx):

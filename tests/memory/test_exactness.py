@@ -36,7 +36,7 @@ def test_online_equals_offline_cache_at_every_step(name, episode_file, tmp_path)
     assert attrs["encoder"] == mw.encoder.fingerprint
     for ep, cache in zip(read_episodes(episode_file), caches):
         ctx = EpisodeContext(ep.name)
-        mw.reset(ctx)
+        mw.setup_episode(ctx)
         anchors = []
         for t in range(len(ep)):
             ctx.step = t

@@ -17,7 +17,7 @@ from memhelpers import episodes, small_encoder  # noqa: F401 (fixtures)
 
 def run(policy, ep, ctx=None, options=None):
     ctx = ctx or EpisodeContext("e")
-    policy.reset(ctx)
+    policy.setup_episode(ctx)
     out = []
     for t in range(len(ep)):
         ctx.step = t

@@ -80,3 +80,61 @@ def test_keys():
         ServerKeys("ns", "a/b", "s")
     with pytest.raises(ValueError):
         ServerKeys("ns", "p", "*")
+
+
+def _step_obs(i):
+    return {"observation/image": np.full((8, 8, 3), i, np.uint8), "observation/state": np.full(8, i, np.float32)}
+
+
+def test_act_request_carries_observed_steps_in_order():
+    from dynamem.protocol.policy import ObservedStep
+
+    req = ActRequest("ep", 7, _step_obs(7), {}, [ObservedStep(s, _step_obs(s)) for s in (4, 5, 6)])
+    out = decode_message(packb(req.to_wire()), ActRequest)
+    assert [o.step for o in out.observed] == [4, 5, 6]
+    for o in out.observed:
+        np.testing.assert_array_equal(o.obs["observation/image"], _step_obs(o.step)["observation/image"])
+
+
+def test_act_request_without_observed_is_the_old_wire_form():
+    """A request with no observed steps encodes exactly as before the field existed, and an old client's map
+    (no 'observed' key) decodes to an empty list."""
+    req = ActRequest("ep", 2, {"observation/state": np.zeros(8, np.float32)}, {"zero_memory": True})
+    old = {"v": PROTOCOL_VERSION, "episode_id": "ep", "step": 2, "obs": {"observation/state": np.zeros(8, np.float32)},
+           "options": {"zero_memory": True}}
+    assert packb(req.to_wire()) == packb(old)
+    assert decode_message(packb(old), ActRequest).observed == ()
+
+
+@pytest.mark.parametrize("observed, match", [
+    ("steps", "observed"),
+    ([[1, 2]], r"observed\[0\]"),
+    ([{"step": 3, "obs": {}}], "expected 4"),                     # must end at step - 1 (= 4)
+    ([{"step": 3, "obs": {}}, {"step": 3, "obs": {}}], "expected 4"),
+    ([{"step": 4}], "obs"),
+    ([{"step": "4", "obs": {}}], "step"),
+    ([{"step": 4, "obs": [1]}], "obs"),
+    ([{"step": 4, "obs": {1: 2}}], "keys must be strings"),
+    ([{"step": 5 - 300 + i, "obs": {}} for i in range(300)], "over the limit of 256"),
+])
+def test_observed_steps_are_validated(observed, match):
+    wire = ActRequest("e", 5, {}).to_wire()
+    wire["observed"] = observed
+    with pytest.raises(BadRequest, match=match):
+        decode_message(packb(wire), ActRequest)
+
+
+def test_act_request_validate_against_the_spec():
+    from dynamem.protocol.policy import ObservedStep
+
+    spec = PolicySpec({"observation/state": ArraySpec((8,), "float32"),
+                       "observation/image": ArraySpec((None, None, 3), "uint8")}, chunk_len=3)
+    ok = ActRequest("e", 2, _step_obs(2), {}, [ObservedStep(0, {"observation/state": np.zeros(8, np.float32)}),
+                                               ObservedStep(1, _step_obs(1))])
+    ok.validate(spec)                                            # observed steps may hold only some keys
+    bad = ActRequest("e", 1, _step_obs(1), {}, [ObservedStep(0, {"observation/state": np.zeros(8, np.float64)})])
+    with pytest.raises(BadRequest, match="observed step 0: .*dtype float64"):
+        bad.validate(spec)
+    many = ActRequest("e", 4, _step_obs(4), {}, [ObservedStep(s, {}) for s in range(4)])
+    with pytest.raises(BadRequest, match="at most 3 steps"):
+        many.validate(spec)

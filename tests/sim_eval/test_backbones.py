@@ -46,11 +46,11 @@ def test_spec_declares_privileged_keys():
 def test_scripted_needs_a_task_and_privileged_keys():
     pol = make_scripted()
     with pytest.raises(BadRequest, match="needs the task"):
-        pol.reset(EpisodeContext("e"))
+        pol.setup_episode(EpisodeContext("e"))
     with pytest.raises(BadRequest, match="does not exist"):
-        pol.reset(EpisodeContext("e", task="NoSuchTask"))
+        pol.setup_episode(EpisodeContext("e", task="NoSuchTask"))
     ctx = EpisodeContext("e", task="PickPlace")
-    pol.reset(ctx)
+    pol.setup_episode(ctx)
     assert "scripted" in ctx.state
     with pytest.raises(BadRequest, match="privileged"):
         pol.act({"observation/state": np.zeros(8, np.float32)}, ctx)
@@ -64,8 +64,8 @@ def test_scripted_backbone_equals_the_task_expert_per_episode():
     env = tasks.make_task("PressButtonN", image_size=64, cameras=(), horizon=60, n_presses=2)
     pol = make_scripted()
     a, b = EpisodeContext("a", task="PressButtonN"), EpisodeContext("b", task="PressButtonN")
-    pol.reset(a)
-    pol.reset(b)
+    pol.setup_episode(a)
+    pol.setup_episode(b)
     ref = env.make_expert()
     ref.reset()
     obs, _ = env.reset(seed=5)
