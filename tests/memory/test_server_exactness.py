@@ -1,10 +1,14 @@
 """The thesis's central guarantee through the real serving path: a `dynamem serve` process (real Zenoh, another
-process) replays recorded episodes sent by a PolicyClient, and the server-side bank returned with
-``options={"debug_memory": True}`` equals the offline cache byte for byte at every step, for every bank type."""
+process) hosts a chunked backbone (H = 10); a PolicyClient behind ``ActionChunkBroker(replan=5)`` replays
+recorded episodes, so the server is asked every 5th step and the other steps travel as observed steps with the
+next request. The server-side bank returned with ``options={"debug_memory": True}`` equals the offline cache
+(built from every recorded frame) byte for byte at every query step, and the anchors fired server-side are the
+cache's anchors at every step, for every bank type."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -29,22 +33,36 @@ def test_server_bank_equals_offline_cache_byte_for_byte(name, episode_file, tmp_
     build_cache_file(episode_file, str(tmp_path / "cache.h5"), cfg)
     attrs, caches = read_cache(str(tmp_path / "cache.h5"))
 
-    server = Served("noop", "--memory", name, "--memory-config", str(cfg_path), "--max-batch", "1")
+    from dynamem.client import ActionChunkBroker
+
+    server = Served("noop", "--arg", "chunk_len=10", "--memory", name, "--memory-config", str(cfg_path),
+                    "--max-batch", "1")
     try:
         client = server.client()
         meta = client.meta
-        assert meta.memory["bank"]["type"] == name
+        assert meta.memory["bank"]["type"] == name and meta.spec.chunk_len == 10
         assert meta.memory["encoder_fingerprint"] == attrs["encoder"]
+        assert meta.memory["step_keys"] == ["observation/image", "observation/state", "observation/prev_action"]
+        client.config = replace(client.config, request_options={"debug_memory": True})
+        broker = ActionChunkBroker(client, replan=5)
         for ep, cache in zip(read_episodes(episode_file), caches):
-            client.begin(f"{name}-{ep.name}")
+            broker.begin(f"{name}-{ep.name}")
+            queried, fired = [], []
             for t in range(len(ep)):
-                chunk = client.act(ep.obs(t), options={"debug_memory": True})
+                chunk = broker.act(ep.obs(t))
+                if not broker.fresh:
+                    continue
                 mem = chunk.info["memory"]
+                queried.append(t)
+                fired += mem["anchor_steps"]
                 assert mem["step"] == t and mem["anchor"] == bool(cache.anchor[t])
+                assert mem["observed"] == (4 if t else 0)
                 problems = diff_states(chunk.info["memory_state"], cache.state_at(t))
                 assert not problems, f"{ep.name} step {t}: {problems}"
-            # the reply's plain memory info without the debug switch
-            client.end()
+            assert queried == list(range(0, len(ep), 5))
+            assert fired == [int(s) for s in np.nonzero(cache.anchor[: queried[-1] + 1])[0]]
+            assert any(s % 5 for s in fired)            # anchors between queries reached the server's memory
+            assert broker.end()["steps"] == len(queried)
         client.close()
     finally:
         server.stop()
