@@ -26,7 +26,6 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
-
 from dynamem.protocol.policy import (
     ActionChunk,
     BasePolicy,
@@ -99,7 +98,8 @@ class ActionChunkBroker(BasePolicy):
         return ActionChunk(a[None], self._chunk.info if self._i == 1 else {})
 
     def step(self, obs: Observation, ctx: EpisodeContext | None = None) -> np.ndarray[Any, Any]:
-        return self.act(obs, ctx).actions[0]
+        action: np.ndarray[Any, Any] = self.act(obs, ctx).actions[0]
+        return action
 
     def infer(self, obs: Observation) -> dict[str, Any]:
         return {"actions": self.step(obs)}

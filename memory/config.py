@@ -85,7 +85,8 @@ class MemoryConfig:
         if (self.window - 1) % 4 or self.window < 1:
             raise ValueError(f"window must be a legal clip length 1 + 4k (e.g. 17), got {self.window}")
         if not isinstance(self.bank, tuple(BANK_CONFIGS.values())):
-            raise ValueError(f"bank must be one of {sorted(BANK_CONFIGS)} configs, got {type(self.bank).__name__}")
+            raise ValueError(  # noqa: TRY004 - callers report every config error as a ValueError
+                f"bank must be one of {sorted(BANK_CONFIGS)} configs, got {type(self.bank).__name__}")
 
     @property
     def bank_name(self) -> str:

@@ -16,8 +16,9 @@ the keys and their types, raising :class:`BadRequest` that names the field to fi
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Protocol, Sequence, TypeVar
+from typing import Any, ClassVar, Protocol, TypeVar
 
 import numpy as np
 
@@ -26,17 +27,17 @@ from .errors import BadRequest, RemoteError, VersionMismatch, error_from_code
 from .policy import ObservedStep, PolicySpec
 
 __all__ = [
-    "PROTOCOL_VERSION",
-    "Meta",
-    "ActRequest",
-    "ActReply",
-    "ResetRequest",
-    "ResetReply",
-    "Health",
-    "ErrorReply",
-    "decode_message",
-    "check_version",
     "MAX_OBSERVED_STEPS",
+    "PROTOCOL_VERSION",
+    "ActReply",
+    "ActRequest",
+    "ErrorReply",
+    "Health",
+    "Meta",
+    "ResetReply",
+    "ResetRequest",
+    "check_version",
+    "decode_message",
 ]
 
 PROTOCOL_VERSION = 1

@@ -73,7 +73,7 @@ class _Cache:
 
 def _build_cache(demos: Path, memory_meta: Mapping, out: Path) -> Path:
     """``dynamem memory cache`` with the server's memory config (from its meta)."""
-    cfg = {k: v for k, v in memory_meta.items() if k not in ("mode", "encoder_fingerprint")}
+    cfg = {k: v for k, v in memory_meta.items() if k not in ("mode", "encoder_fingerprint", "step_keys")}
     cfg_path = out.with_suffix(".config.json")
     cfg_path.write_text(json.dumps(cfg))
     args = [sys.executable, "-m", "dynamem.cli", "memory", "cache", str(demos), "-o", str(out),

@@ -2,10 +2,10 @@
 
 The four-line patch of DESIGN.md, inside a real robosuite episode::
 
-    client.begin(episode_id, task=task, seed=seed)     # server creates the episode session
+    broker.begin(episode_id, task=task, seed=seed)     # server creates the episode session
     action = broker.step(obs)                           # PolicyClient behind ActionChunkBroker(replan)
     obs, ... = env.step(action)
-    client.end()                                        # server frees the session
+    broker.end()                                        # server frees the session
 
 :class:`EpisodeRunner` keeps one env per task (built once; ``hard_reset=False`` makes resets cheap) and
 returns a JSON-able record per episode (stages, CSR/TSR, steps, wall time, server timing, memory stats).
@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from dynamem.protocol.observation import IMAGE_KEYS
 
 __all__ = ["ARM_OPTIONS", "ArmSpec", "EpisodeRunner", "RolloutConfig", "write_video"]
 
@@ -173,9 +174,9 @@ class EpisodeRunner:
         t_start = time.perf_counter()
         obs, info = env.reset(seed=int(seed))
         broker = ActionChunkBroker(client, replan=self.config.replan)
-        client.begin(eid, task=task, seed=int(seed), options={"arm": arm.name})
+        broker.begin(eid, task=task, seed=int(seed), options={"arm": arm.name})
         frames: list[np.ndarray] = []
-        frame_key = next((k for k in ("observation/image", "observation/wrist_image") if k in obs), None)
+        frame_key = next((k for k in IMAGE_KEYS if k in obs), None)
         rtt, queue, infer, mem_ms, total, batch = (_Stat() for _ in range(6))
         env_s = policy_s = 0.0
         anchors = 0
@@ -201,7 +202,9 @@ class EpisodeRunner:
                     mem = chunk.info.get("memory") or {}
                     if isinstance(mem, Mapping) and mem:
                         memory_last = _scalar_items(mem)
-                        if mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
+                        if "anchor_steps" in mem:        # anchors at this step and the observed ones
+                            anchors += len(mem["anchor_steps"])
+                        elif mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
                             anchors += 1
                 obs, _, terminated, truncated, info = env.step(chunk.actions[0])
                 env_s += time.perf_counter() - t1
@@ -210,7 +213,7 @@ class EpisodeRunner:
                     break
         finally:
             try:
-                client.end()
+                broker.end()
             except Exception as exc:  # noqa: BLE001 - the outcome is known; a lost end only leaks a session
                 log.warning("episode end failed: %s", exc)
         if record_frames and frame_key:

@@ -9,17 +9,16 @@
 
 from __future__ import annotations
 
+import itertools
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
-
 from dynamem.protocol import ActionChunk, ArraySpec, BasePolicy, EpisodeContext, PolicySpec
+from dynamem.protocol.observation import IMAGE_KEYS, PROMPT_KEY, STATE_KEY
 
 from . import register_backbone
 
-STATE_KEY = "observation/state"
-IMAGE_KEYS = ("observation/image", "observation/wrist_image")
 SLEEP_KEY = "debug/sleep_ms"
 _N_STATE = 8
 
@@ -44,7 +43,7 @@ class BuiltinPolicy(BasePolicy):
                 STATE_KEY: ArraySpec((None,), "float32"),
                 IMAGE_KEYS[0]: ArraySpec((None, None, 3), "uint8", required=False),
                 IMAGE_KEYS[1]: ArraySpec((None, None, 3), "uint8", required=False),
-                "prompt": ArraySpec((), "str", required=False),
+                PROMPT_KEY: ArraySpec((), "str", required=False),
             },
             action_dim=action_dim,
             chunk_len=chunk_len,
@@ -52,7 +51,7 @@ class BuiltinPolicy(BasePolicy):
         rng = np.random.default_rng(seed)
         n_in = _N_STATE + 3 * len(IMAGE_KEYS) + 1
         dims = [n_in] + [width] * (depth if width else 0)
-        self.layers = [(rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32) for a, b in zip(dims, dims[1:])]
+        self.layers = [(rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32) for a, b in itertools.pairwise(dims)]
         self.w_out = (rng.standard_normal((dims[-1], chunk_len * action_dim)) / np.sqrt(dims[-1])).astype(np.float32)
         self.allow_sleep = bool(allow_sleep)
         self.width, self.depth, self.seed = width, depth, seed

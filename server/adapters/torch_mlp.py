@@ -8,10 +8,9 @@ pass for the whole batch, which is what dynamic batching amortises (the same rea
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
-
 from dynamem.protocol import ActionChunk, BasePolicy, EpisodeContext, PolicySpec
 
 from . import register_backbone
@@ -19,6 +18,9 @@ from .builtin import BuiltinPolicy
 
 
 class TorchMLPPolicy(BasePolicy):
+    """``to(device)`` / ``eval()`` / ``train()`` move the network and set its mode (torch adapters own device and
+    train-mode handling; the BasePolicy contract does not)."""
+
     def __init__(self, chunk_len: int = 10, action_dim: int = 7, width: int = 2048, depth: int = 4, seed: int = 0,
                  device: str = "cpu", threads: int = 0):
         import torch
@@ -50,7 +52,7 @@ class TorchMLPPolicy(BasePolicy):
     def spec(self) -> PolicySpec:
         return self._spec
 
-    def to(self, device: str) -> "TorchMLPPolicy":
+    def to(self, device: str) -> TorchMLPPolicy:
         self.net.to(device)
         self.device = device
         return self

@@ -76,6 +76,14 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+from dynamem.protocol.observation import (
+    IMAGE_KEY,
+    JOINT_POS_KEY,
+    PREV_ACTION_KEY,
+    PROMPT_KEY,
+    STATE_KEY,
+    WRIST_IMAGE_KEY,
+)
 
 try:
     import robosuite  # noqa: F401
@@ -100,7 +108,7 @@ TABLE_FULL_SIZE = (0.8, 0.8, 0.05)
 TABLE_TOP = float(TABLE_OFFSET[2])  # z of the table surface (the arena's table_offset is the top)
 
 # robosuite camera name -> observation key
-CAMERA_KEYS = {"agentview": "observation/image", "robot0_eye_in_hand": "observation/wrist_image"}
+CAMERA_KEYS = {"agentview": IMAGE_KEY, "robot0_eye_in_hand": WRIST_IMAGE_KEY}
 PROMPT_MAX_LEN = 512
 PROMPT_CHARSET = "".join(chr(c) for c in range(32, 127))
 
@@ -364,8 +372,8 @@ class MemoryTask(ManipulationEnv):
 
         state = np.concatenate([self.eef_pos(), matrix_to_axis_angle(self.eef_rot()), self.gripper_qpos()])
         return {
-            "observation/state": state.astype(np.float32),
-            "observation/joint_pos": np.array(self.sim.data.qpos[self._arm_qpos_idx], dtype=np.float32),
+            STATE_KEY: state.astype(np.float32),
+            JOINT_POS_KEY: np.array(self.sim.data.qpos[self._arm_qpos_idx], dtype=np.float32),
         }
 
     def render_view(self, camera: str, size: int) -> np.ndarray:
@@ -474,8 +482,8 @@ class TaskEnv(_gym().Env):
         for cam in self.config.cameras:
             obs[CAMERA_KEYS[cam]] = self.task.render_view(cam, self.config.image_size)
         obs.update(self.task.proprio())
-        obs["observation/prev_action"] = self._prev_action.copy()
-        obs["prompt"] = self.task.instruction()
+        obs[PREV_ACTION_KEY] = self._prev_action.copy()
+        obs[PROMPT_KEY] = self.task.instruction()
         if self.config.privileged:
             for k, v in self.task.privileged_obs().items():
                 obs[f"privileged/{k}"] = np.asarray(v, dtype=np.float32).copy()

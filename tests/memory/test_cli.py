@@ -74,13 +74,14 @@ def test_memory_config_file_and_toml_table(tmp_path):
 
 
 def test_cache_verb_takes_the_servers_meta_config(episode_file, tmp_path):
-    """sim_eval's replay builds its cache from the server's meta.memory (minus mode and fingerprint)."""
+    """sim_eval's replay builds its cache from the server's meta.memory (minus mode, fingerprint and step keys)."""
     from dynamem.memory.config import EncoderConfig, MemoryConfig
 
     cfg = MemoryConfig(bank=MultiBankConfig(n_banks=2, n_slots=4), encoder=EncoderConfig(width=16))
     meta = DynaMem(RecordingBackbone(None), cfg).describe()["memory"]
     f = tmp_path / "meta.json"
-    f.write_text(json.dumps({k: v for k, v in meta.items() if k not in ("mode", "encoder_fingerprint")}))
+    derived = ("mode", "encoder_fingerprint", "step_keys")
+    f.write_text(json.dumps({k: v for k, v in meta.items() if k not in derived}))
     run_cli("memory", "cache", episode_file, "-o", str(tmp_path / "c.h5"), "--memory-config", str(f), "--quiet",
             "--episodes", "0")
     attrs, _ = read_cache(str(tmp_path / "c.h5"))

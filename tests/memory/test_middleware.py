@@ -58,7 +58,7 @@ def test_latents_mode_attaches_latents_and_mask(episodes, small_encoder):
 
 def test_encoder_runs_only_at_anchors(episodes, small_encoder):
     ep, _ = episodes[0]
-    inner, mw = make("latents", small_encoder)
+    _, mw = make("latents", small_encoder)
     ctx = EpisodeContext("a")
     mw.setup_episode(ctx)
     calls = []

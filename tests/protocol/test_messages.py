@@ -1,9 +1,21 @@
 import numpy as np
 import pytest
-
 from dynamem.protocol import (
-    PROTOCOL_VERSION, ActReply, ActRequest, ArraySpec, BadRequest, ErrorReply, Meta, PolicySpec, ResetRequest,
-    ServerKeys, UnknownEpisode, VersionMismatch, decode_message, packb, policy_selector,
+    PROTOCOL_VERSION,
+    ActReply,
+    ActRequest,
+    ArraySpec,
+    BadRequest,
+    ErrorReply,
+    Meta,
+    PolicySpec,
+    ResetRequest,
+    ServerKeys,
+    UnknownEpisode,
+    VersionMismatch,
+    decode_message,
+    packb,
+    policy_selector,
 )
 
 
