@@ -126,3 +126,39 @@ def test_concurrent_episodes_batched_stay_exact(episode_file, tmp_path):
     assert not errors, errors[:3]
     assert len(batched) == sum(len(e) for e in eps)
     assert max(batched) >= 2                          # the batched path (act_batch over sessions) really ran
+
+
+def test_observed_steps_over_the_wire_retry_and_order(episode_file):
+    """Through a real server: a retried act (same step, same observed steps) does not advance the memory; a gap
+    in the steps and an observed step of the wrong dtype are typed BadRequests that say what to fix."""
+    from dynamem.protocol import BadRequest, EpisodeContext
+    from dynamem.protocol.policy import ObservedStep
+
+    ep = next(read_episodes(episode_file, [0]))
+    server = Served("noop", "--arg", "chunk_len=10", "--memory", "dynamem")
+    try:
+        client = server.client()
+        keys = client.meta.memory["step_keys"]
+        client.begin("wire")
+        ctx = EpisodeContext("wire")
+
+        def act(step, observed_steps, obs=None):
+            ctx.step = step
+            ctx.observed = tuple(ObservedStep(s, {k: ep.obs(s)[k] for k in keys}) for s in observed_steps)
+            return client.act(ep.obs(step) if obs is None else obs, ctx).info["memory"]
+
+        assert act(0, [])["step"] == 0
+        first = act(5, [1, 2, 3, 4])
+        again = act(5, [1, 2, 3, 4])                      # the reply was lost; the client sends it again
+        assert (first["step"], first["observed"], again["step"], again["observed"]) == (5, 4, 5, 0)
+        assert again["writes"] == first["writes"]
+        with pytest.raises(BadRequest, match="next is 6"):
+            act(12, [8, 9, 10, 11])
+        ctx.step, ctx.observed = 7, (ObservedStep(6, {"observation/state": np.zeros(8, np.float64)}),)
+        with pytest.raises(BadRequest, match="observed step 6: .*float64"):
+            client.act(ep.obs(7), ctx)
+        assert act(8, [6, 7])["step"] == 8                # the episode goes on after refused requests
+        client.end()
+        client.close()
+    finally:
+        server.stop()
