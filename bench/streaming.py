@@ -18,7 +18,9 @@ same episode against the same server:
 
 Figures: ``*_ms_per_step`` = wall time of the client's policy calls over the episode / control steps (median of
 ``--repeats`` runs); ``*_bytes_per_step`` = request bytes sent / control steps (exact: the same encoder the
-client uses). Ratios are against ``acts_only`` measured in this run.
+client uses); ``*_bank_writes``: anchors the server's memory wrote over the episode (the offline cache of the
+episode writes ``cache_bank_writes``: piggyback and query must match it up to the last query step, acts_only does
+not). Ratios are against ``acts_only`` measured in this run.
 
 Usage: ``python bench/streaming.py [--steps 180] [--repeats 3] [--size 128]``; prints one JSON object.
 """
@@ -108,14 +110,14 @@ def full_obs(ep, t: int, size: int) -> dict:
     return o
 
 
-def episode_run(client, ep, mode: str, size: int, replan: int, put_session=None) -> tuple[float, int, int]:
-    """One episode; returns (seconds in policy calls, request bytes, requests)."""
+def episode_run(client, ep, mode: str, size: int, replan: int, put_session=None) -> tuple[float, int, int, int]:
+    """One episode; returns (seconds in policy calls, request bytes, requests, bank writes the server made)."""
     from dynamem.client import ActionChunkBroker
     from dynamem.protocol import ActRequest, EpisodeContext, packb
     from dynamem.protocol.policy import ObservedStep
 
     keys = tuple(client.meta.memory["step_keys"])
-    nbytes = requests = 0
+    nbytes = requests = writes = 0
     spent = 0.0
     if mode == "piggyback":
         broker = ActionChunkBroker(client, replan=replan)
@@ -124,16 +126,17 @@ def episode_run(client, ep, mode: str, size: int, replan: int, put_session=None)
         for t in range(len(ep)):
             obs = full_obs(ep, t, size)
             t0 = time.perf_counter()
-            broker.act(obs)
+            chunk = broker.act(obs)
             spent += time.perf_counter() - t0
             if broker.fresh:
+                writes = int(chunk.info["memory"]["writes"])
                 nbytes += len(packb(ActRequest(eid, t, obs, {}, tuple(pending)).to_wire()))
                 requests += 1
                 pending = []
             else:
                 pending.append(ObservedStep(t, {k: obs[k] for k in keys}))
         broker.end()
-        return spent, nbytes, requests
+        return spent, nbytes, requests, writes
     eid = client.begin()
     ctx = EpisodeContext(eid)
     for t in range(len(ep)):
@@ -149,16 +152,18 @@ def episode_run(client, ep, mode: str, size: int, replan: int, put_session=None)
         payload = packb(ActRequest(eid, t, send, {}).to_wire())
         t0 = time.perf_counter()
         if mode == "query":
-            client.act(send, ctx)                       # every step in order: the memory sees each one
+            info = client.act(send, ctx).info           # every step in order: the memory sees each one
+            writes = int(info["memory"]["writes"])
         elif query:
-            client.act(send)                            # one step per act: the memory sees every replan-th frame
+            info = client.act(send).info                # one step per act: the memory sees every replan-th frame
+            writes = int(info["memory"]["writes"])
         else:                                           # mode == "put"
             put_session.put("bench/observe", payload)
         spent += time.perf_counter() - t0
         nbytes += len(payload)
         requests += 1
     client.end()
-    return spent, nbytes, requests
+    return spent, nbytes, requests, writes
 
 
 def put_delivery(put_session, payload: bytes, n: int) -> float:
@@ -224,13 +229,19 @@ def main() -> None:
         stop(server)
         sub.kill()
         sub.wait(5)
+    from dynamem.memory.anchors import anchors_for_episode
+
     n = len(ep)
+    flags, _ = anchors_for_episode(ep.states, ep.gripper)
+    last_query = (n - 1) // a.replan * a.replan
     out: dict = {"steps": n, "image": f"{a.size}x{a.size}", "replan": a.replan, "chunk_len": 10,
-                 "step_keys": list(keys), "step_payload_bytes": len(step_payload)}
+                 "step_keys": list(keys), "step_payload_bytes": len(step_payload),
+                 "cache_bank_writes": int(flags[: last_query + 1].sum())}
     for m in modes:
         out[f"{m}_ms_per_step"] = round(1e3 * statistics.median(r[0] for r in runs[m]) / n, 3)
         out[f"{m}_bytes_per_step"] = round(runs[m][0][1] / n, 1)
         out[f"{m}_requests_per_step"] = round(runs[m][0][2] / n, 3)
+        out[f"{m}_bank_writes"] = runs[m][0][3]
     out["put_delivered_ms"] = round(delivered, 3)
     base = out["acts_only_ms_per_step"]
     for m in ("piggyback", "query", "put"):

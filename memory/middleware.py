@@ -21,8 +21,8 @@ step is the one just served) returns the same memory without advancing it, and o
 already consumed are skipped, so a retry never advances the memory twice.
 
 Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: created by ``setup_episode(ctx)``
-(episode begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
-batch size 1.
+(episode begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and
+used at batch size 1.
 
 Zeroing (seed 000, §4.5): ``MemoryConfig.zero_memory`` (server-wide) or ``ctx.request_options["zero_memory"]``
 (per request) attaches all-zero memory with an all-False mask; the detector, buffer and bank keep running, so the
@@ -30,8 +30,9 @@ rest of the pipeline is unchanged and the switch can be flipped mid-episode.
 
 Replies carry ``info["memory"] = {"bank", "slots_used", "anchor", "anchor_steps", "last_anchor_step", "memory_ms",
 "zeroed", "step", "writes", "observed"}`` (``anchor``: at the act's own step; ``anchor_steps``: every step of this
-request, observed ones included, at which an anchor fired; ``observed``: how many observed steps it consumed); with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact
-contents (numpy arrays, :meth:`MemoryBank.state`) plus ``step``, to compare with the offline cache byte for byte.
+request, observed ones included, at which an anchor fired; ``observed``: how many observed steps it consumed);
+with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact contents (numpy
+arrays, :meth:`MemoryBank.state`) plus ``step``, to compare with the offline cache byte for byte.
 """
 
 from __future__ import annotations
