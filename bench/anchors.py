@@ -82,9 +82,6 @@ def from_demos(path: str, tol: int, config=None) -> dict:
 
 def from_experts(tasks: list[str], seeds: int, tol: int, config=None) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import logging
-
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     from dynamem.sim_eval.collect import run_expert_episode
     from dynamem.sim_eval.tasks import make_task, task_names
 

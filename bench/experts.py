@@ -27,9 +27,6 @@ CEILING = {"PutBackBlock": "25%", "PressButtonN": "~1/N", "BinFill": "low", "Reo
 
 
 def _run(job: tuple[str, bool, list[int]]) -> dict:
-    import logging
-
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     from dynamem.sim_eval.collect import run_expert_episode
     from dynamem.sim_eval.scoring import aggregate
     from dynamem.sim_eval.tasks import make_task

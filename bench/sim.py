@@ -29,9 +29,6 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
 def _measure(kwargs: dict, steps: int, barrier=None, out=None) -> float:
-    import logging
-
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     from dynamem.sim_eval.tasks import make_task
 
     env = make_task("PickPlace", **kwargs)

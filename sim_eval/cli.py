@@ -1,17 +1,18 @@
 """CLI verbs of sim_eval: ``dynamem collect`` and ``dynamem sim {show,list}``.
 
-``register(subparsers)`` is called by ``dynamem/cli.py``; handlers import robosuite only when they run, so
-building the parser stays cheap. Before the main CLI wires this in, the same verbs run as
-``python -m dynamem.sim_eval.cli collect ...``.
+``register(subparsers)`` is called by ``dynamem/cli.py``; handlers import robosuite only when they run (through
+:func:`dynamem.sim_eval._robosuite.import_robosuite`, which keeps robosuite's import-time warnings off the
+terminal), so building the parser stays cheap. ``python -m dynamem.sim_eval.cli collect ...`` runs the same verbs.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from typing import Any
+
+from ._robosuite import import_robosuite
 
 CAMERA_CHOICES = ("agentview", "robot0_eye_in_hand")
 
@@ -30,15 +31,8 @@ def _parse_task_kwargs(items: list[str]) -> tuple[tuple[str, Any], ...]:
     return tuple(out)
 
 
-def _quiet_robosuite() -> None:
-    import logging
-
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-
-
 def cmd_collect(args: argparse.Namespace) -> int:
-    _quiet_robosuite()
+    import_robosuite()
     from .collect import CollectConfig, collect
 
     cfg = CollectConfig(
@@ -56,7 +50,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    _quiet_robosuite()
+    import_robosuite()
     from .show import show_task
 
     try:
@@ -70,7 +64,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    _quiet_robosuite()
+    import_robosuite()
     from .tasks import get_task_class, task_names
 
     for name in task_names():

@@ -166,11 +166,8 @@ class CollectConfig:
 
 
 def _worker(cfg: CollectConfig, parts_dir: str, jobs, results) -> None:
-    import logging
-
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-    from .tasks import make_task
+    from .tasks import make_task  # imports robosuite quietly
 
     env = make_task(cfg.task, **cfg.env_kwargs())
     parent = os.getppid()

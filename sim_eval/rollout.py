@@ -108,10 +108,6 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> Path:
     return path
 
 
-def _quiet_robosuite() -> None:
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-
-
 class _Stat:
     __slots__ = ("n", "s", "vals")
 
@@ -143,9 +139,8 @@ class EpisodeRunner:
 
     def env(self, task: str):
         if task not in self._envs:
-            from dynamem.sim_eval.tasks import make_task
+            from dynamem.sim_eval.tasks import make_task  # imports robosuite quietly
 
-            _quiet_robosuite()
             c = self.config
             self._envs[task] = make_task(task, image_size=c.image_size, cameras=tuple(c.cameras),
                                          horizon=c.horizon_of(task), privileged=True,

@@ -77,8 +77,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from .._robosuite import import_robosuite
+
 try:
-    import robosuite  # noqa: F401
+    import_robosuite()  # quietly: robosuite's import-time warnings are not about our tasks
     from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 except ImportError as exc:  # pragma: no cover - the sim extra is missing
     raise ImportError("dynamem.sim_eval.tasks needs robosuite: pip install 'dynamem[sim]'") from exc

@@ -4,14 +4,12 @@ Tests do not ``from conftest import`` anything: with several conftest.py files i
 to whichever was imported first.
 """
 
-import logging
 import os
 
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
-logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
 
 tasks = pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 

@@ -1,10 +1,15 @@
 """The sim_eval verbs through the real ``dynamem`` parser: collect, sim show, sim list."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 
 from dynamem.cli import build_parser
+from dynamem.sim_eval._robosuite import _IMPORT_NOISE
 
 
 def test_verbs_are_registered_in_the_main_cli():
@@ -38,3 +43,19 @@ def test_sim_show_writes_png_and_mp4(tmp_path, capsys):
     reader.close()
     assert len(frames) == res["steps"] and frames[0].shape[1] >= 2 * 64 - 16
     assert np.std(frames[0]) > 5
+
+
+def test_sim_list_prints_the_tasks_and_no_robosuite_import_warnings():
+    """A real ``dynamem sim list`` process: the five tasks on stdout, and none of robosuite's import-time warnings
+    (private macro file, robosuite_models, mink IK) on either stream."""
+    exe = Path(sys.executable).with_name("dynamem")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "dynamem.cli"]
+    proc = subprocess.run([*cmd, "sim", "list"], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "LP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    names = [line.split()[0] for line in proc.stdout.splitlines() if line.strip()]
+    assert names == ["BinFill", "PickPlace", "PressButtonN", "PutBackBlock", "ReopenDrawer"], proc.stdout
+    out = proc.stdout + proc.stderr
+    assert "robosuite WARNING" not in out, out
+    for text in _IMPORT_NOISE:
+        assert text not in out, out

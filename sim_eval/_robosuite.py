@@ -1,0 +1,54 @@
+"""The one way sim_eval imports robosuite: quietly, with the EGL renderer by default.
+
+Importing robosuite 1.5 prints warnings that say nothing about our tasks: no private macro file, no
+``robosuite_models`` package, no mink-based whole-body IK (the last two concern robots and controllers we do not
+use). :func:`import_robosuite` drops exactly those three messages while robosuite is imported, then sets robosuite's
+logger to ERROR so that per-env INFO/WARNING chatter stays off the terminal too; errors still show.
+
+Every robosuite import in the package goes through here: ``dynamem.sim_eval.tasks`` calls it before its first
+``from robosuite ...``, and everything else that touches robosuite imports the tasks package first.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from types import ModuleType
+
+__all__ = ["ROBOSUITE_LOGGER", "import_robosuite"]
+
+ROBOSUITE_LOGGER = "robosuite_logs"
+"""The name of robosuite's own logger."""
+
+_IMPORT_NOISE = (
+    "No private macro file found",
+    "It is recommended to use a private macro file",
+    "To setup, run:",
+    "Could not import robosuite_models",
+    "Could not load the mink-based whole-body IK",
+)
+
+
+class _DropImportNoise(logging.Filter):
+    """Drops the import-time messages listed in ``_IMPORT_NOISE``; lets every other record through."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.getMessage()).startswith(_IMPORT_NOISE)
+
+
+def import_robosuite() -> ModuleType:
+    """Import robosuite without its import-time warnings; returns the module.
+
+    ``MUJOCO_GL`` defaults to ``egl`` (headless rendering) unless already set: it must be set before mujoco is
+    first imported, which robosuite does. Raises ImportError naming the extra to install when robosuite is absent.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    logger = logging.getLogger(ROBOSUITE_LOGGER)
+    if not any(isinstance(f, _DropImportNoise) for f in logger.filters):
+        logger.addFilter(_DropImportNoise())   # robosuite adds its handler on import but keeps our filter
+    try:
+        import robosuite
+    except ImportError as exc:
+        raise ImportError("dynamem.sim_eval needs robosuite: pip install 'dynamem[sim]'") from exc
+    logger.setLevel(logging.ERROR)             # robosuite set INFO while importing
+    return robosuite
