@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-# (module, required): optional packages may be absent in a base install or still being written.
+# (module, required): an optional verb module that fails to import is skipped; the core verbs work without it.
 _VERBS = (
     ("dynamem.server.cli", True),
     ("dynamem.client.cli", True),

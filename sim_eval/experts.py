@@ -1,6 +1,7 @@
 """Scripted experts: the contract and the motion helpers they share.
 
-Contract (a later issue runs experts on the policy server, which sees only the observation dict):
+Contract (experts also run on the policy server as the ``scripted`` backbones, which see only the observation
+dict):
 
     expert = task_cls.make_expert(memoryless=False)   # one object per episode
     expert.reset()                                    # at episode start

@@ -11,8 +11,7 @@ from .base import MemoryTask, TaskConfig, TaskEnv, get_task_class, make_task, re
 
 _TASK_MODULES = ("pick_place", "put_back_block", "press_button_n", "bin_fill", "reopen_drawer")
 
-# A module that has not landed yet is skipped (issue 4 is built by two engineers in parallel); a module
-# that exists but fails to import raises.
+# A task module whose file is absent is skipped; one that exists but fails to import raises.
 for _mod in _TASK_MODULES:
     if (Path(__file__).with_name(f"{_mod}.py")).exists():
         import_module(f"{__name__}.{_mod}")
