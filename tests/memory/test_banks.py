@@ -102,6 +102,7 @@ def test_token_merge_bank(w, L):
     n, seed, dup = w
     xs = latents(n, seed, dup)
     b = TokenMergeBank(E, capacity=L)
+    prev = b.state()
     for i, x in enumerate(xs):
         b.write(x, 4 * i)
         s = b.state()
@@ -110,7 +111,17 @@ def test_token_merge_bank(w, L):
         st_ = s["steps"][:used]
         assert st_[0] == 0 and (np.diff(st_) > 0).all()                  # earlier timestep kept, order kept
         assert int(s["merges"]) == max(0, i + 1 - L)
-        assert np.array_equal(s["latents"][used - 1], x) or int(s["merges"]) > 0
+        # the newest entry is stored as written, unless this write merged it into its left neighbour (the last
+        # pair was the most similar): then the last slot is their float64 mean and keeps the neighbour's step
+        last = s["latents"][used - 1]
+        if np.array_equal(last, x):
+            assert s["steps"][used - 1] == 4 * i
+        else:
+            assert i >= L, "a write below capacity never merges"
+            mean = ((prev["latents"][L - 1].astype(np.float64) + x.astype(np.float64)) / 2.0).astype(np.float32)
+            assert np.array_equal(last, mean) and s["steps"][used - 1] == prev["steps"][L - 1]
+            assert np.array_equal(s["latents"][: L - 1], prev["latents"][: L - 1])    # nothing else changed
+        prev = s
 
 
 def test_token_merge_merges_the_most_similar_adjacent_pair():

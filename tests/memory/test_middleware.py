@@ -77,8 +77,9 @@ def test_memory_unaware_backbone_gets_nothing_but_the_bank_is_kept(episodes, sma
     ctx = EpisodeContext("a")
     mw.reset(ctx)
     out = drive(mw, ep, ctx, options={"debug_memory": True})
-    assert not any(k.startswith("memory/") for k in inner.seen[-1])
-    assert inner.seen[-1] is not None and out[-1].info["memory"]["slots_used"] > 0
+    assert len(inner.seen) == len(ep) and all(set(seen) == set(ep.obs(0)) for seen in inner.seen)  # obs as sent
+    mem = out[-1].info["memory"]
+    assert mem["slots_used"] == min(mem["writes"], 32) and mem["writes"] >= 5   # the bank filled all the same
     assert out[-1].info["memory_state"]["mask"].sum() == out[-1].info["memory"]["slots_used"]
 
 

@@ -62,8 +62,11 @@ def test_reset_step_and_stage_info(pixel_env):
         assert set(info) >= {"stage", "num_stages", "stage_flags", "fail", "success", "stage_steps"}
         if terminated or truncated:
             break
-    assert truncated or terminated
-    assert t + 1 <= env.horizon
+    assert env.horizon == 30                         # the fixture's short horizon
+    if terminated:                                   # ends early only when done: every stage, or the fail predicate
+        assert (info["success"] or info["fail"]) and not truncated, info
+    else:                                            # otherwise truncated exactly at the horizon, not before
+        assert truncated and t + 1 == env.horizon, (t, info)
 
 
 def test_images_are_not_blank_and_views_differ(pixel_env):

@@ -28,10 +28,14 @@ def test_wilson_and_differences_match_hand_values():
     lo, hi = wilson(3, 3)
     assert (round(lo, 1), hi) == (43.9, 100.0)
     assert wilson(0, 4)[0] == 0.0
+    # Newcombe: d = 1 - 1/3; wilson(3, 3) = [43.85, 100], wilson(1, 3) = [6.15, 79.23] (in %), so
+    # lo = d - sqrt((1 - .4385)^2 + (.7923 - 1/3)^2) = -5.86 and hi = d + sqrt(0 + (1/3 - .0615)^2) = 93.85
     d, lo, hi = newcombe_diff(3, 3, 1, 3)
-    assert round(d, 1) == 66.7 and lo < d < hi and -100 <= lo and hi <= 100
+    assert (round(d, 2), round(lo, 2), round(hi, 2)) == (66.67, -5.86, 93.85)
+    # Welch: d = 83.33 - 100; se = sqrt(var([100, 100, 50]) / 3 + 0) = sqrt(833.33 / 3) = 16.667, df = 2,
+    # t(0.975, 2) = 4.3027, so the half-width is 71.71
     d, lo, hi = welch_diff([100, 100, 50], [100, 100, 100])
-    assert round(d, 2) == -16.67 and lo < d < hi
+    assert (round(d, 2), round(lo, 2), round(hi, 2)) == (-16.67, -88.38, 55.04)
 
 
 def test_summary_from_fixed_jsonl():
@@ -50,9 +54,10 @@ def test_summary_from_fixed_jsonl():
     assert round(three["__macro__"]["d_mc_csr"][0], 2) == 22.22
     assert round(three["__macro__"]["d_mz_csr"][0], 2) == 13.89
     assert s["memory_vs_zeroed"] == {"pairs": 6, "identical": 3}
-    # serving share of step = 0.4 s serving / (steps * 45 ms)
+    # serving share of step = serving time / step time: the six control episodes each spent 0.4 s serving and
+    # ran 100 + 100 + 80 + 100 + 90 + 110 = 580 steps of 40 ms env + 5 ms policy: 2.4 s / 26.1 s
     o = s["overall"]["control"]
-    assert 0 < o["serving_share_of_step"] < 1
+    assert o["steps"] == 580 and o["serving_share_of_step"] == pytest.approx(2.4 / 26.1, rel=1e-9)
 
 
 def test_report_files(tmp_path):
@@ -91,13 +96,13 @@ def test_merge_identical_duplicates_and_refuse_conflicts(tmp_path):
     with pytest.raises(MergeConflict, match=r"arm='memory' task='PickPlace' seed=100.*stages_completed"):
         load_records([a, b])
     res = subprocess.run([sys.executable, "-m", "dynamem.cli", "report", str(a), str(b), "-o", str(tmp_path / "r")],
-                         capture_output=True, text=True)
+                         check=False, capture_output=True, text=True)
     assert res.returncode == 2 and "conflicting results" in res.stderr
 
 
 def test_report_cli_on_fixed_run(tmp_path):
     res = subprocess.run([sys.executable, "-m", "dynamem.cli", "report", str(FIXED), "-o", str(tmp_path / "r")],
-                         capture_output=True, text=True)
+                         check=False, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "Three-arm comparison" in res.stdout
     assert (tmp_path / "r" / "report.md").exists()

@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from dynamem.sim_eval._robosuite import _IMPORT_NOISE
 
 from dynamem.cli import build_parser
-from dynamem.sim_eval._robosuite import _IMPORT_NOISE
 
 
 def test_verbs_are_registered_in_the_main_cli():
@@ -50,7 +50,7 @@ def test_sim_list_prints_the_tasks_and_no_robosuite_import_warnings():
     (private macro file, robosuite_models, mink IK) on either stream."""
     exe = Path(sys.executable).with_name("dynamem")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "dynamem.cli"]
-    proc = subprocess.run([*cmd, "sim", "list"], capture_output=True, text=True, timeout=300,
+    proc = subprocess.run([*cmd, "sim", "list"], check=False, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "LP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr
     names = [line.split()[0] for line in proc.stdout.splitlines() if line.strip()]
