@@ -1,9 +1,10 @@
 """BinFill: cubes that land in the bin are counted and taken out of view, the stages run in order, each fail
 condition fires (early press, wrong colour, one cube too many), and the expert succeeds by remembering."""
 
+import zlib
+
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.experts import ButtonPressSkill, WaypointExpert
 from dynamem.sim_eval.tasks import make_task
 from dynamem.sim_eval.tasks.base import TABLE_TOP
@@ -144,15 +145,35 @@ def test_expert_succeeds(env, seed):
     assert env.task.binned_red == 2
 
 
+def memoryless_cubes_before_press(first_obs, n: int) -> int:
+    """How many red cubes the memoryless expert bins before it presses, from its documented rule: it always bins
+    a first cube, then after each binned cube presses with probability 1/N (a generator seeded from the first
+    observation). Binning cube N + 1 fails the episode at once, so the count stops there."""
+    rng = np.random.default_rng(zlib.crc32(np.asarray(first_obs["privileged/button_pos"]).tobytes()))
+    k = 1
+    while k <= n and not rng.random() < 1.0 / n:
+        k += 1
+    return k
+
+
 def test_memoryless_expert_cannot_count(env):
-    """Without the count it presses after each cube with probability 1/N (N = 2 here). On these seeds it
-    presses after one cube (early press) or bins a third cube (one too many): both fail conditions, with the
-    same pick-and-drop motions that make the expert succeed."""
-    outcomes = []
-    for seed in (0, 1):
+    """Without the count it presses after each cube with probability 1/N (N = 2 here): it presses after too few
+    cubes (early press) or bins one too many (both fail conditions), or by luck after exactly N, with the same
+    pick-and-drop motions that make the expert succeed. The outcome follows from its draws on each seed; seeds run
+    until both fail conditions have been seen."""
+    seen = set()
+    for seed in range(12):
+        first, _ = env.reset(seed=seed)
+        n = parse_count(first["prompt"])
+        k = memoryless_cubes_before_press(first, n)
         _, info = run(env, env.make_expert(memoryless=True), seed)
-        outcomes.append((info["failed"], env.task.early_press, env.task.binned_red))
-    assert outcomes == [(True, False, 3), (True, True, 1)], outcomes
+        got = (info["failed"], env.task.early_press, env.task.binned_red)
+        assert got == (k != n, k < n, k), (seed, k, info)
+        assert info["success"] == (k == n)
+        seen.add("early" if k < n else "extra" if k > n else "exact")
+        if {"early", "extra"} <= seen:
+            break
+    assert {"early", "extra"} <= seen, seen
 
 
 def test_n_cubes_option_validated():

@@ -1,14 +1,16 @@
 """ReopenDrawer: the cabinet's drawers really slide, the stages run in order, opening another drawer fails, and the
 expert (with memory) succeeds where its memoryless version guesses."""
 
+import zlib
+
 import numpy as np
 import pytest
-
 from dynamem.sim_eval.experts import ButtonPressSkill, WaypointExpert
 from dynamem.sim_eval.tasks import make_task
 from dynamem.sim_eval.tasks.cabinet import CABINET, cabinet_xml
 from dynamem.sim_eval.tasks.reopen_drawer import (
     CLOSED_BELOW,
+    NUM_DRAWERS,
     OTHER_OPEN_FAIL,
     DrawerMove,
     ReopenDrawerExpert,
@@ -56,16 +58,20 @@ class Scripted(ReopenDrawerExpert):
 
 
 def test_layout_one_drawer_open_and_seeded(env):
+    """Every seed opens exactly one drawer, the task's target; over a few seeds each drawer is drawn."""
     targets = set()
-    for seed in range(6):
+    for seed in range(60):                  # P(some drawer never drawn in 60 seeds) = 3 (2/3)^60 ~ 1e-10
         obs, info = env.reset(seed=seed)
         q = obs["privileged/drawer_q"]
         k = env.task.target
+        assert k == int(np.argmax(q))       # the target is the drawer the simulator shows open
         targets.add(k)
         assert q[k] > 0.09 and np.all(np.delete(q, k) == 0.0)
         assert info["stage_names"][0] == f"close drawer {k}" and info["num_stages"] == 3
         assert "drawer" in obs["prompt"] and str(k) not in obs["prompt"]
-    assert targets == {0, 1, 2}
+        if targets == {0, 1, 2} and seed >= 5:
+            break
+    assert targets == {0, 1, 2}, targets
 
 
 def test_closed_drawers_look_identical(env):
@@ -106,15 +112,30 @@ def test_expert_succeeds(env, seed):
     assert info["success"], info
 
 
+def memoryless_guess(first_obs) -> int:
+    """The drawer the memoryless expert will re-open, from its documented rule: one uniform draw of a generator
+    seeded from the first observation."""
+    rng = np.random.default_rng(zlib.crc32(np.asarray(first_obs["privileged/button_pos"]).tobytes()))
+    return int(rng.integers(NUM_DRAWERS))
+
+
 def test_memoryless_expert_guesses(env):
-    """The memoryless expert closes and presses like the expert, then picks a drawer without memory: on seed 0
-    its guess is right, on seed 1 it opens a drawer that was never open (fail)."""
-    outcomes = []
-    for seed in (0, 1):
-        _, info = run(env, env.make_expert(memoryless=True), seed)
-        assert info["stage"] >= 2, info  # close + press never need memory
-        outcomes.append((info["success"], info["failed"]))
-    assert outcomes == [(True, False), (False, True)], outcomes
+    """The memoryless expert closes and presses like the expert, then picks a drawer without memory: it succeeds
+    exactly when its guess is the drawer the layout opened, and otherwise opens another drawer (fail). Seeds run
+    until both outcomes have been seen."""
+    seen = set()
+    for seed in range(12):                  # P(12 seeds all one outcome) = (1/3)^12 + (2/3)^12 ~ 0.008
+        first, _ = env.reset(seed=seed)
+        guess, target = memoryless_guess(first), env.task.target
+        obs, info = run(env, env.make_expert(memoryless=True), seed)
+        assert info["stage"] >= 2, info     # close + press never need memory
+        right = guess == target
+        assert (info["success"], info["failed"]) == (right, not right), (seed, guess, target, info)
+        assert int(np.argmax(obs["privileged/drawer_q"])) == guess          # it pulled the drawer it drew
+        seen.add(right)
+        if seen == {True, False}:
+            break
+    assert seen == {True, False}, seen
 
 
 def test_cabinet_xml_geometry():
