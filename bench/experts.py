@@ -3,7 +3,7 @@
     MUJOCO_GL=egl .venv/bin/python bench/experts.py                 # 50 seeds, all tasks, 1 process
     MUJOCO_GL=egl .venv/bin/python bench/experts.py --seeds 10 --tasks PutBackBlock --workers 2
 
-Prints two tables (expert, memoryless: TSR, CSR, mean steps, against the memoryless ceiling of TASKS.md)
+Prints two tables (expert, memoryless: TSR, CSR, mean steps, against the ceiling in docs/sim_eval.md)
 and a final JSON line. Runs without cameras: the experts read privileged state only, and pixels would cost
 ~30 ms per camera per step. Seeds are 0..N-1, the same for both variants, so the difference between the two
 tables is the memory and nothing else.
@@ -21,7 +21,7 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
-# memoryless ceilings from ../shared/TASKS.md (a reference printed next to the measured figures)
+# memoryless ceilings of the task table in docs/sim_eval.md (a reference printed next to the measured figures)
 CEILING = {"PutBackBlock": "25%", "PressButtonN": "~1/N", "BinFill": "low", "ReopenDrawer": "33%",
            "PickPlace": "~100%"}
 

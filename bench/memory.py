@@ -1,4 +1,4 @@
-"""DynaMem overheads (seed 000, §5.5), one JSON object on stdout.
+"""DynaMem overheads (DynaMem thesis, §5.5; docs/memory.md), one JSON object on stdout.
 
     .venv/bin/python bench/memory.py [--quick]
 

@@ -1,4 +1,4 @@
-"""dynamem.memory — DynaMem memory as server-side middleware (seed 000, ch. 4; MEMORY.md).
+"""dynamem.memory — DynaMem memory as server-side middleware (DynaMem thesis, ch. 4; docs/memory.md).
 
 Modules (flat):
 

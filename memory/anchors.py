@@ -1,4 +1,4 @@
-"""R5* anchor detection (seed 000, §4.3): when DynaMem writes to memory.
+"""R5* anchor detection (DynaMem thesis, §4.3; docs/memory.md): when DynaMem writes to memory.
 
 An anchor fires at the union of three causal, proprioception-only events, each debounced over ``debounce``
 frames:
@@ -26,7 +26,7 @@ per-step work in plain-Python float arithmetic (numpy on 8 scalars costs more in
 Feed it floats (``state.tolist()``); see ``bench/memory.py`` for the figure against a vectorised NumPy re-scan
 (:func:`rescan_anchors_numpy`, also the reference the tests compare against).
 
-Default thresholds are set for a Panda under OSC_POSE at 20 Hz (TASKS.md) and calibrated with
+Default thresholds are set for a Panda under OSC_POSE at 20 Hz (docs/sim_eval.md) and calibrated with
 ``bench/anchors.py`` on the sim_eval scripted experts: their P-controllers cruise at 10-20 mm per step and never
 halt between waypoints, but slow below ~8 mm per step when they arrive (grasp, place, press, pull), and button
 presses are reversals with a single slow frame. With a 2 mm/step "stop" threshold only 60% of stage boundaries had

@@ -5,15 +5,15 @@ A bank receives one candidate latent per anchor (``write(latent, step)``) and is
 token count; empty slots are masked. ``state()`` returns the bank's exact contents as numpy arrays — what the
 offline cache stores and what ``debug_memory`` replies carry, compared byte for byte.
 
-- :class:`AppendOnlyBank` — DynaMem (seed 000, §4.4): K=32 slots, append-only, the earliest entry dropped past
+- :class:`AppendOnlyBank` — DynaMem (thesis §4.4): K=32 slots, append-only, the earliest entry dropped past
   K, no merging. The default, and the only bank whose training-time contents are trivially the inference-time ones.
-- :class:`MultiBank` — DIM-WAM (seed 001, §III.C-D): K banks x N slots (8 x 12), Algorithm 1 update per bank,
+- :class:`MultiBank` — DIM-WAM (§III.C-D): K banks x N slots (8 x 12), Algorithm 1 update per bank,
   Algorithm 2 read (chronological flatten across banks; the bank-identity embedding and RoPE on time are token-space
   operations applied by :class:`~dynamem.memory.projector.MemoryProjector`).
 - :class:`TokenMergeBank` — MemoryVLA's consolidation rule: past capacity L, merge the most cosine-similar
   adjacent pair by their mean, keeping the earlier timestep.
-- :class:`SlotMemory` — seed 003 §3.2: ``M <- LayerNorm(M + alpha * x)`` with K=8 slots of D=512 and
-  attention weights ``alpha = softmax_k(<M_k, x> / sqrt(D))``.
+- :class:`SlotMemory` — the RoboMME BinFill study, §3.2: ``M <- LayerNorm(M + alpha * x)`` with K=8 slots
+  of D=512 and attention weights ``alpha = softmax_k(<M_k, x> / sqrt(D))``.
 
 All arithmetic is deterministic numpy on the same inputs in the same order, so the online and offline paths write
 identical bytes. Merge arithmetic runs in float64 and is stored as float32.
@@ -123,7 +123,7 @@ class MemoryBank(abc.ABC):
 
 # -------------------------------------------------------------------------------------------------------------
 class AppendOnlyBank(MemoryBank):
-    """K slots in write order; past K the earliest is dropped. Never merges (seed 000, §4.4)."""
+    """K slots in write order; past K the earliest is dropped. Never merges (DynaMem thesis, §4.4)."""
 
     kind = "dynamem"
 
@@ -184,7 +184,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 class MultiBank(MemoryBank):
-    """DIM-WAM multi-type historical event memory (seed 001, Algorithms 1 and 2), ``n_banks`` x ``n_slots``.
+    """DIM-WAM multi-type historical event memory (its Algorithms 1 and 2), ``n_banks`` x ``n_slots``.
 
     Per bank, one-indexed as in the paper: slot 1 is the initial-state anchor, slot N the latest event, slots
     2..N-1 compressed middle history. A candidate is the latent of one anchor; its time index is the anchor's
@@ -401,7 +401,7 @@ class TokenMergeBank(MemoryBank):
 
 # -------------------------------------------------------------------------------------------------------------
 class SlotMemory(MemoryBank):
-    """Seed 003 §3.2: ``M_{t+1} = LayerNorm(M_t + alpha * x_t)``, M (K, D), K=8, D=512.
+    """RoboMME BinFill study §3.2: ``M_{t+1} = LayerNorm(M_t + alpha * x_t)``, M (K, D), K=8, D=512.
 
     ``x_t`` is the written latent mapped to D by a fixed seeded projection of its 4x4-pooled features (the paper
     fuses CLIP/state/language features; here the frozen latent is the timestep representation). ``alpha`` is

@@ -1,4 +1,4 @@
-"""Frozen causal video encoders with the Cosmos-Tokenizer CV4x8x8 contract (seed 000, §4.2).
+"""Frozen causal video encoders with the Cosmos-Tokenizer CV4x8x8 contract (DynaMem thesis, §4.2).
 
 Contract (both encoders): input ``(1, 3, T, H, W)`` float in [-1, 1] with legal clip length ``T = 1 + 4k`` and
 ``H, W`` multiples of 8 -> output ``(1, 16, 1 + k, H/8, W/8)`` float32. Causal in time with stride 4: output
@@ -9,7 +9,7 @@ sees frame 0 alone). 256x256 input -> 16x32x32 per slice; 128x128 -> 16x16x16.
   deterministic weights from a fixed seed (no file to ship), fast on CPU.
 - :class:`CosmosTokenizerEncoder`: NVIDIA's ``encoder.jit`` loaded from a local path (the weights are under the
   NVIDIA Open Model License and cannot be fetched here). The tokenizer is bitwise reproducible only at batch size 1
-  after >= 3 warm-up calls per input shape (seed 000, A.3); this class does the warm-ups itself.
+  after >= 3 warm-up calls per input shape (DynaMem thesis, A.3); this class does the warm-ups itself.
 
 Batch size is always 1 here: memory writes happen per episode per anchor, and batch 1 is what makes the online
 writes and the offline cache run the same kernels.

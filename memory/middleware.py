@@ -1,4 +1,4 @@
-"""DynaMem: memory as a BasePolicy wrapping a BasePolicy (seed 000, §4.6).
+"""DynaMem: memory as a BasePolicy wrapping a BasePolicy (DynaMem thesis, §4.6; docs/memory.md).
 
 Per ``act``: run the R5* detector on proprioception, push the frame into the rolling buffer, at anchors (and only
 there) encode the 17-frame causal window and write the latent into the bank, attach the bank to the observation
@@ -15,7 +15,7 @@ Per-episode state (:class:`MemorySession`) lives in ``ctx.state["dynamem"]``: cr
 begin), freed by ``release(ctx)`` (end or eviction). The encoder and projector are shared, frozen, and used at
 batch size 1.
 
-Zeroing (seed 000, §4.5): ``MemoryConfig.zero_memory`` (server-wide) or ``ctx.request_options["zero_memory"]``
+Zeroing (thesis §4.5): ``MemoryConfig.zero_memory`` (server-wide) or ``ctx.request_options["zero_memory"]``
 (per request) attaches all-zero memory with an all-False mask; the detector, buffer and bank keep running, so the
 rest of the pipeline is unchanged and the switch can be flipped mid-episode.
 

@@ -1,4 +1,4 @@
-"""The memory projector (seed 000, §4.4): flattened latent -> one memory token per slot, output zero-initialised.
+"""The memory projector (thesis §4.4): flattened latent -> one memory token per slot, zero-initialised.
 
 ``tokens[s] = RoPE_t[s](W @ flatten(latent[s]) + b + bank_embed[bank[s]])`` for valid slots, exactly 0 for masked
 ones. ``W``, ``b`` and ``bank_embed`` start at zero, so an untrained projector emits all-zero tokens. Whether that
@@ -7,7 +7,7 @@ makes the whole injection a no-op depends on how the backbone reads them: a back
 ``tests/memory/test_projector.py`` with a small torch backbone, bit for bit); plain softmax attention over zero keys
 would still shift the attention weights, which is why empty and zeroed slots are also masked.
 
-The bank-identity embedding and RoPE on time are Algorithm 2's read-side operations for the multi-bank (seed 001);
+The bank-identity embedding and RoPE on time are Algorithm 2's read-side operations (DIM-WAM);
 for single banks ``bank_ids`` are all 0 and RoPE positions are the entries' steps. Rotating zero is zero, so both
 keep the no-op property.
 

@@ -1,4 +1,4 @@
-"""The sliding-window contract (seed 000, §4.2 and Fig. 4.3) — the basis of online = offline exactness.
+"""The sliding-window contract (thesis §4.2 and Fig. 4.3) — the basis of online = offline exactness.
 
 The latent of grid frame g is the LAST temporal slice of the encoder applied to the 17-frame causal window
 ending at g: frames ``g-16 .. g``, where frames before the episode start are the episode's first frame repeated.

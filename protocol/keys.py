@@ -1,4 +1,4 @@
-"""Key expressions (DESIGN.md).
+"""Key expressions (docs/design.md).
 
 Per server::
 

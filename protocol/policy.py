@@ -1,4 +1,4 @@
-"""The backbone contract every piece builds on (seed 000, ch. 3).
+"""The backbone contract every piece builds on (DynaMem thesis, ch. 3; docs/design.md).
 
 ``BasePolicy`` is implemented three ways: remotely by ``dynamem.client.PolicyClient``, locally by the server's
 adapters (one per backbone), and by wrappers (DynaMem memory, the chunk broker) that hold another BasePolicy

@@ -1,6 +1,6 @@
 """Zenoh session set-up shared by the server, the clients and the router.
 
-Defaults are the safe ones measured on this kind of machine (DESIGN.md): explicit endpoints, multicast
+Defaults are the safe ones (docs/design.md, security defaults): explicit endpoints, multicast
 scouting off (nothing is announced on the LAN), the server listening on loopback only, requesters in client
 mode (peer-mode requesters mesh with each other through gossip, which is pointless traffic for a thin client).
 A Zenoh JSON5 config file, if given, is loaded first (TLS certificates, user/password, ...); the explicit

@@ -80,7 +80,7 @@ def rotation_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
     """World-frame axis-angle that rotates ``current`` onto ``target`` (both (3, 3)).
 
     Rotation matrices, not quaternions: quaternion differences misbehave when the two quaternions have
-    opposite signs (TASKS.md).
+    opposite signs (robosuite's ``T.get_orientation_error`` does).
     """
     return matrix_to_axis_angle(target @ current.T)
 
@@ -106,7 +106,7 @@ class WaypointExpert(ScriptedExpert):
     Subclasses implement ``reset`` and ``act`` and call :meth:`move` / :meth:`reached`.
     """
 
-    pos_gain = 1.0 / 0.025  # action 1.0 at 2.5 cm error (the DESIGN.md figure that succeeded 20/20)
+    pos_gain = 1.0 / 0.025  # action 1.0 at 2.5 cm error (experts: 50/50 seeds, docs/sim_eval.md)
     rot_gain = 1.0 / 0.5 * 0.6
     # Large rotation commands on top of full-speed translation drive the Panda's redundant joints into odd
     # postures (joint 5/6 limits) from which OSC cannot recover; cap the rotation command.

@@ -3,7 +3,7 @@
 Output (``RUN/report/`` by default)::
 
     report.md        a table per task (every arm: episodes, CSR and TSR with 95% intervals, steps, rtt);
-                     with arms memory / zeroed / control the seed-000 three-arm table (Table 5.1 layout:
+                     with arms memory / zeroed / control the thesis's three-arm table (Table 5.1 layout:
                      control, memory, zeroed, Δ memory − control, Δ memory − zeroed), for CSR and TSR
     summary.json     the same numbers, machine-readable
     plots/<arm>.png  CSR and TSR per task with 95% interval whiskers
@@ -206,7 +206,7 @@ def build_summary(records: Sequence[Mapping], task_order: Sequence[str] = (),
     three = None
     identical = None
     if "memory" in cells and "zeroed" in cells:
-        # the seed-000 "is the memory used?" diagnostic at episode level: same seed, memory vs masked memory
+        # the thesis's "is the memory used?" diagnostic at episode level: same seed, memory vs masked memory
         mem = {(r["task"], r["seed"]): r for r in records if r["arm"] == "memory"}
         zer = {(r["task"], r["seed"]): r for r in records if r["arm"] == "zeroed"}
         pairs = sorted(set(mem) & set(zer))
@@ -278,7 +278,7 @@ def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: M
     three = summary.get("three_arm")
     if three:
         for metric in ("csr", "tsr"):
-            out += [f"## Three-arm comparison ({metric.upper()}, %; seed 000 Table 5.1 layout)", "",
+            out += [f"## Three-arm comparison ({metric.upper()}, %; DynaMem thesis Table 5.1 layout)", "",
                     "control = no-memory policy; zeroed = the memory policy with its memory masked per request. "
                     "Δ with 95% interval " + ("(Welch t)." if metric == "csr" else "(Newcombe)."), "",
                     "| task | control | memory | zeroed | Δ memory − control | Δ memory − zeroed |",

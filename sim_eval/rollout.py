@@ -1,6 +1,6 @@
 """One closed-loop episode in simulation through a remote policy: the thin client's loop.
 
-The four-line patch of DESIGN.md, inside a real robosuite episode::
+The four-line patch (docs/design.md), inside a real robosuite episode::
 
     client.begin(episode_id, task=task, seed=seed)     # server creates the episode session
     action = broker.step(obs)                           # PolicyClient behind ActionChunkBroker(replan)
@@ -28,7 +28,7 @@ __all__ = ["ARM_OPTIONS", "ArmSpec", "EpisodeRunner", "RolloutConfig", "write_vi
 
 log = logging.getLogger("dynamem.sim_eval")
 
-# Built-in arm names -> act request options (the seed-000 diagnostics; ``control`` is a different policy).
+# Built-in arm names -> act request options (the thesis's diagnostics; ``control`` is a different policy).
 ARM_OPTIONS: dict[str, dict] = {"memory": {}, "zeroed": {"zero_memory": True}}
 
 

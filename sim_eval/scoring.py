@@ -1,6 +1,6 @@
 """One scorer for every task: CSR / TSR from ordered stage predicates (RoboMemArena rule).
 
-Rule (TASKS.md): stages are checked strictly in order, each from the moment the previous one completed.
+Rule (docs/sim_eval.md): stages are checked strictly in order, each from when the previous one completed.
 Concretely, stage ``k`` completes at the first step ``t`` at which its predicate holds and ``t`` is *later*
 than the completion step of stage ``k - 1`` (stage 0 may complete at any step). A predicate that held
 before its turn does not count. An episode ends at the first step where either every stage is complete

@@ -42,9 +42,10 @@ How to write a task
      observation as ``privileged/<key>``.
    - ``make_expert(memoryless=False)`` (classmethod) — a ``sim_eval.experts.ScriptedExpert`` that acts
      from the observation dict only (``expert.reset()``; ``expert.act(obs) -> (7,) float32``), reading
-     ``observation/state``, ``prompt`` and ``privileged/*`` — never the simulator, because a later stage runs
-     experts on the policy server. ``memoryless=True`` is the same expert with its memory removed. Reusable
-     pieces: ``WaypointExpert.move`` (P-control, gripper down, yaw), ``PickPlaceSkill``, ``ButtonPressSkill``.
+     ``observation/state``, ``prompt`` and ``privileged/*`` — never the simulator, because the ``scripted``
+     backbones run experts on the policy server. ``memoryless=True`` is the same expert with its memory
+     removed. Reusable pieces: ``WaypointExpert.move`` (P-control, gripper down, yaw), ``PickPlaceSkill``,
+     ``ButtonPressSkill``.
    - class attributes: ``default_horizon``; ``agentview_pos`` / ``agentview_target`` (camera pose).
 
 3. Use it through :func:`make_task` (``make_task("PutBackBlock", image_size=64, cameras=("agentview",))``),

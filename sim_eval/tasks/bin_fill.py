@@ -17,7 +17,7 @@ number binned is that minus the red cubes still on the table. Its memoryless ver
 cube it presses with probability 1/N (the rule of PressButtonN's memoryless expert), which succeeds with
 probability ((N-1)/N)^(N-1)/N: 25 / 15 / 11% for N = 2 / 3 / 4, ~17% on average. (The red cubes left on the
 table are a weak cue, since their starting number is N + 1 or N + 2; a memoryless policy that reasoned about it
-could do better than 17%, not reliably: TASKS.md calls the ceiling "low".)
+could do better than 17%, not reliably: docs/sim_eval.md calls the ceiling "low".)
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The factories import robosuite inside the function; :class:`PressCounter` (the R
 Python and is unit-tested on its own. (Importing this module still imports the ``tasks`` package, which
 registers every task and therefore needs robosuite.)
 
-Spring button (TASKS.md): a fixed housing with a cap on a vertical slide joint. The joint has a spring
+Spring button (docs/sim_eval.md): a fixed housing with a cap on a vertical slide joint. The joint has a spring
 (``stiffness``, ``springref=0``) and damping, so the cap returns by itself when released. The joint range is
 [-12 mm, 0]; a press counts when the joint goes below ``PRESS_BELOW`` (-5 mm) and the button re-arms when it
 comes back above ``REARM_ABOVE`` (-1 mm). With a 20 g cap and 400 N/m the gravity sag is 0.5 mm, well

@@ -11,7 +11,7 @@ Once the drawer is closed all three drawers look the same (the closed fronts til
 one that was open), so from the button press on only a memory of the first frames tells which drawer to open.
 The expert remembers which drawer it found open. Its memoryless version is the same expert without that
 memory: at the re-open step it picks one of the three drawers uniformly, so it succeeds one time in three
-(the memoryless ceiling of TASKS.md, 33%).
+(the memoryless ceiling in docs/sim_eval.md, 33%).
 """
 
 from __future__ import annotations
