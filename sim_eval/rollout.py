@@ -1,6 +1,6 @@
 """One closed-loop episode in simulation through a remote policy: the thin client's loop.
 
-The four-line patch of DESIGN.md, inside a real robosuite episode::
+The four-line patch (docs/design.md), inside a real robosuite episode::
 
     broker.begin(episode_id, task=task, seed=seed)     # server creates the episode session
     action = broker.step(obs)                           # PolicyClient behind ActionChunkBroker(replan)
@@ -29,7 +29,7 @@ __all__ = ["ARM_OPTIONS", "ArmSpec", "EpisodeRunner", "RolloutConfig", "write_vi
 
 log = logging.getLogger("dynamem.sim_eval")
 
-# Built-in arm names -> act request options (the seed-000 diagnostics; ``control`` is a different policy).
+# Built-in arm names -> act request options (the thesis's diagnostics; ``control`` is a different policy).
 ARM_OPTIONS: dict[str, dict] = {"memory": {}, "zeroed": {"zero_memory": True}}
 
 
@@ -109,10 +109,6 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> Path:
     return path
 
 
-def _quiet_robosuite() -> None:
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-
-
 class _Stat:
     __slots__ = ("n", "s", "vals")
 
@@ -144,9 +140,8 @@ class EpisodeRunner:
 
     def env(self, task: str):
         if task not in self._envs:
-            from dynamem.sim_eval.tasks import make_task
+            from dynamem.sim_eval.tasks import make_task  # imports robosuite quietly
 
-            _quiet_robosuite()
             c = self.config
             self._envs[task] = make_task(task, image_size=c.image_size, cameras=tuple(c.cameras),
                                          horizon=c.horizon_of(task), privileged=True,
