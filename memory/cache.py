@@ -12,6 +12,10 @@ Episode files (robomimic-style, as ``dynamem collect`` writes them; keys nest on
     data/demo_<i>/obs/observation/state        (T, 8) float32
     data/demo_<i>/obs/observation/prev_action  (T, 7) float32   (if absent: actions shifted by one, zeros at 0)
     data/demo_<i>/actions                      (T, 7) float32
+    data/demo_<i>                              attrs: complete = True (written last)
+
+:class:`DemoFile` is the one reader of which demos such a file holds and in which order; the offline cache, the
+``replay`` backbone and sim_eval's ``DemoReader`` all list demos through it, so "demo 3" is the same demo to each.
 
 Cache file layout (HDF5; no pickle)::
 
@@ -28,12 +32,14 @@ Cache file layout (HDF5; no pickle)::
 
 from __future__ import annotations
 
+import json
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Self
 
 import numpy as np
-from dynamem.protocol.bank_state import diff_bank_states
 
 from .anchors import anchors_for_episode
 from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
@@ -42,10 +48,14 @@ from .window import SlidingWindowEncoder, episode_window
 
 __all__ = [
     "CACHE_FORMAT",
+    "DemoFile",
     "EpisodeCache",
     "RecordedEpisode",
     "build_cache_file",
     "build_episode_cache",
+    "cache_encoder",
+    "config_from_meta",
+    "demo_order",
     "diff_states",
     "read_cache",
     "read_episodes",
@@ -83,39 +93,121 @@ class RecordedEpisode:
         return {IMAGE_KEY: self.frames[t], STATE_KEY: self.states[t], PREV_ACTION_KEY: self.prev_actions[t]}
 
 
-def _demo_index(name: str) -> tuple[int, str]:
-    m = re.search(r"(\d+)$", name)
-    return (int(m.group(1)) if m else -1, name)
+_DEMO_NAME = re.compile(r"demo_(\d+)")
 
 
-def read_episodes(path: str, episodes: list[int] | None = None, config: MemoryConfig | None = None
-                  ) -> Iterator[RecordedEpisode]:
-    """Yield the demos of a robomimic-style file in demo order (``episodes``: positions in that order)."""
-    h5py = _need_h5py()
-    c = config or MemoryConfig()
-    with h5py.File(path, "r") as f:
-        if "data" not in f:
+def demo_order(name: str) -> tuple[int, str]:
+    """Sort key of demo names: by the number after ``demo_`` (``demo_2`` before ``demo_10``)."""
+    m = _DEMO_NAME.fullmatch(name)
+    return (int(m.group(1)) if m else 1 << 62, name)
+
+
+class DemoFile:
+    """The demos of an episode file: the one rule for which demos count and in which order they come.
+
+    - A demo is a group ``data/demo_<n>``; other members of ``data/`` are not demos.
+    - Only complete demos count: those whose ``complete`` attribute is true. ``dynamem collect`` writes that
+      attribute last, so a demo it was appending when it was killed is skipped (:attr:`skipped`) until a resumed
+      collect finishes it. A file written by another tool needs ``complete = True`` on each demo.
+    - Order: by ``n``. A position ("episode 3", ``--episodes 3``, ``options={"demo": "3"}``) indexes
+      :attr:`names`, so it means the same demo to every reader.
+
+    Opens the file read-only until :meth:`close` (or the end of a ``with`` block). Needs h5py; no robosuite.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._f = _need_h5py().File(self.path, "r")
+        if "data" not in self._f:
+            self._f.close()
             raise ValueError(f"{path} is not an episode file: no 'data' group (robomimic layout "
-                             "data/demo_i/obs/<key>)")
-        names = sorted(f["data"].keys(), key=_demo_index)
-        picks = range(len(names)) if episodes is None else episodes
-        for i in picks:
-            if not 0 <= i < len(names):
-                raise IndexError(f"episode {i} not in {path} (it has {len(names)})")
-            g = f["data"][names[i]]
-            obs = g["obs"]
-            for k in (c.image_key, c.state_key):
-                if k not in obs:
-                    raise ValueError(f"{path}:{names[i]} has no obs/{k}")
-            frames = obs[c.image_key][()]
-            states = obs[c.state_key][()].astype(np.float32, copy=False)
-            if c.prev_action_key in obs:
-                prev = obs[c.prev_action_key][()].astype(np.float32, copy=False)
-            else:
-                acts = g["actions"][()].astype(np.float32)
-                prev = np.concatenate([np.zeros_like(acts[:1]), acts[:-1]])
-            stage = np.asarray(g.attrs["stage_steps"]) if "stage_steps" in g.attrs else None
-            yield RecordedEpisode(names[i], frames, states, prev, stage)
+                             "data/demo_<n>/obs/<key>; write one with `dynamem collect`)")
+        self.data = self._f["data"]
+        demos = sorted((n for n in self.data if _DEMO_NAME.fullmatch(n)), key=demo_order)
+        complete = {n: bool(self.data[n].attrs.get("complete", False)) for n in demos}
+        self.names: list[str] = [n for n in demos if complete[n]]
+        self.skipped: list[str] = [n for n in demos if not complete[n]]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def name(self, demo: int | str) -> str:
+        """The name of a demo given by position in :attr:`names` or by name; IndexError/KeyError if none."""
+        if isinstance(demo, str):
+            if demo not in self.names:
+                why = " (incomplete: no 'complete' attribute)" if demo in self.skipped else ""
+                raise KeyError(f"{self.path} has no complete demo {demo!r}{why}; complete demos: "
+                               f"{self.names[:5]}{'...' if len(self.names) > 5 else ''}")
+            return demo
+        if not 0 <= demo < len(self.names):
+            raise IndexError(f"episode {demo} not in {self.path} (it has {len(self.names)} complete demo(s))")
+        return self.names[demo]
+
+    def group(self, demo: int | str):
+        """The h5py group of a demo (by position or name)."""
+        return self.data[self.name(demo)]
+
+    @property
+    def env_args(self) -> dict[str, Any] | None:
+        """``data.attrs["env_args"]`` parsed (``env_name``, ``env_kwargs``), or None when absent or not JSON."""
+        raw = _attr_str(self.data.attrs, ("env_args",))
+        try:
+            out = json.loads(raw) if raw else None
+        except ValueError:
+            return None
+        return out if isinstance(out, dict) else None
+
+    @property
+    def task(self) -> str | None:
+        """The file's task: ``data.attrs["task"]`` (or ``env_name``/``env``), else ``env_args["env_name"]``."""
+        return _attr_str(self.data.attrs, ("task", "env_name", "env")) or (self.env_args or {}).get("env_name")
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _attr_str(attrs: Mapping[str, Any], keys: tuple[str, ...]) -> str | None:
+    for k in keys:
+        if k in attrs:
+            v = attrs[k]
+            return v.decode() if isinstance(v, bytes) else str(v)
+    return None
+
+
+def read_episodes(path: str | Path, episodes: list[int] | None = None, config: MemoryConfig | None = None
+                  ) -> Iterator[RecordedEpisode]:
+    """Yield the complete demos of an episode file in :class:`DemoFile` order (``episodes``: positions in it)."""
+    c = config or MemoryConfig()
+    with DemoFile(path) as f:
+        if not f.names and f.skipped:
+            raise ValueError(f"{path}: none of its {len(f.skipped)} demo(s) is complete (the 'complete' attribute "
+                             "`dynamem collect` writes last is missing); resume the collect, or set "
+                             "attrs['complete'] = True on demos written by another tool")
+        for i in range(len(f)) if episodes is None else episodes:
+            yield _recorded_episode(f, f.name(i), c)
+
+
+def _recorded_episode(f: DemoFile, name: str, c: MemoryConfig) -> RecordedEpisode:
+    g = f.data[name]
+    obs = g["obs"]
+    for k in (c.image_key, c.state_key):
+        if k not in obs:
+            raise ValueError(f"{f.path}:{name} has no obs/{k}")
+    frames = obs[c.image_key][()]
+    states = obs[c.state_key][()].astype(np.float32, copy=False)
+    if c.prev_action_key in obs:
+        prev = obs[c.prev_action_key][()].astype(np.float32, copy=False)
+    else:
+        acts = g["actions"][()].astype(np.float32)
+        prev = np.concatenate([np.zeros_like(acts[:1]), acts[:-1]])
+    stage = np.asarray(g.attrs["stage_steps"]) if "stage_steps" in g.attrs else None
+    return RecordedEpisode(name, frames, states, prev, stage)
 
 
 @dataclass
@@ -198,16 +290,21 @@ def _build_env() -> str:
                        "processor": platform.processor()})
 
 
-def read_cache(path: str) -> tuple[dict, list[EpisodeCache]]:
-    """-> (file attrs, episodes in file order)."""
+def read_cache(path: str | Path, names: list[str] | None = None) -> tuple[dict, list[EpisodeCache]]:
+    """-> (file attrs, episodes in demo order). ``names``: read only these episodes (KeyError if one is absent)."""
     h5py = _need_h5py()
     with h5py.File(path, "r") as f:
         if f.attrs.get("format") != CACHE_FORMAT:
             raise ValueError(f"{path} is not a DynaMem memory cache (format {f.attrs.get('format')!r}); build one "
                              "with `dynamem memory cache EPISODES.h5 -o CACHE.h5`")
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        have = sorted(f["episodes"].keys(), key=demo_order)
+        missing = [n for n in names or () if n not in have]
+        if missing:
+            raise KeyError(f"{path} holds no cache of episode(s) {missing}; it has {have[:8]}"
+                           f"{'...' if len(have) > 8 else ''} (build it from the same episode file)")
         out = []
-        for name in sorted(f["episodes"].keys(), key=_demo_index):
+        for name in have if names is None else names:
             g = f["episodes"][name]
             out.append(EpisodeCache(
                 name=name, **{k: g[k][()] for k in ("anchor", "version", "write_steps", "latents", "events",
@@ -221,7 +318,7 @@ def build_cache_file(episodes_path: str, out_path: str, config: MemoryConfig,
                      encoder: SlidingWindowEncoder | None = None, episodes: list[int] | None = None,
                      log=None) -> list[EpisodeCache]:
     if encoder is None:
-        encoder = SlidingWindowEncoder(config.encoder.build(), config.window, config.encoder.threads)
+        encoder = cache_encoder(config)
     caches = []
     for ep in read_episodes(episodes_path, episodes, config):
         c = build_episode_cache(ep, config, encoder)
@@ -232,11 +329,39 @@ def build_cache_file(episodes_path: str, out_path: str, config: MemoryConfig,
     return caches
 
 
-def diff_states(online: dict, cached: dict) -> list[str]:
-    """Byte-for-byte comparison of two bank states; [] when equal, else what differs."""
-    return diff_bank_states(online, cached, ("online", "cache"))
+def diff_states(online: Mapping[str, Any], cached: Mapping[str, Any], names: tuple[str, str] = ("online", "cache"),
+                ignore: tuple[str, ...] = ("step",)) -> list[str]:
+    """Byte-for-byte comparison of two bank states (``info["memory_state"]`` with ``debug_memory``, or
+    :meth:`EpisodeCache.state_at`): [] when every array equals the other's in dtype, shape and bytes, else one
+    line per difference, naming the two sides by ``names``. Keys in ``ignore`` are not compared."""
+    na, nb = names
+    out = []
+    ka, kb = set(online) - set(ignore), set(cached) - set(ignore)
+    if ka != kb:
+        out.append(f"keys differ: {na} {sorted(ka)} vs {nb} {sorted(kb)}")
+    for k in sorted(ka & kb):
+        x, y = np.asarray(online[k]), np.asarray(cached[k])
+        if x.dtype != y.dtype or x.shape != y.shape:
+            out.append(f"{k}: {na} {x.dtype}{x.shape} vs {nb} {y.dtype}{y.shape}")
+        else:
+            bx = np.ascontiguousarray(x).view(np.uint8).reshape(x.size, -1)
+            by = np.ascontiguousarray(y).view(np.uint8).reshape(y.size, -1)
+            n = int((bx != by).any(axis=1).sum())  # elements whose bytes differ (NaN payloads included)
+            if n:
+                out.append(f"{k}: {n} element(s) differ")
+    return out
+
+
+def cache_encoder(config: MemoryConfig) -> SlidingWindowEncoder:
+    """A fresh encoder of ``config`` as the cache runs it (batch size 1, ``config.encoder.threads`` threads)."""
+    return SlidingWindowEncoder(config.encoder.build(), config.window, config.encoder.threads)
 
 
 def config_from_cache(attrs: dict) -> MemoryConfig:
     return MemoryConfig.from_json(attrs["config"])
+
+
+def config_from_meta(memory: Mapping[str, Any]) -> MemoryConfig:
+    """The MemoryConfig a server's DynaMem runs, from the ``memory`` table of its meta (``describe()``)."""
+    return MemoryConfig.from_dict({k: v for k, v in memory.items() if k not in ("mode", "encoder_fingerprint")})
 

@@ -8,7 +8,9 @@
             demo.actions                     # (T, 7) float32
             demo.attrs["instruction"], demo.stage_steps
 
-Only demos marked ``complete`` are listed: a demo being appended when a collect was killed is invisible.
+Which demos a file holds, and in which order, is :class:`dynamem.memory.cache.DemoFile`'s rule, shared with
+the offline memory cache and the ``replay`` backbone: complete demos only (a demo being appended when a collect
+was killed is invisible), ordered by the number in ``demo_<n>``; ``r[3]`` is the same demo to all three.
 Needs h5py (the ``sim`` extra); no robosuite.
 """
 
@@ -21,6 +23,7 @@ from pathlib import Path
 from typing import Any, Self
 
 import numpy as np
+from dynamem.memory.cache import DemoFile
 
 __all__ = ["Demo", "DemoReader", "read_demos"]
 
@@ -70,30 +73,34 @@ def _attr(v):
 
 
 class DemoReader:
+    """A demo file written by ``dynamem collect``, read as :class:`Demo` arrays (positions and names as
+    :class:`~dynamem.memory.cache.DemoFile` lists them). ``obs_keys``: read only these observation keys."""
+
     def __init__(self, path: str | Path, obs_keys: list[str] | None = None):
-        try:
-            import h5py
-        except ImportError as exc:  # pragma: no cover
-            raise ImportError("reading demos needs h5py: pip install 'dynamem[sim]'") from exc
-        self.path = Path(path)
-        self._f = h5py.File(self.path, "r")
+        self._file = DemoFile(path)
+        self.path = self._file.path
         self.obs_keys = obs_keys
-        data = self._f["data"]
-        env_args = json.loads(data.attrs["env_args"])
+        data = self._file.data
+        env_args = self._file.env_args
+        if env_args is None or "env_name" not in env_args:
+            self._file.close()
+            raise ValueError(f"{self.path}: data.attrs['env_args'] (JSON with env_name, env_kwargs) is missing; "
+                             "demo files come from `dynamem collect`")
         self.env_name: str = env_args["env_name"]
-        self.env_kwargs: dict[str, Any] = env_args["env_kwargs"]
+        self.env_kwargs: dict[str, Any] = env_args.get("env_kwargs", {})
         self.failed_seeds = [int(s) for s in data.attrs.get("failed_seeds", [])]
-        names = [n for n, g in data.items() if g.attrs.get("complete", False)]
-        self.names = sorted(names, key=lambda n: int(n.split("_")[-1]))
+        self.names: list[str] = self._file.names
 
     def __len__(self) -> int:
         return len(self.names)
 
+    def length(self, i: int | str) -> int:
+        """The number of steps of a demo, without reading its arrays."""
+        return int(self._file.group(i)["actions"].shape[0])
+
     def __getitem__(self, i: int | str) -> Demo:
-        name = self.names[i] if isinstance(i, int) else i
-        if name not in self.names:
-            raise KeyError(f"{self.path} has no complete demo {name!r}; complete demos: {self.names[:5]}...")
-        g = self._f["data"][name]
+        name = self._file.name(i)
+        g = self._file.data[name]
         obs: dict[str, np.ndarray] = {}
 
         def visit(path, node):
@@ -112,7 +119,7 @@ class DemoReader:
             yield self[n]
 
     def close(self) -> None:
-        self._f.close()
+        self._file.close()
 
     def __enter__(self) -> Self:
         return self

@@ -3,29 +3,32 @@
 Factories take keyword arguments (from ``--arg key=value`` flags or the ``[backbone]`` table of a config file)
 and return a :class:`~dynamem.protocol.BasePolicy`. Backbone modules are imported lazily, so a server that
 hosts the numpy built-in never imports torch, openpi or robosuite.
+
+- ``builtin``, ``noop`` (builtin.py): numpy, CPU; ``mlp`` (torch_mlp.py): torch
+- ``scripted``, ``scripted-memoryless`` (scripted.py): sim_eval's scripted experts (robosuite, at first episode)
+- ``replay`` (replay.py): the recorded actions of a demo file (h5py)
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
 from dynamem.protocol import BasePolicy
 
-__all__ = ["register_backbone", "make_backbone", "available_backbones"]
+__all__ = ["available_backbones", "make_backbone", "register_backbone"]
 
 _FACTORIES: dict[str, Callable[..., BasePolicy]] = {}
 
-# name -> module that registers it when imported, or "module:factory" for backbones defined in packages that
-# must not import the server (sim_eval's scripted experts): the server reaches them by name only.
+# name -> the module that registers it when imported
 _LAZY: dict[str, str] = {
     "builtin": "dynamem.server.adapters.builtin",
     "noop": "dynamem.server.adapters.builtin",
     "mlp": "dynamem.server.adapters.torch_mlp",
-    "scripted": "dynamem.sim_eval.backbones:make_scripted",
-    "scripted-memoryless": "dynamem.sim_eval.backbones:make_scripted_memoryless",
-    "replay": "dynamem.sim_eval.backbones:make_replay",
+    "scripted": "dynamem.server.adapters.scripted",
+    "scripted-memoryless": "dynamem.server.adapters.scripted",
+    "replay": "dynamem.server.adapters.replay",
 }
 
 
@@ -42,7 +45,7 @@ def register_backbone(name: str, module: str | None = None):
 
 
 def lazy_backbone(name: str, module: str) -> None:
-    """Name a backbone by ``"module"`` (registers itself on import) or ``"module:factory"``."""
+    """Name a backbone by the module that registers it (with :func:`register_backbone`) when imported."""
     _LAZY.setdefault(name, module)
 
 
@@ -52,14 +55,12 @@ def available_backbones() -> list[str]:
 
 def make_backbone(name: str, **kwargs) -> BasePolicy:
     if name not in _FACTORIES and name in _LAZY:
-        module, _, attr = _LAZY[name].partition(":")
+        module = _LAZY[name]
         try:
-            mod = importlib.import_module(module)
+            importlib.import_module(module)
         except ImportError as exc:
             raise ValueError(f"backbone {name!r} needs {module} which failed to import ({exc}); install the "
                              "extra it needs, e.g. pip install 'dynamem[sim]'") from None
-        if attr:
-            _FACTORIES[name] = getattr(mod, attr)
     if name not in _FACTORIES:
         close = difflib.get_close_matches(name, available_backbones(), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""

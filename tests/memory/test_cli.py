@@ -74,11 +74,16 @@ def test_memory_config_file_and_toml_table(tmp_path):
 
 
 def test_cache_verb_takes_the_servers_meta_config(episode_file, tmp_path):
-    """sim_eval's replay builds its cache from the server's meta.memory (minus mode and fingerprint)."""
+    """A server's meta.memory (minus mode and fingerprint) is its MemoryConfig: sim_eval's replay builds its cache
+    from it in process (config_from_meta), a user passes it to the verb as --memory-config; both match the
+    server's config and encoder."""
+    from dynamem.memory.cache import cache_encoder, config_from_meta
     from dynamem.memory.config import EncoderConfig, MemoryConfig
 
     cfg = MemoryConfig(bank=MultiBankConfig(n_banks=2, n_slots=4), encoder=EncoderConfig(width=16))
     meta = DynaMem(RecordingBackbone(None), cfg).describe()["memory"]
+    assert config_from_meta(meta) == cfg
+    assert cache_encoder(config_from_meta(meta)).fingerprint == meta["encoder_fingerprint"]
     f = tmp_path / "meta.json"
     f.write_text(json.dumps({k: v for k, v in meta.items() if k not in ("mode", "encoder_fingerprint")}))
     run_cli("memory", "cache", episode_file, "-o", str(tmp_path / "c.h5"), "--memory-config", str(f), "--quiet",
@@ -86,3 +91,21 @@ def test_cache_verb_takes_the_servers_meta_config(episode_file, tmp_path):
     attrs, _ = read_cache(str(tmp_path / "c.h5"))
     assert MemoryConfig.from_json(attrs["config"]) == cfg
     assert attrs["encoder"] == meta["encoder_fingerprint"]
+
+
+def test_cache_verb_refuses_a_file_without_complete_demos(episode_file, tmp_path):
+    """Every demo lacks the 'complete' attribute (a file from another tool, or a collect killed mid-append):
+    the verb says what to fix instead of caching nothing or the half-written demo."""
+    import shutil
+
+    import h5py
+
+    f = tmp_path / "incomplete.h5"
+    shutil.copy(episode_file, f)
+    with h5py.File(f, "a") as h:
+        for g in h["data"].values():
+            del g.attrs["complete"]
+    p = subprocess.run([sys.executable, "-m", "dynamem.memory.cli", "memory", "cache", str(f), "-o",
+                        str(tmp_path / "c.h5")], capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0 and "none of its 2 demo(s) is complete" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "c.h5").exists()

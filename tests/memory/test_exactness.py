@@ -60,3 +60,21 @@ def test_diff_states_catches_a_one_bit_change(episode_file, tmp_path):
     t = {k: v.copy() for k, v in s.items()}
     t["latents"].view(np.uint32)[0, 0, 0, 0] ^= 1
     assert diff_states(s, s) == [] and diff_states(t, s) == ["latents: 1 element(s) differ"]
+
+
+def test_diff_states_equal_states_and_each_kind_of_difference():
+    s = {"latents": np.zeros((2, 3), np.float32), "mask": np.array([True, False]), "step": 4}
+    assert diff_states(s, {**s, "step": 9}) == []                          # "step" is not bank content
+    t = {**s, "latents": s["latents"].copy()}
+    t["latents"][1, 2] = np.float32(-0.0)  # equal as a float, different as bytes
+    assert diff_states(t, s) == ["latents: 1 element(s) differ"]
+    assert diff_states({**s, "mask": np.array([True, True])}, s) == ["mask: 1 element(s) differ"]
+    assert diff_states({**s, "latents": np.zeros((2, 3))}, s) == [
+        "latents: online float64(2, 3) vs cache float32(2, 3)"]
+    assert diff_states({"mask": s["mask"]}, s, ("server", "cache")) == [
+        "keys differ: server ['mask'] vs cache ['latents', 'mask']"]
+    nan = np.float32(np.nan)
+    q = {"latents": np.array([nan], np.float32)}
+    other_nan = {"latents": np.array([nan], np.float32).view(np.uint32) ^ np.uint32(1)}
+    assert diff_states(q, {"latents": other_nan["latents"].view(np.float32)}) == ["latents: 1 element(s) differ"]
+    assert diff_states(q, {"latents": q["latents"].copy()}) == []          # the same NaN bytes are equal

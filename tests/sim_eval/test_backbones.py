@@ -1,4 +1,5 @@
-"""The built-in sim backbones behind the BasePolicy contract (in process; the served path is in test_eval)."""
+"""The scripted-expert backbones (server/adapters/scripted.py) behind the BasePolicy contract, in process; the
+served path is in test_eval, the import rules in tests/test_imports.py."""
 
 from __future__ import annotations
 
@@ -8,33 +9,26 @@ import sys
 import numpy as np
 import pytest
 from dynamem.protocol import BadRequest, EpisodeContext
-from dynamem.sim_eval.backbones import (
-    PRIVILEGED_MARKER,
-    make_scripted,
-    make_scripted_memoryless,
-    wants_privileged,
-)
+from dynamem.server.adapters.scripted import make_scripted, make_scripted_memoryless
+from dynamem.sim_eval.backbones import PRIVILEGED_MARKER, wants_privileged
 
 tasks = pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 
 
-def test_registry_names_reach_the_factories_without_server_importing_sim_eval():
+def test_registry_names_reach_the_scripted_backbones():
     code = ("import sys, dynamem.server, dynamem.server.adapters as a; "
             "assert 'dynamem.sim_eval' not in sys.modules; "
-            "p = a.make_backbone('scripted'); "
-            "assert type(p).__module__ == 'dynamem.sim_eval.backbones'; "
-            "print(p.spec.chunk_len, a.make_backbone('scripted-memoryless').memoryless)")
+            "p = a.make_backbone('scripted', task='PickPlace'); "
+            "assert type(p).__module__ == 'dynamem.server.adapters.scripted'; "
+            "print(p.spec.chunk_len, p.default_task, a.make_backbone('scripted-memoryless').memoryless)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["1", "True"]
+    assert out.stdout.split() == ["1", "PickPlace", "True"]
 
 
-def test_sim_eval_eval_modules_do_not_import_the_server():
-    code = ("import sys; import dynamem.sim_eval.evaluate, dynamem.sim_eval.report, dynamem.sim_eval.replay, "
-            "dynamem.sim_eval.eval_cli, dynamem.sim_eval.backbones; "
-            "bad = [m for m in sys.modules if m.startswith('dynamem.server')]; assert not bad, bad")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr[-2000:]
+def test_an_unknown_task_argument_fails_at_start_up():
+    with pytest.raises(BadRequest, match="does not exist"):
+        make_scripted(task="NoSuchTask")
 
 
 def test_spec_declares_privileged_keys():
