@@ -93,37 +93,37 @@ class RecordedEpisode:
         return {IMAGE_KEY: self.frames[t], STATE_KEY: self.states[t], PREV_ACTION_KEY: self.prev_actions[t]}
 
 
-_DEMO_NAME = re.compile(r"demo_(\d+)")
-
-
 def demo_order(name: str) -> tuple[int, str]:
-    """Sort key of demo names: by the number after ``demo_`` (``demo_2`` before ``demo_10``)."""
-    m = _DEMO_NAME.fullmatch(name)
-    return (int(m.group(1)) if m else 1 << 62, name)
+    """Sort key of demo names: by the number the name ends with (``demo_2`` before ``demo_10``); a name without
+    one (a part file's single ``data/demo``) comes first; ties by name."""
+    m = re.search(r"(\d+)$", name)
+    return (int(m.group(1)) if m else -1, name)
 
 
 class DemoFile:
     """The demos of an episode file: the one rule for which demos count and in which order they come.
 
-    - A demo is a group ``data/demo_<n>``; other members of ``data/`` are not demos.
+    - A demo is a group in ``data/`` (``data/demo_<n>``; a collect part file holds one, ``data/demo``).
     - Only complete demos count: those whose ``complete`` attribute is true. ``dynamem collect`` writes that
       attribute last, so a demo it was appending when it was killed is skipped (:attr:`skipped`) until a resumed
       collect finishes it. A file written by another tool needs ``complete = True`` on each demo.
-    - Order: by ``n``. A position ("episode 3", ``--episodes 3``, ``options={"demo": "3"}``) indexes
-      :attr:`names`, so it means the same demo to every reader.
+    - Order: by the number the name ends with (:func:`demo_order`: ``demo_2`` before ``demo_10``). A position
+      ("episode 3", ``--episodes 3``, ``options={"demo": "3"}``) indexes :attr:`names`, so it means the same
+      demo to every reader.
 
     Opens the file read-only until :meth:`close` (or the end of a ``with`` block). Needs h5py; no robosuite.
     """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._f = _need_h5py().File(self.path, "r")
+        h5py = _need_h5py()
+        self._f = h5py.File(self.path, "r")
         if "data" not in self._f:
             self._f.close()
             raise ValueError(f"{path} is not an episode file: no 'data' group (robomimic layout "
                              "data/demo_<n>/obs/<key>; write one with `dynamem collect`)")
         self.data = self._f["data"]
-        demos = sorted((n for n in self.data if _DEMO_NAME.fullmatch(n)), key=demo_order)
+        demos = sorted((n for n, g in self.data.items() if isinstance(g, h5py.Group)), key=demo_order)
         complete = {n: bool(self.data[n].attrs.get("complete", False)) for n in demos}
         self.names: list[str] = [n for n in demos if complete[n]]
         self.skipped: list[str] = [n for n in demos if not complete[n]]

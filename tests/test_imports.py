@@ -73,7 +73,7 @@ def _loaded(code: str) -> list[str]:
     """Run ``code`` in a fresh interpreter; the heavy or foreign modules it loaded."""
     probe = ("; import sys; print([m for m in ('torch', 'robosuite', 'mujoco', 'h5py', 'dynamem.sim_eval', "
              "'dynamem.server') if m in sys.modules])")
-    r = subprocess.run([sys.executable, "-c", code + probe], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code + probe], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
     return ast.literal_eval(r.stdout.strip().splitlines()[-1])
 
@@ -104,7 +104,7 @@ def test_no_bare_top_level_modules_installed():
     code = ("import importlib.util, sys, os; os.chdir('/'); sys.path = [p for p in sys.path if p not in ('', '.')];"
             "print([n for n in ('protocol', 'client', 'server', 'memory', 'sim_eval') "
             "if importlib.util.find_spec(n) is not None])")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/", check=False)
     assert r.stdout.strip() == "[]", r.stdout + r.stderr
 
 

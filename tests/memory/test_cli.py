@@ -18,7 +18,7 @@ from memhelpers import episode_file, episodes  # noqa: F401 (fixtures)
 
 def run_cli(*args):
     p = subprocess.run([sys.executable, "-m", "dynamem.memory.cli", *args], capture_output=True, text=True,
-                       timeout=120)
+                       timeout=120, check=False)
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout.strip().splitlines()[-1])
 
@@ -37,7 +37,7 @@ def test_cache_and_inspect_verbs(episode_file, tmp_path):
 def test_inspect_refuses_a_missing_episode(episode_file, tmp_path):
     run_cli("memory", "cache", episode_file, "-o", str(tmp_path / "c.h5"), "--episodes", "0", "--quiet")
     p = subprocess.run([sys.executable, "-m", "dynamem.memory.cli", "memory", "inspect", str(tmp_path / "c.h5"),
-                        "--episode", "3"], capture_output=True, text=True, timeout=60)
+                        "--episode", "3"], capture_output=True, text=True, timeout=60, check=False)
     assert p.returncode != 0 and "has 1 episode" in p.stderr
 
 
@@ -106,6 +106,6 @@ def test_cache_verb_refuses_a_file_without_complete_demos(episode_file, tmp_path
         for g in h["data"].values():
             del g.attrs["complete"]
     p = subprocess.run([sys.executable, "-m", "dynamem.memory.cli", "memory", "cache", str(f), "-o",
-                        str(tmp_path / "c.h5")], capture_output=True, text=True, timeout=60)
+                        str(tmp_path / "c.h5")], capture_output=True, text=True, timeout=60, check=False)
     assert p.returncode != 0 and "none of its 2 demo(s) is complete" in p.stderr, p.stderr
     assert "Traceback" not in p.stderr and not (tmp_path / "c.h5").exists()

@@ -21,7 +21,7 @@ def test_registry_names_reach_the_scripted_backbones():
             "p = a.make_backbone('scripted', task='PickPlace'); "
             "assert type(p).__module__ == 'dynamem.server.adapters.scripted'; "
             "print(p.spec.chunk_len, p.default_task, a.make_backbone('scripted-memoryless').memoryless)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["1", "PickPlace", "True"]
 
