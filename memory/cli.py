@@ -1,7 +1,8 @@
 """Memory flags for ``dynamem serve`` and the ``dynamem memory cache|inspect`` verbs.
 
-``dynamem serve`` calls :func:`add_serve_args` on its parser and :func:`wrap_from_args` on the backbone it built
-(and :func:`merge_config` with the ``[memory]`` table of its TOML file); the main CLI calls :func:`register`.
+``dynamem serve`` calls :func:`add_serve_args` on its parser and builds a :class:`MemoryFlags` (the typed memory
+settings: flags over its TOML file's ``[memory]`` table, see ``dynamem.config``) to wrap its backbone; the main
+CLI calls :func:`register`.
 Standalone: ``python -m dynamem.memory.cli memory cache EPISODES.h5 -o CACHE.h5``.
 """
 
@@ -10,10 +11,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from dynamem.config import check_keys, suggest
 
 from .config import EncoderConfig, MemoryConfig
 
-__all__ = ["add_serve_args", "config_from_args", "main", "merge_config", "register", "wrap_from_args"]
+__all__ = ["MemoryFlags", "add_serve_args", "config_from_args", "main", "merge_config", "register",
+           "wrap_from_args"]
 
 MEMORY_CHOICES = ("dynamem", "multibank", "tokenmerge", "slot", "none")
 
@@ -36,57 +43,103 @@ def add_serve_args(parser: argparse.ArgumentParser) -> None:
     _add_memory_args(parser, default_memory=None)
 
 
+# The [memory] table's own keys; every other key is a MemoryConfig field.
+_TABLE_KEYS = ("memory", "type", "encoder", "zero_memory")
+
+
+@dataclass(frozen=True)
+class MemoryFlags:
+    """The memory settings of one ``dynamem serve`` / ``dynamem memory cache``: flags over the ``[memory]``
+    TOML table over the JSON ``memory_config`` file over :class:`MemoryConfig`'s defaults.
+
+    ``memory``: a bank name (``MEMORY_CHOICES``) or None (the config's bank; for serve: no middleware unless
+    some memory setting is given). ``overrides``: MemoryConfig fields from the TOML table.
+    """
+
+    memory: str | None = None
+    encoder: str | None = None
+    zero_memory: bool = False
+    memory_config: str | None = None
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.memory is not None and self.memory not in MEMORY_CHOICES:
+            raise ValueError(f"memory {self.memory!r}{suggest(self.memory, MEMORY_CHOICES)} (one of "
+                             f"{', '.join(MEMORY_CHOICES)})")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], flags: Mapping[str, Any] | None = None) -> MemoryFlags:
+        """From a ``[memory]`` table (``memory``/``type``, ``encoder``, ``zero_memory``, MemoryConfig fields)
+        and the flags given on the command line (``memory``, ``encoder``, ``zero_memory``, ``memory_config``:
+        None means not given)."""
+        table = dict(table)
+        check_keys("[memory]", table, {*_TABLE_KEYS, *(f.name for f in fields(MemoryConfig))})
+        flags = {k: v for k, v in (flags or {}).items() if v is not None}
+        file_memory = table.pop("memory", table.pop("type", None))
+        encoder = table.pop("encoder") if isinstance(table.get("encoder"), str) else None
+        zero = table.pop("zero_memory", None)
+        return cls(memory=flags.get("memory", file_memory), encoder=flags.get("encoder", encoder),
+                   zero_memory=bool(flags.get("zero_memory", zero) or False),
+                   memory_config=flags.get("memory_config"), overrides=table)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, table: Mapping[str, Any] | None = None) -> MemoryFlags:
+        return cls.from_table(table or getattr(args, "_memory_table", None) or {},
+                              {k: getattr(args, k, None) for k in ("memory", "encoder", "zero_memory",
+                                                                   "memory_config")})
+
+    @property
+    def wraps(self) -> bool:
+        """Whether ``dynamem serve`` puts DynaMem in front of the backbone: a bank, a config file or config
+        fields are given (``--encoder``/``--zero-memory`` alone tune a memory, they do not ask for one)."""
+        if self.memory == "none":
+            return False
+        return bool(self.memory or self.memory_config or self.overrides)
+
+    def config(self) -> MemoryConfig:
+        d: dict = {}
+        if self.memory_config:
+            with open(self.memory_config) as f:
+                d = json.load(f)
+        d.update(self.overrides)
+        cfg = MemoryConfig.from_dict(d)
+        kw: dict = {}
+        if self.memory and self.memory != "none" and self.memory != cfg.bank.name:
+            from .banks import BANK_CONFIGS
+            kw["bank"] = BANK_CONFIGS[self.memory]()
+        if self.encoder:
+            e = EncoderConfig.parse(self.encoder)
+            kw["encoder"] = EncoderConfig(path=e.path, dtype=e.dtype, device=cfg.encoder.device,
+                                          threads=cfg.encoder.threads, width=cfg.encoder.width,
+                                          seed=cfg.encoder.seed)
+        if self.zero_memory:
+            kw["zero_memory"] = True
+        return cfg.with_(**kw) if kw else cfg
+
+    def wrap(self, policy):
+        """The backbone wrapped in DynaMem as configured, or unchanged (``memory = "none"`` / nothing set)."""
+        if not self.wraps:
+            return policy
+        from .middleware import DynaMem
+
+        return DynaMem(policy, self.config())
+
+
 def merge_config(args: argparse.Namespace, table: dict) -> None:
     """Fill flags not given on the command line from a ``[memory]`` TOML table (``type``/``memory``,
     ``encoder``, ``zero_memory``, and any MemoryConfig field)."""
-    table = dict(table)
-    if getattr(args, "memory", None) is None:
-        args.memory = table.pop("memory", table.pop("type", None))
-    else:
-        table.pop("memory", None)
-        table.pop("type", None)
-    if getattr(args, "encoder", None) is None and isinstance(table.get("encoder"), str):
-        args.encoder = table.pop("encoder")
-    if getattr(args, "zero_memory", None) is None and "zero_memory" in table:
-        args.zero_memory = bool(table.pop("zero_memory"))
-    if table:
-        args._memory_table = table
+    m = MemoryFlags.from_args(args, table)
+    args.memory, args.encoder, args.zero_memory = m.memory, m.encoder, m.zero_memory or None
+    args._memory_table = dict(m.overrides)
 
 
 def config_from_args(args: argparse.Namespace) -> MemoryConfig:
-    d: dict = {}
-    path = getattr(args, "memory_config", None)
-    if path:
-        with open(path) as f:
-            d = json.load(f)
-    d.update(getattr(args, "_memory_table", {}) or {})
-    cfg = MemoryConfig.from_dict(d)
-    kw: dict = {}
-    mem = getattr(args, "memory", None)
-    if mem and mem != "none" and mem != cfg.bank.name:
-        from .banks import BANK_CONFIGS
-        kw["bank"] = BANK_CONFIGS[mem]()
-    enc = getattr(args, "encoder", None)
-    if enc:
-        e = EncoderConfig.parse(enc)
-        kw["encoder"] = EncoderConfig(path=e.path, dtype=e.dtype, device=cfg.encoder.device,
-                                      threads=cfg.encoder.threads, width=cfg.encoder.width, seed=cfg.encoder.seed)
-    if getattr(args, "zero_memory", None):
-        kw["zero_memory"] = True
-    return cfg.with_(**kw) if kw else cfg
+    return MemoryFlags.from_args(args).config()
 
 
 def wrap_from_args(policy, args: argparse.Namespace):
     """The backbone wrapped in DynaMem as the flags say, or unchanged for ``--memory none`` / no memory flag."""
-    mem = getattr(args, "memory", None)
-    if mem in (None, "none") and not getattr(args, "memory_config", None) and \
-            not getattr(args, "_memory_table", None):
-        return policy
-    if mem == "none":
-        return policy
-    from .middleware import DynaMem
-
-    return DynaMem(policy, config_from_args(args))
+    return MemoryFlags.from_args(args).wrap(policy)
 
 
 # ------------------------------------------------------------------------------------------------ verbs

@@ -1,41 +1,87 @@
 """``dynamem serve`` and ``dynamem router``.
 
-Flags get long, so everything can also come from a TOML file (``--config server.toml``); a flag given on the
-command line wins over the file, the file over the defaults::
-
-    [server]
-    name = "builtin"                 # the policy name clients discover
-    namespace = "default"
-    listen = ["tcp/127.0.0.1:7447"]
-    connect = []
-    zenoh_config = "zenoh-tls.json5" # TLS / user-password, passed to Zenoh as is
-    ttl_s = 300
-    [batching]
-    max_batch = 16
-    max_wait_ms = 2.0
-    workers = 4
-    [backbone]                       # keyword arguments of the backbone factory
-    width = 64
-    [memory]                         # see `dynamem serve --help` (memory flags)
+Flags get long, so everything can also come from a TOML file (``--config server.toml``; a commented example
+ships as ``configs/server_example.toml``). A flag given on the command line wins over the file, the file over
+the defaults (the fields of :class:`ServeConfig`, the daemon's ``BatchingConfig`` and the memory package's
+``MemoryFlags``); a key the file does not know is refused with a did-you-mean. Tables: ``[server]`` (the flags
+with ``_``; ``ttl_s`` for ``--ttl``), ``[batching]``, ``[backbone]`` (``name`` and the factory's keyword
+arguments, like ``--arg``), ``[memory]`` (``memory``, ``encoder``, ``zero_memory``, any MemoryConfig field).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from dynamem.protocol import Limits
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
 
+from dynamem.config import ConfigError, check_keys, field_defaults, given, load_toml, merge_into
+
+from .daemon import BatchingConfig, ServerConfig
+
 log = logging.getLogger("dynamem.server")
 
+__all__ = ["ServeConfig", "build_server", "register", "serve_config"]
+
+_SERVER_DEFAULTS = ServerConfig()
+_BATCH = field_defaults(BatchingConfig)
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Everything ``dynamem serve`` needs, validated. ``[server]`` keys are these field names."""
+
+    name: str | None = None                  # the policy name clients discover (None: the backbone name)
+    namespace: str = _SERVER_DEFAULTS.namespace
+    server_id: str = _SERVER_DEFAULTS.server_id
+    listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    connect: tuple[str, ...] = ()
+    zenoh_config: str | None = None
+    multicast: bool = False
+    ttl_s: float = _SERVER_DEFAULTS.session_ttl_s
+    max_sessions: int = _SERVER_DEFAULTS.max_sessions
+    max_payload_mb: float = _SERVER_DEFAULTS.limits.max_payload_bytes / (1024 * 1024)
+    log_format: str = "text"
+    backbone: str = "builtin"
+    backbone_args: Mapping[str, Any] = field(default_factory=dict)
+    batching: BatchingConfig = field(default_factory=BatchingConfig)
+    memory: Any = None                       # dynamem.memory.cli.MemoryFlags, or None without the package
+
+    def __post_init__(self):
+        for name in ("listen", "connect"):
+            v = getattr(self, name)
+            object.__setattr__(self, name, (v,) if isinstance(v, str) else tuple(v))
+        if not self.listen:
+            raise ValueError("listen needs at least one endpoint")
+        if self.log_format not in ("text", "json"):
+            raise ValueError(f"log_format must be text or json, got {self.log_format!r}")
+        if not self.ttl_s > 0 or self.max_sessions < 1 or not self.max_payload_mb > 0:
+            raise ValueError("ttl_s and max_payload_mb must be > 0 and max_sessions >= 1")
+
+    @property
+    def policy_name(self) -> str:
+        return self.name or self.backbone
+
+    def server_config(self) -> ServerConfig:
+        zopts = ZenohOptions(mode="peer", listen=self.listen, connect=self.connect,
+                             config_file=self.zenoh_config, multicast_scouting=self.multicast)
+        return ServerConfig(policy_name=self.policy_name, namespace=self.namespace, server_id=self.server_id,
+                            zenoh=zopts, batching=self.batching, session_ttl_s=float(self.ttl_s),
+                            max_sessions=int(self.max_sessions),
+                            limits=Limits(max_payload_bytes=int(float(self.max_payload_mb) * 1024 * 1024)))
+
+
+# [server] key -> argparse dest; [batching] keys are the dests themselves.
 _SERVER_KEYS = {"name": "name", "namespace": "namespace", "server_id": "server_id", "listen": "listen",
                 "connect": "connect", "zenoh_config": "zenoh_config", "multicast": "multicast", "ttl_s": "ttl",
                 "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format"}
-_BATCH_KEYS = {"max_batch": "max_batch", "max_wait_ms": "max_wait_ms", "workers": "workers",
-               "queue_capacity": "queue_capacity"}
+_BATCH_KEYS = {k: k for k in _BATCH}
+_TABLES = ("server", "batching", "backbone", "memory")
 
 
 def _kv(text: str) -> tuple[str, str]:
@@ -50,17 +96,19 @@ def _memory_cli():
         from dynamem.memory import cli as memory_cli
     except ImportError:
         return None
-    return memory_cli if hasattr(memory_cli, "add_serve_args") else None
+    return memory_cli if hasattr(memory_cli, "MemoryFlags") else None
 
 
 def add_serve_parser(sub) -> None:
+    d = ServeConfig()
     p = sub.add_parser("serve", help="run the policy server daemon", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("backbone", nargs="?", default=None, help="backbone name (see --list)")
     p.add_argument("--list", action="store_true", help="list the available backbones and exit")
-    p.add_argument("--config", type=Path, help="TOML file with [server] [batching] [backbone] [memory] tables")
+    p.add_argument("--config", type=Path, help="TOML file with [server] [batching] [backbone] [memory] tables; "
+                   "see configs/server_example.toml")
     p.add_argument("--name", help="policy name clients discover (default: the backbone name)")
-    p.add_argument("--namespace", help="key namespace (default: default)")
+    p.add_argument("--namespace", help=f"key namespace (default: {d.namespace})")
     p.add_argument("--server-id", help="server id in the key expressions (default: host-pid-random)")
     p.add_argument("--listen", action="append", help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (e.g. a router)")
@@ -68,13 +116,16 @@ def add_serve_parser(sub) -> None:
     p.add_argument("--multicast", action="store_true", default=None, help="enable multicast scouting (off)")
     p.add_argument("--arg", action="append", type=_kv, default=None, metavar="KEY=VALUE",
                    help="backbone factory argument (repeatable)")
-    p.add_argument("--max-batch", type=int, help="most requests per backbone call (default 16; 1: no batching)")
-    p.add_argument("--max-wait-ms", type=float, help="batch window (default 2 ms)")
-    p.add_argument("--workers", type=int, help="concurrent backbone calls (default 4)")
-    p.add_argument("--queue-capacity", type=int, help="queued acts before 'overloaded' (default 256)")
-    p.add_argument("--ttl", type=float, help="evict episodes idle this many seconds (default 300)")
-    p.add_argument("--max-sessions", type=int, help="most live episodes (default 1024)")
-    p.add_argument("--max-payload-mb", type=float, help="largest request payload (default 32 MiB)")
+    p.add_argument("--max-batch", type=int, help=f"most requests per backbone call (default {_BATCH['max_batch']}; "
+                   "1: no batching)")
+    p.add_argument("--max-wait-ms", type=float, help=f"batch window (default {_BATCH['max_wait_ms']:g} ms)")
+    p.add_argument("--workers", type=int, help=f"concurrent backbone calls (default {_BATCH['workers']})")
+    p.add_argument("--queue-capacity", type=int,
+                   help=f"queued acts before 'overloaded' (default {_BATCH['queue_capacity']})")
+    p.add_argument("--ttl", type=float, help=f"evict episodes idle this many seconds (default {d.ttl_s:g})")
+    p.add_argument("--max-sessions", type=int, help=f"most live episodes (default {d.max_sessions})")
+    p.add_argument("--max-payload-mb", type=float,
+                   help=f"largest request payload (default {d.max_payload_mb:g} MiB)")
     p.add_argument("--log-format", choices=("text", "json"), help="structured logs: json lines or text")
     mem = _memory_cli()
     if mem is not None:
@@ -82,43 +133,45 @@ def add_serve_parser(sub) -> None:
     p.set_defaults(func=run_serve)
 
 
-def _merge(args, table: dict, keymap: dict) -> None:
-    for k, v in table.items():
-        if k not in keymap:
-            raise SystemExit(f"config: unknown key {k!r}; known: {sorted(keymap)}")
-        if getattr(args, keymap[k], None) is None:
-            setattr(args, keymap[k], v)
+def serve_config(args: argparse.Namespace) -> ServeConfig:
+    """The typed config of one ``dynamem serve``: flags over ``--config`` file over defaults."""
+    where = str(args.config) if getattr(args, "config", None) else "serve"
+    conf = load_toml(getattr(args, "config", None), _TABLES)
+    batching = merge_into(BatchingConfig, f"{where} [batching]", conf.get("batching", {}),
+                          given(args, _BATCH_KEYS))
+    bb_table = dict(conf.get("backbone", {}))
+    backbone = args.backbone or bb_table.pop("name", None) or "builtin"
+    bb_table.pop("name", None)
+    mem_cli = _memory_cli()
+    memory = None
+    if mem_cli is not None:
+        try:
+            memory = mem_cli.MemoryFlags.from_args(args, conf.get("memory", {}))
+        except ValueError as exc:
+            raise ConfigError(f"{where} {exc}") from None
+    elif conf.get("memory"):
+        raise ConfigError(f"{where}: a [memory] table needs the memory package (dynamem.memory)")
+    server_table = dict(conf.get("server", {}))
+    check_keys(f"{where} [server]", server_table, _SERVER_KEYS)
+    flags = given(args, _SERVER_KEYS)
+    for key in ("listen", "connect"):  # repeated flags replace the file's list
+        if key in flags:
+            flags[key] = tuple(flags[key])
+    return merge_into(ServeConfig, f"{where} [server]", server_table, flags,
+                      {"backbone": backbone, "backbone_args": {**bb_table, **dict(args.arg or [])},
+                       "batching": batching, "memory": memory})
 
 
 def build_server(args):
     """argparse namespace (+ config file) -> PolicyServer (not started)."""
     from .adapters import make_backbone
-    from .daemon import BatchingConfig, PolicyServer, ServerConfig
+    from .daemon import PolicyServer
 
-    conf = tomllib.loads(args.config.read_text()) if getattr(args, "config", None) else {}
-    _merge(args, conf.get("server", {}), _SERVER_KEYS)
-    _merge(args, conf.get("batching", {}), _BATCH_KEYS)
-    bb_table = dict(conf.get("backbone", {}))
-    backbone = args.backbone or bb_table.pop("name", None) or "builtin"
-    bb_table.pop("name", None)
-    bb_kwargs = {**bb_table, **dict(args.arg or [])}
-    policy = make_backbone(backbone, **bb_kwargs)
-    mem = _memory_cli()
-    if mem is not None:
-        if conf.get("memory") and hasattr(mem, "merge_config"):
-            mem.merge_config(args, conf["memory"])
-        policy = mem.wrap_from_args(policy, args)
-    limits = Limits(max_payload_bytes=int(float(args.max_payload_mb) * 1024 * 1024)) if args.max_payload_mb \
-        else Limits()
-    zopts = ZenohOptions(mode="peer", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
-                         connect=tuple(args.connect or ()), config_file=args.zenoh_config,
-                         multicast_scouting=bool(args.multicast))
-    b = BatchingConfig(**{k: getattr(args, v) for k, v in _BATCH_KEYS.items() if getattr(args, v) is not None})
-    cfg = ServerConfig(policy_name=args.name or backbone, namespace=args.namespace or "default",
-                       server_id=args.server_id or "", zenoh=zopts, batching=b,
-                       session_ttl_s=float(args.ttl) if args.ttl is not None else 300.0,
-                       max_sessions=int(args.max_sessions or 1024), limits=limits)
-    return PolicyServer(policy, cfg)
+    cfg = args if isinstance(args, ServeConfig) else serve_config(args)
+    policy = make_backbone(cfg.backbone, **dict(cfg.backbone_args))
+    if cfg.memory is not None:
+        policy = cfg.memory.wrap(policy)
+    return PolicyServer(policy, cfg.server_config())
 
 
 def run_serve(args) -> int:
@@ -128,9 +181,10 @@ def run_serve(args) -> int:
     if args.list:
         print("\n".join(available_backbones()))
         return 0
-    setup_logging(args.log_format or "text")
     try:
-        server = build_server(args)
+        cfg = serve_config(args)
+        setup_logging(cfg.log_format)
+        server = build_server(cfg)
     except ValueError as exc:
         raise SystemExit(f"dynamem serve: {exc}") from None
     server.start()
