@@ -1,8 +1,10 @@
 """``dynamem eval``, ``dynamem replay``, ``dynamem report``.
 
-Long flag sets live in a TOML file (``--config eval.toml``); a flag given on the command line wins over the
-file, the file over the defaults. ``[eval]`` keys are the flag names with ``_`` (``episodes_per_task``);
-embedded servers are ``[[serve]]`` tables::
+Long flag sets live in a TOML file (``--config eval.toml``; examples: ``configs/eval_example.toml``,
+``configs/main.toml``); a flag given on the command line wins over the file, the file over the defaults (the
+fields of :class:`EvalConfig`, read through ``dynamem.config``; unknown keys are refused with a did-you-mean).
+``[eval]`` keys are the flag names with ``_`` (``episodes_per_task``); embedded servers are ``[[serve]]``
+tables::
 
     [eval]
     tasks = ["PickPlace", "PressButtonN"]
@@ -32,13 +34,21 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-__all__ = ["build_plan", "parse_arms", "register"]
+from dynamem.config import ConfigError, check_keys, given, load_toml, suggest
 
-_EVAL_DEFAULTS = {"shards": 1, "image_size": 128, "replan": 5, "video": "first", "namespace": "default",
-                  "timeout": 30.0, "progress": None}
+from .plan import DEFAULT_ENDPOINT, EvalPlan, ServeSpec, parse_seeds, parse_shard, split_flags
+from .rollout import RolloutConfig
+
+__all__ = ["EvalConfig", "build_plan", "eval_config", "parse_arms", "register"]
+
+_ROLLOUT = RolloutConfig()
+_PLAN_TIMEOUT = EvalPlan.__dataclass_fields__["timeout_s"].default
+_PLAN_NAMESPACE = EvalPlan.__dataclass_fields__["namespace"].default
 
 
 def _kv(text: str) -> tuple[str, str]:
@@ -60,6 +70,19 @@ def _value(v: str):
     return v
 
 
+def _words(value, what: str) -> tuple[str, ...]:
+    """``"A,B"``, ``["A", "B"]``, ``["A,B", "C"]`` -> ``("A", "B", ...)``: lists and commas both work."""
+    if value is None:
+        return ()
+    items = [value] if isinstance(value, str) else list(value)
+    out = []
+    for item in items:
+        if not isinstance(item, str):
+            raise ConfigError(f"{what}: want names, got {item!r}")
+        out.extend(w.strip() for w in item.split(","))
+    return tuple(w for w in out if w)
+
+
 def parse_arms(arms, policy: str | None):
     """``["memory", "zeroed", "control=scripted-memoryless"]`` (or a comma string) -> ArmSpecs."""
     from .rollout import ARM_OPTIONS, ArmSpec
@@ -68,11 +91,8 @@ def parse_arms(arms, policy: str | None):
         if not policy:
             raise SystemExit("dynamem eval: give --policy NAME (or --arms NAME=POLICY,...)")
         return (ArmSpec(policy, policy, {}),)
-    items = arms.split(",") if isinstance(arms, str) else list(arms)
     out = []
-    for item in (i.strip() for i in items):
-        if not item:
-            continue
+    for item in _words(arms, "arms"):
         name, _, rhs = item.partition("=")
         options: dict = {}
         pol = policy
@@ -80,7 +100,8 @@ def parse_arms(arms, policy: str | None):
             pol, _, mod = rhs.partition("+")
             if mod:
                 if mod not in ARM_OPTIONS:
-                    raise SystemExit(f"arm {item!r}: unknown modifier {mod!r}; known: {sorted(ARM_OPTIONS)}")
+                    raise SystemExit(f"arm {item!r}: unknown modifier {mod!r}{suggest(mod, ARM_OPTIONS)} (known: "
+                                     f"{', '.join(sorted(ARM_OPTIONS))})")
                 options = dict(ARM_OPTIONS[mod])
         elif name in ARM_OPTIONS:
             options = dict(ARM_OPTIONS[name])
@@ -92,34 +113,21 @@ def parse_arms(arms, policy: str | None):
     return tuple(out)
 
 
-def _load_config(args) -> tuple[dict, list]:
-    if not getattr(args, "config", None):
-        return {}, []
-    conf = tomllib.loads(Path(args.config).read_text())
-    unknown = sorted(set(conf) - {"eval", "serve"})
-    if unknown:
-        raise SystemExit(f"{args.config}: unknown table(s) {unknown}; use [eval] and [[serve]]")
-    return dict(conf.get("eval", {})), list(conf.get("serve", []))
-
-
-def _merge(args, table: dict) -> None:
-    for k, v in table.items():
-        if not hasattr(args, k):
-            raise SystemExit(f"config [eval]: unknown key {k!r} (keys are the flag names with '_')")
-        if getattr(args, k) in (None, False, []):
-            setattr(args, k, v)
-
-
 def _tasks(value) -> tuple[str, ...]:
-    if not value:
-        raise SystemExit("dynamem eval: give --tasks (comma-separated, or 'all')")
-    names = value.split(",") if isinstance(value, str) else list(value)
-    names = [n.strip() for n in names if n.strip()]
-    if names == ["all"]:
+    names = _words(value, "tasks")
+    if not names:
+        raise ConfigError("give --tasks (names separated by spaces or commas, or 'all')")
+    try:
         from dynamem.sim_eval.tasks import task_names
-
-        return tuple(task_names())
-    return tuple(names)
+    except ImportError:  # without the sim extra the worker says so when it builds an env
+        return names
+    known = tuple(task_names())
+    if names == ("all",):
+        return known
+    for n in names:
+        if n not in known:
+            raise ConfigError(f"unknown task {n!r}{suggest(n, known)} (known: {', '.join(known)})")
+    return names
 
 
 def _horizons(value) -> tuple[int | None, dict]:
@@ -127,7 +135,7 @@ def _horizons(value) -> tuple[int | None, dict]:
         return None, {}
     if isinstance(value, int):
         return value, {}
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):
         return None, {k: int(v) for k, v in value.items()}
     glob, per = None, {}
     for part in str(value).split(","):
@@ -139,90 +147,185 @@ def _horizons(value) -> tuple[int | None, dict]:
     return glob, per
 
 
-def build_plan(args):
-    from .evaluate import DEFAULT_ENDPOINT, EvalPlan, parse_seeds
-    from .rollout import RolloutConfig
-
-    horizon, per = _horizons(args.horizon)
-    per.update({k: int(v) for k, v in (args.horizons or {}).items()})
-    topts: dict = {k: dict(v) for k, v in (args.task_options or {}).items()} if isinstance(
-        args.task_options, dict) else {}
-    for item in args.task_option or []:
-        k, v = _kv(item)
+def _task_options(table, items) -> dict[str, dict]:
+    """``[eval.task_options.TASK]`` tables, then ``--task-option TASK.key=value`` items (winning)."""
+    topts: dict = {k: dict(v) for k, v in (table or {}).items()}
+    for item in items or ():
+        k, v = _kv(item) if isinstance(item, str) else item
         task, _, key = k.partition(".")
         if not key:
-            raise SystemExit(f"--task-option wants TASK.key=value, got {item!r}")
-        topts.setdefault(task, {})[key] = _value(v)
-    cams = args.cameras
-    if isinstance(cams, str):
-        cams = [c for c in cams.split(",") if c]
-    rollout = RolloutConfig(image_size=int(args.image_size), cameras=tuple(cams or ("agentview",
-                            "robot0_eye_in_hand")), replan=int(args.replan), horizon=horizon, horizons=per,
-                            task_options=topts, video=str(args.video))
-    connect = {"*": tuple(args.connect or (DEFAULT_ENDPOINT,))}
-    try:
-        return EvalPlan(tasks=_tasks(args.tasks), seeds=parse_seeds(args.seeds, args.episodes_per_task),
-                        arms=parse_arms(args.arms, args.policy), rollout=rollout, namespace=args.namespace,
-                        connect=connect, timeout_s=float(args.timeout))
-    except ValueError as exc:
-        raise SystemExit(f"dynamem eval: {exc}") from None
+            raise ConfigError(f"--task-option wants TASK.key=value, got {item!r}")
+        topts.setdefault(task, {})[key] = _value(v) if isinstance(v, str) else v
+    return topts
 
 
-def _serve_specs(args, tables: list):
-    from .evaluate import ServeSpec, split_flags
+@dataclass(frozen=True)
+class EvalConfig:
+    """One ``dynamem eval``, validated: the ``[eval]`` keys are these field names (the flags with ``_``),
+    ``serve`` holds the embedded servers (``[[serve]]`` tables, then ``--serve`` flags)."""
 
+    tasks: tuple[str, ...] = ()
+    policy: str | None = None
+    arms: tuple[str, ...] = ()
+    episodes_per_task: int | None = None
+    seeds: str | tuple[int, ...] | None = None
+    shards: int = 1
+    shard: str | None = None
+    output: str | None = None
+    resume: bool = False
+    report: bool = False
+    serve: tuple[ServeSpec, ...] = ()
+    connect: tuple[str, ...] = ()
+    namespace: str = _PLAN_NAMESPACE
+    image_size: int = _ROLLOUT.image_size
+    cameras: tuple[str, ...] = _ROLLOUT.cameras
+    replan: int = _ROLLOUT.replan
+    horizon: int | None = None
+    horizons: Mapping[str, int] = field(default_factory=dict)
+    task_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    video: str = _ROLLOUT.video
+    timeout: float = _PLAN_TIMEOUT
+    progress: str | None = None
+    max_episodes: int | None = None
+
+    def __post_init__(self):
+        if self.shards < 1:
+            raise ValueError(f"shards must be >= 1, got {self.shards}")
+        if self.image_size < 1:
+            raise ValueError(f"image_size must be >= 1, got {self.image_size}")
+        if not self.timeout > 0:
+            raise ValueError(f"timeout must be > 0 s, got {self.timeout}")
+        if self.progress not in (None, "bar", "jsonl", "none"):
+            raise ValueError(f"progress must be bar, jsonl or none, got {self.progress!r}")
+        if self.shard is not None:
+            parse_shard(self.shard)
+        if self.shard is not None and self.serve:
+            raise ValueError("--shard runs one share against running servers; start them with `dynamem serve` "
+                             "(--serve is for the whole run: use --shards N)")
+        RolloutConfig(image_size=self.image_size, cameras=self.cameras, replan=self.replan, video=self.video)
+
+    def rollout(self) -> RolloutConfig:
+        return RolloutConfig(image_size=int(self.image_size), cameras=tuple(self.cameras), replan=int(self.replan),
+                             horizon=self.horizon, horizons=dict(self.horizons),
+                             task_options={k: dict(v) for k, v in self.task_options.items()}, video=self.video)
+
+
+# [eval] key -> argparse dest (the flags with "_"; horizons and task_options are tables only)
+_EVAL_KEYS = {k: k for k in ("policy", "tasks", "episodes_per_task", "seeds", "shards", "shard", "output",
+                             "resume", "arms", "serve", "serve_arg", "serve_flags", "connect", "namespace",
+                             "image_size", "cameras", "replan", "horizon", "task_option", "video", "timeout",
+                             "report", "progress", "max_episodes")}
+_EVAL_TABLES = ("horizons", "task_options")
+_SERVE_KEYS = ("backbone", "name", "args", "flags")
+
+
+def _serve_specs(raw: Mapping[str, Any], tables: list, where: str) -> tuple[ServeSpec, ...]:
     specs = []
-    common = dict(args.serve_arg or [])
-    common_flags = split_flags(args.serve_flags)
-    for t in tables:
-        unknown = sorted(set(t) - {"backbone", "name", "args", "flags"})
-        if unknown:
-            raise SystemExit(f"config [[serve]]: unknown key(s) {unknown}; use backbone, name, args, flags")
+    common = {str(k): str(v) for k, v in dict(raw.get("serve_arg") or []).items()}
+    common_flags = split_flags(raw.get("serve_flags"))
+    for i, t in enumerate(tables):
+        check_keys(f"{where} [[serve]] #{i + 1}", t, _SERVE_KEYS)
+        if "backbone" not in t:
+            raise ConfigError(f"{where} [[serve]] #{i + 1}: give backbone = \"NAME\"")
         specs.append(ServeSpec(str(t["backbone"]), t.get("name"), {**common, **{k: str(v) for k, v in
-                               t.get("args", {}).items()}}, tuple(t.get("flags", ())) + common_flags))
-    for item in args.serve or []:
+                               t.get("args", {}).items()}}, split_flags(t.get("flags")) + common_flags))
+    for item in _words(raw.get("serve"), "serve"):
         name, _, backbone = item.rpartition("=")
         specs.append(ServeSpec(backbone, name or None, common, common_flags))
-    return specs
+    return tuple(specs)
+
+
+def eval_config(args: argparse.Namespace) -> EvalConfig:
+    """The typed config of one ``dynamem eval``: flags over the ``--config`` file over the defaults."""
+    path = getattr(args, "config", None)
+    where = str(path) if path else "eval"
+    conf = load_toml(path, ("eval", "serve"))
+    table = dict(conf.get("eval", {}))
+    check_keys(f"{where} [eval]", table, (*_EVAL_KEYS, *_EVAL_TABLES))
+    raw = {**table, **given(args, _EVAL_KEYS)}
+    horizon, per = _horizons(raw.get("horizon"))
+    per.update({k: int(v) for k, v in (table.get("horizons") or {}).items()})
+    values = {k: raw[k] for k in ("policy", "episodes_per_task", "seeds", "shards", "shard", "output", "resume",
+                                  "report", "namespace", "image_size", "replan", "video", "timeout", "progress",
+                                  "max_episodes") if raw.get(k) is not None}
+    if isinstance(values.get("seeds"), list):
+        values["seeds"] = tuple(values["seeds"])
+    if "cameras" in raw:
+        values["cameras"] = _words(raw["cameras"], "cameras")
+    if raw.get("connect"):
+        values["connect"] = _words(raw["connect"], "connect")
+    try:
+        return EvalConfig(tasks=_tasks(raw.get("tasks")), arms=_words(raw.get("arms"), "arms"), horizon=horizon,
+                          horizons=per, task_options=_task_options(table.get("task_options"),
+                                                                   raw.get("task_option")),
+                          serve=_serve_specs(raw, list(conf.get("serve", [])), where), **values)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def build_plan(cfg: EvalConfig) -> EvalPlan:
+    """The run's plan from its config (``connect``: the servers' endpoints for every policy)."""
+    connect = {"*": tuple(cfg.connect or (DEFAULT_ENDPOINT,))}
+    return EvalPlan(tasks=cfg.tasks, seeds=parse_seeds(cfg.seeds, cfg.episodes_per_task),
+                    arms=parse_arms(cfg.arms, cfg.policy), rollout=cfg.rollout(), namespace=cfg.namespace,
+                    connect=connect, timeout_s=float(cfg.timeout))
+
+
+def _run_worker(args) -> int:
+    """A worker started by a parent ``dynamem eval --shards N`` (``--plan run.json``)."""
+    import json
+
+    from .shard import ServerUnreachable, run_shard
+
+    plan = EvalPlan.from_json(json.loads(Path(args.plan).read_text()))
+    out = Path(args.output or Path(args.plan).parent)
+    i, n = parse_shard(args.shard or "0/1")
+    try:
+        errors = run_shard(plan, out, i, n, progress=args.progress or "jsonl", max_episodes=args.max_episodes)
+    except ServerUnreachable:
+        return 3  # the parent prints the fatal event's line
+    return 1 if errors else 0
+
+
+def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
+    """``--shard i/N``: this process is one share, against servers started elsewhere."""
+    from .plan import write_or_check_plan
+    from .results import read_run
+    from .shard import ServerUnreachable, run_shard
+    from .summary import format_summary, summarize
+
+    i, n = parse_shard(cfg.shard)
+    write_or_check_plan(out, plan, cfg.resume, shard=(i, n))
+    try:
+        errors = run_shard(plan, out, i, n, progress=cfg.progress or "bar", max_episodes=cfg.max_episodes)
+    except ServerUnreachable as exc:
+        print(f"dynamem eval: {exc}", file=sys.stderr)
+        return 3
+    print(format_summary(summarize([r for _, r in read_run(out)])))
+    return 1 if errors else 0
 
 
 def run_eval_cmd(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from .evaluate import EvalPlan, parse_shard, run_eval, run_shard, write_or_check_plan
+    if args.plan:
+        return _run_worker(args)
+    try:
+        cfg = eval_config(args)
+        if not cfg.output:
+            raise ConfigError("give -o RUN_DIR")
+        plan = build_plan(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"dynamem eval: {exc}") from None
+    out = Path(cfg.output)
+    if cfg.shard:
+        return _run_one_shard(cfg, plan, out)
+    from .evaluate import run_eval
 
-    if args.plan:  # a worker started by a parent `dynamem eval --shards N`
-        import json
-
-        plan = EvalPlan.from_json(json.loads(Path(args.plan).read_text()))
-        out = Path(args.output or Path(args.plan).parent)
-        i, n = parse_shard(args.shard or "0/1")
-        errors = run_shard(plan, out, i, n, progress=args.progress or "jsonl", max_episodes=args.max_episodes)
-        return 1 if errors else 0
-    table, serve_tables = _load_config(args)
-    _merge(args, table)
-    for k, v in _EVAL_DEFAULTS.items():
-        if getattr(args, k) is None:
-            setattr(args, k, v)
-    if not args.output:
-        raise SystemExit("dynamem eval: give -o RUN_DIR")
-    plan = build_plan(args)
-    serve = _serve_specs(args, serve_tables)
-    out = Path(args.output)
-    if args.shard:
-        if serve:
-            raise SystemExit("--shard runs one share against running servers; start them with `dynamem serve` "
-                             "(--serve is for the whole run: use --shards N)")
-        i, n = parse_shard(args.shard)
-        write_or_check_plan(out, plan, args.resume, shard=(i, n))
-        from .evaluate import format_summary, summarize
-        from .results import read_run
-
-        errors = run_shard(plan, out, i, n, progress=args.progress or "bar", max_episodes=args.max_episodes)
-        print(format_summary(summarize([r for _, r in read_run(out)])))
-        return 1 if errors else 0
-    rc = run_eval(plan, out, int(args.shards), serve=serve, resume=bool(args.resume),
-                  progress=(args.progress or "bar") == "bar")
-    if args.report:
+    rc = run_eval(plan, out, cfg.shards, serve=cfg.serve, resume=cfg.resume,
+                  progress=(cfg.progress or "bar") == "bar")
+    if cfg.report:
         from .report import write_report
 
         path = write_report([out], out / "report")
@@ -231,14 +334,16 @@ def run_eval_cmd(args) -> int:
 
 
 def add_eval_parser(sub) -> None:
+    d = EvalConfig()
     p = sub.add_parser("eval", help="sharded closed-loop evaluation of a served policy on the sim tasks",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, help="TOML file with an [eval] table and [[serve]] tables")
+    p.add_argument("--config", type=Path, help="TOML file with an [eval] table and [[serve]] tables; see "
+                   "configs/eval_example.toml and configs/main.toml")
     p.add_argument("--policy", help="policy name to evaluate (as served, `dynamem serve ... --name`)")
-    p.add_argument("--tasks", help="comma-separated task names, or 'all'")
+    p.add_argument("--tasks", nargs="+", metavar="TASK", help="task names (space- or comma-separated), or 'all'")
     p.add_argument("--episodes-per-task", type=int, help="episodes per task (the first n seeds)")
     p.add_argument("--seeds", help="seeds, e.g. 100-109 or 1,5,9 (default 0..n-1)")
-    p.add_argument("--shards", type=int, help="worker processes (default 1)")
+    p.add_argument("--shards", type=int, help=f"worker processes (default {d.shards})")
     p.add_argument("--shard", help="run only share i of N (i/N), against already running servers")
     p.add_argument("-o", "--output", help="run directory (results/, videos/, run.json)")
     p.add_argument("--resume", action="store_true", default=None,
@@ -251,23 +356,23 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--serve-flags", action="append", metavar="FLAGS",
                    help="extra `dynamem serve` flags for the embedded servers, e.g. '--memory dynamem' (a single "
                    "flag needs the = form: --serve-flags=--zero-memory)")
-    p.add_argument("--connect", action="append", help="Zenoh endpoint of the servers (default "
-                   "tcp/127.0.0.1:7447)")
-    p.add_argument("--namespace", help="key namespace (default: default)")
-    p.add_argument("--image-size", type=int, help="camera image side (default 128)")
-    p.add_argument("--cameras", help="comma-separated robosuite cameras (default agentview,robot0_eye_in_hand)")
-    p.add_argument("--replan", type=int, help="ActionChunkBroker replan period (default 5)")
+    p.add_argument("--connect", action="append", help=f"Zenoh endpoint of the servers (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--namespace", help=f"key namespace (default: {d.namespace})")
+    p.add_argument("--image-size", type=int, help=f"camera image side (default {d.image_size})")
+    p.add_argument("--cameras", nargs="+", metavar="CAMERA",
+                   help=f"robosuite cameras, space- or comma-separated (default {','.join(d.cameras)})")
+    p.add_argument("--replan", type=int, help=f"ActionChunkBroker replan period (default {d.replan})")
     p.add_argument("--horizon", help="step budget: N for every task, or TASK=N,TASK=N (default: per task)")
     p.add_argument("--task-option", action="append", metavar="TASK.KEY=VALUE",
                    help="task option, e.g. PressButtonN.n_presses=1 (repeatable)")
-    p.add_argument("--video", choices=("none", "first", "all"), help="record MP4s (default first: the first "
+    p.add_argument("--video", choices=("none", "first", "all"), help=f"record MP4s (default {d.video}: the first "
                    "success and first failure per task and arm)")
-    p.add_argument("--timeout", type=float, help="per-request timeout in s (default 30)")
+    p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help=argparse.SUPPRESS)
     p.add_argument("--max-episodes", type=int, help=argparse.SUPPRESS)
-    p.set_defaults(func=run_eval_cmd, horizons=None, task_options=None)
+    p.set_defaults(func=run_eval_cmd)
 
 
 # --------------------------------------------------------------------------------------------- report

@@ -1,0 +1,221 @@
+"""One shard worker: the thin-client loop over this shard's unrecorded work items.
+
+Each arm gets a PolicyClient (arms reaching the same endpoints share one Zenoh session); each episode runs
+through :class:`~dynamem.sim_eval.rollout.EpisodeRunner` and is appended to the shard's results file as soon
+as it ends. Progress goes to a tqdm bar (interactive) or JSON lines on stdout (under a ``dynamem eval --shards``
+parent, which reads them).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import uuid
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from .plan import EvalPlan, shard_file, shard_items, work_items
+from .results import ResultsWriter, episode_key, read_run
+from .rollout import ArmSpec, EpisodeRunner, video_dir, write_video
+
+__all__ = ["ServerUnreachable", "run_shard"]
+
+log = logging.getLogger("dynamem.sim_eval")
+
+
+class _Progress:
+    """Progress for one shard: a tqdm bar (interactive) or JSON lines on stdout (under a parent)."""
+
+    def __init__(self, mode: str, total: int, desc: str):
+        self.mode, self.bar = mode, None
+        if mode == "bar":
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True)
+            except ImportError:  # pragma: no cover
+                self.mode = "none"
+
+    def event(self, **ev) -> None:
+        if self.mode == "jsonl":
+            sys.stdout.write(json.dumps(ev) + "\n")
+            sys.stdout.flush()
+        elif self.bar is not None and ev.get("event") == "episode":
+            self.bar.update(1)
+            self.bar.set_postfix_str(f"{ev['task']} s{ev['seed']} {ev['arm']}: "
+                                     f"{'ok' if ev['success'] else 'fail'} {ev['steps']} st")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class ServerUnreachable(RuntimeError):
+    """A shard cannot reach the server of one of its arms; the message is one line and says how to fix it."""
+
+
+def _unreachable(arm: ArmSpec, endpoints: tuple[str, ...], exc: Exception) -> ServerUnreachable:
+    from .plan import DEFAULT_ENDPOINT
+
+    cause = " ".join(str(exc).split())
+    cause = cause.split(" at /", 1)[0]  # Zenoh appends the Rust source location
+    if len(cause) > 160:
+        cause = cause[:157] + "..."
+    listen = "" if endpoints[0] == DEFAULT_ENDPOINT else f" --listen {endpoints[0]}"
+    return ServerUnreachable(
+        f"no server for policy {arm.policy!r} at {', '.join(endpoints)} ({cause}); start one first "
+        f"(`dynamem serve {arm.policy}{listen}`) or let the run start it (`--serve {arm.policy}`)")
+
+
+def _clients(plan: EvalPlan, arms: Iterable[ArmSpec]):
+    """One connected PolicyClient per arm; arms reaching the same endpoints share one Zenoh session.
+
+    Raises :class:`ServerUnreachable` (after closing what it opened) when a server cannot be reached.
+    """
+    from dynamem.client import ClientConfig, PolicyClient
+    from dynamem.protocol import TransportError
+    from dynamem.protocol.transport import ZenohOptions, open_session
+
+    sessions: dict[tuple, Any] = {}
+    clients: dict[str, Any] = {}
+    try:
+        for arm in arms:
+            eps = plan.endpoints_for(arm.policy)
+            try:
+                if eps not in sessions:
+                    sessions[eps] = open_session(ZenohOptions(mode="client", connect=eps))
+                cfg = ClientConfig(policy=arm.policy, namespace=plan.namespace,
+                                   zenoh=ZenohOptions(mode="client", connect=eps), timeout_s=plan.timeout_s,
+                                   discover_timeout_s=max(plan.timeout_s, 20.0),
+                                   request_options=dict(arm.options))
+                c = PolicyClient(cfg, session=sessions[eps])
+                clients[arm.name] = c
+                c.connect()
+            except (RuntimeError, TransportError) as exc:
+                raise _unreachable(arm, eps, exc) from exc
+    except BaseException:
+        _close(clients, list(sessions.values()))
+        raise
+    return clients, list(sessions.values())
+
+
+def _close(clients: dict[str, Any], sessions: list) -> None:
+    for c in clients.values():
+        try:
+            c.close()
+        except Exception as exc:  # noqa: BLE001 - closing anyway
+            log.debug("closing a client failed: %s", exc)
+    for s in sessions:
+        s.close()
+
+
+def _existing_videos(run_dir: Path, arm: str, task: str) -> set[str]:
+    d = video_dir(run_dir, arm, task)
+    out = set()
+    if d.is_dir():
+        for p in d.glob("seed*-*.mp4"):
+            out.add(p.stem.rsplit("-", 1)[1])
+    return out
+
+
+def _todo(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int,
+          max_episodes: int | None) -> tuple[list, list]:
+    """(this shard's items, those not yet recorded in any results file of the run, at most max_episodes)."""
+    mine = shard_items(work_items(plan), shard, num_shards)
+    done = {episode_key(r) for _, r in read_run(run_dir)}
+    todo = [it for it in mine if (it[2], it[0], it[1]) not in done]
+    return mine, todo if max_episodes is None else todo[:max_episodes]
+
+
+class _Episodes:
+    """This shard's open clients, env runner and results file; runs and records one item at a time."""
+
+    def __init__(self, plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, arm_names: Iterable[str]):
+        from dynamem.sim_eval.backbones import wants_privileged
+
+        self.plan, self.run_dir, self.shard, self.num_shards = plan, run_dir, shard, num_shards
+        self.arms = {a.name: a for a in plan.arms}
+        self.clients, self.sessions = _clients(plan, [self.arms[n] for n in arm_names])
+        self.privileged = {name: wants_privileged(c.spec) for name, c in self.clients.items()}
+        self.runner = EpisodeRunner(plan.rollout)
+        self.writer = ResultsWriter(run_dir / "results" / shard_file(shard, num_shards))
+
+    def run(self, task: str, seed: int, arm_name: str) -> dict:
+        """One episode, its video if the run still wants one, its record appended durably."""
+        video = self.plan.rollout.video
+        have = _existing_videos(self.run_dir, arm_name, task) if video == "first" else set()
+        record = video == "all" or (video == "first" and not {"success", "failure"} <= have)
+        eid = f"{arm_name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
+        rec, frames = self.runner.run(self.clients[arm_name], self.arms[arm_name], task, seed, episode_id=eid,
+                                      record_frames=record, privileged=self.privileged[arm_name])
+        rec["shard"] = f"{self.shard}/{self.num_shards}"
+        outcome = "success" if rec["success"] else "failure"
+        rec["video"] = None
+        if frames and (video == "all" or outcome not in have):
+            path = video_dir(self.run_dir, arm_name, task) / f"seed{seed:06d}-{outcome}.mp4"
+            write_video(path, frames)
+            rec["video"] = str(path.relative_to(self.run_dir))
+        self.writer.append(rec)
+        return rec
+
+    def close(self) -> None:
+        self.writer.close()
+        self.runner.close()
+        _close(self.clients, self.sessions)
+
+
+def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: int = 1, *,
+              progress: str = "bar", max_episodes: int | None = None) -> int:
+    """Run this shard's items that are not yet recorded. Returns the number of episodes that errored.
+
+    ``max_episodes``: stop after that many (benchmarks, tests). Errored episodes are not recorded (so a
+    ``--resume`` retries them) and are reported; the shard goes on with its next item. A server that cannot be
+    reached at all ends the shard with :class:`ServerUnreachable` (a ``fatal`` progress event first).
+    """
+    run_dir = Path(run_dir)
+    mine, todo = _todo(plan, run_dir, shard, num_shards, max_episodes)
+    prog = _Progress(progress, len(todo), f"shard {shard}/{num_shards}")
+    prog.event(event="start", shard=shard, num_shards=num_shards, items=len(mine), done=len(mine) - len(todo),
+               todo=len(todo), pid=os.getpid())
+    errors = ran = 0
+    try:
+        if todo:
+            errors, ran = _run_items(plan, run_dir, shard, num_shards, todo, prog, progress)
+    except ServerUnreachable as exc:
+        prog.event(event="fatal", shard=shard, error=str(exc))
+        prog.close()
+        raise
+    prog.event(event="end", shard=shard, errors=errors, episodes=ran)
+    prog.close()
+    return errors
+
+
+def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo: list, prog: _Progress,
+               progress: str) -> tuple[int, int]:
+    """(errored, recorded) over ``todo``; under a parent (jsonl) stop early if that parent is gone."""
+    eps = _Episodes(plan, run_dir, shard, num_shards, dict.fromkeys(it[2] for it in todo))
+    errors = ran = 0
+    parent = os.getppid()
+    try:
+        for task, seed, arm_name in todo:
+            if progress == "jsonl" and os.getppid() != parent:
+                break  # our eval parent is gone: stop rather than race a resumed run
+            try:
+                rec = eps.run(task, seed, arm_name)
+            except Exception as exc:  # noqa: BLE001 - report, leave unrecorded, go on
+                errors += 1
+                prog.event(event="error", shard=shard, task=task, seed=seed, arm=arm_name,
+                           error=f"{type(exc).__name__}: {exc}")
+                if progress != "jsonl":
+                    print(f"episode {task} seed {seed} arm {arm_name} failed: {type(exc).__name__}: {exc}",
+                          file=sys.stderr)
+                continue
+            ran += 1
+            prog.event(event="episode", shard=shard, task=task, seed=seed, arm=arm_name, success=rec["success"],
+                       csr=rec["csr"], steps=rec["steps"], wall_s=rec["wall_s"])
+    finally:
+        eps.close()
+    return errors, ran
