@@ -1,7 +1,7 @@
 # Router + policy server + two sharded rollout clients on one Docker network.
 #   docker compose -f docker/compose.yml up --build
 # Inside the compose network the router listens on the container interface (not loopback): that is the one
-# place a non-loopback bind is intended. Add TLS / user-password with --zenoh-config (see server/cli.py).
+# place a non-loopback bind is intended. Add TLS / user-password with --zenoh-config (zenoh_config in configs/server_example.toml).
 services:
   router:
     build: { context: .., dockerfile: docker/Dockerfile }

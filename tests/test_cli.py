@@ -1,0 +1,251 @@
+"""The command lines a new user meets: every one that README.md and docker/compose.yml show parses into the
+intended typed config; the TOML loader (flags over file over defaults, unknown keys refused with a
+did-you-mean); and the cheap ones run for real (`dynamem serve --config configs/server_example.toml`, an eval
+without a server)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from dynamem.server.cli import ServeConfig, serve_config
+from dynamem.server.daemon import BatchingConfig, ServerConfig
+from serverprocs import ServerProc, free_port, wait_discoverable
+
+from dynamem.cli import build_parser
+from dynamem.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _readme_commands() -> list[list[str]]:
+    """The `dynamem ...` lines of README.md's code blocks (comments dropped, continuations joined); an
+    optional ``[--flag value]`` is kept with its brackets removed, ``[runs/y ...]`` (a repeat hint) dropped."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", text, flags=re.DOTALL)
+    lines: list[str] = []
+    for block in blocks:
+        joined = re.sub(r"\\\n\s*", " ", block)
+        for line in joined.splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line.startswith("dynamem "):
+                lines.append(line)
+    out = []
+    for line in lines:
+        line = re.sub(r"\[[^\]]*\.\.\.\]", "", line)
+        line = line.replace("[", "").replace("]", "")
+        out.append(shlex.split(line)[1:])
+    return out
+
+
+def _compose_commands() -> dict[str, list[str]]:
+    """``{service: command}`` of docker/compose.yml (each command is a JSON-style flow list)."""
+    out, service, buf = {}, None, None
+    for line in (ROOT / "docker" / "compose.yml").read_text().splitlines():
+        m = re.match(r"^  (\w+):\s*$", line)
+        if m:
+            service = m.group(1)
+        elif buf is None and line.strip().startswith("command:"):
+            buf = line.split("command:", 1)[1]
+        elif buf is not None:
+            buf += line
+        if buf is not None and buf.count("[") == buf.count("]"):
+            out[service] = json.loads(buf)
+            buf = None
+    return out
+
+
+def test_readme_and_compose_list_the_commands_we_test():
+    verbs = {argv[0] for argv in _readme_commands()}
+    assert {"serve", "eval", "replay", "report", "memory", "collect", "sim", "router", "info"} <= verbs
+    assert set(_compose_commands()) == {"router", "server", "shard0", "shard1"}
+
+
+@pytest.mark.parametrize("argv", _readme_commands(), ids=lambda a: " ".join(a)[:60])
+def test_every_readme_command_line_parses(argv):
+    args = build_parser().parse_args(argv)
+    assert callable(args.func)
+    if argv[0] == "serve" and "--list" not in argv:
+        cfg = serve_config(args)
+        assert isinstance(cfg, ServeConfig)
+    if argv[0] == "eval":
+        from dynamem.sim_eval.eval_cli import build_plan, eval_config
+
+        plan = build_plan(eval_config(args))
+        assert plan.tasks == ("PickPlace", "PressButtonN") and plan.seeds == tuple(range(100, 110))
+
+
+def test_readme_eval_line_is_the_intended_config():
+    from dynamem.sim_eval.eval_cli import build_plan, eval_config
+
+    (argv,) = [a for a in _readme_commands() if a[0] == "eval"]
+    cfg = eval_config(build_parser().parse_args(argv))
+    assert cfg.tasks == ("PickPlace", "PressButtonN") and cfg.episodes_per_task == 10
+    assert cfg.seeds == "100-109" and cfg.shards == 2 and cfg.output == "runs/x"
+    assert cfg.shard == "0/2" and cfg.resume and cfg.arms == ("memory", "zeroed")
+    plan = build_plan(cfg)
+    assert [(a.name, a.policy, dict(a.options)) for a in plan.arms] == [
+        ("memory", "scripted", {}), ("zeroed", "scripted", {"zero_memory": True})]
+
+
+def test_readme_serve_lines_are_the_intended_configs():
+    cmds = {" ".join(a): a for a in _readme_commands() if a[0] == "serve"}
+    p = build_parser()
+    c = serve_config(p.parse_args(cmds["serve builtin --listen tcp/127.0.0.1:7447"]))
+    assert c.backbone == "builtin" and c.listen == ("tcp/127.0.0.1:7447",) and not c.memory.wraps
+    c = serve_config(p.parse_args(cmds["serve scripted --memory dynamem --encoder builtin"]))
+    assert c.backbone == "scripted" and c.memory.wraps and c.memory.config().bank.name == "dynamem"
+    (cfg_line,) = [a for a in cmds.values() if "--config" in a]
+    c = serve_config(p.parse_args(cfg_line))
+    assert c.backbone == "scripted" and c.memory.memory == "dynamem"
+
+
+def test_compose_command_lines_are_the_intended_configs():
+    from dynamem.sim_eval.eval_cli import eval_config
+
+    cmds = _compose_commands()
+    p = build_parser()
+    r = p.parse_args(cmds["router"])
+    assert r.func.__name__ == "run_router" and r.listen == ["tcp/router:7447"]
+    s = serve_config(p.parse_args(cmds["server"]))
+    assert s.backbone == "scripted" and s.memory.memory == "dynamem"
+    assert s.listen == ("tcp/server:7448",) and s.connect == ("tcp/router:7447",)
+    for i in (0, 1):
+        e = eval_config(p.parse_args(cmds[f"shard{i}"]))
+        assert e.tasks == ("PickPlace", "PressButtonN") and e.shard == f"{i}/2"
+        assert e.connect == ("tcp/router:7447",) and e.output == "/runs/compose" and e.episodes_per_task == 4
+
+
+def test_tasks_take_spaces_commas_and_all():
+    from dynamem.sim_eval.eval_cli import eval_config
+
+    p = build_parser()
+    base = ["eval", "--policy", "p", "-o", "x"]
+    a = eval_config(p.parse_args([*base, "--tasks", "PickPlace", "PressButtonN"]))
+    b = eval_config(p.parse_args([*base, "--tasks", "PickPlace,PressButtonN"]))
+    c = eval_config(p.parse_args([*base, "--tasks", "PickPlace,", "PressButtonN"]))
+    assert a.tasks == b.tasks == c.tasks == ("PickPlace", "PressButtonN")
+    task_names = pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra").task_names
+    assert eval_config(p.parse_args([*base, "--tasks", "all"])).tasks == tuple(task_names())
+    with pytest.raises(ConfigError, match="did you mean 'PressButtonN'"):
+        eval_config(p.parse_args([*base, "--tasks", "PressButonN"]))
+
+
+def test_serve_defaults_come_from_the_daemon():
+    c = ServeConfig()
+    s, b = ServerConfig(), BatchingConfig()
+    assert c.server_config() == ServerConfig(policy_name="builtin", zenoh=c.server_config().zenoh)
+    assert (c.namespace, c.ttl_s, c.max_sessions, c.batching) == (s.namespace, s.session_ttl_s, s.max_sessions, b)
+
+
+def test_serve_flags_override_the_file_and_unknown_keys_are_refused(tmp_path):
+    p = build_parser()
+    f = tmp_path / "s.toml"
+    f.write_text('[server]\nnamespace = "filens"\nttl_s = 9\nlisten = ["tcp/127.0.0.1:1"]\n'
+                 '[batching]\nmax_batch = 3\nworkers = 2\n[backbone]\nname = "builtin"\nwidth = 8\n')
+    c = serve_config(p.parse_args(["serve", "--config", str(f), "--ttl", "5", "--workers", "7",
+                                   "--arg", "width=16"]))
+    assert c.namespace == "filens" and c.ttl_s == 5 and c.listen == ("tcp/127.0.0.1:1",)
+    assert c.batching == BatchingConfig(max_batch=3, workers=7) and c.backbone_args == {"width": "16"}
+    c = serve_config(p.parse_args(["serve", "--config", str(f), "--listen", "tcp/127.0.0.1:2"]))
+    assert c.listen == ("tcp/127.0.0.1:2",) and c.backbone_args == {"width": 8}
+    for text, msg in (("[server]\nnamspace = 'x'\n", "did you mean 'namespace'"),
+                      ("[batching]\nmax_batchs = 3\n", "did you mean 'max_batch'"),
+                      ("[sever]\nname = 'x'\n", "did you mean 'server'"),
+                      ("[memory]\nwindw = 3\n", "did you mean 'window'"),
+                      ("[server]\nlog_format = 'xml'\n", "log_format"),
+                      ("[batching]\nmax_batch = 0\n", "max_batch")):
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=msg):
+            serve_config(p.parse_args(["serve", "--config", str(f)]))
+
+
+def test_eval_flags_override_the_file_and_unknown_keys_are_refused(tmp_path):
+    from dynamem.sim_eval.eval_cli import build_plan, eval_config
+
+    p = build_parser()
+    f = tmp_path / "e.toml"
+    f.write_text('[eval]\ntasks = ["PickPlace"]\nseeds = "1-3"\npolicy = "p"\noutput = "o"\nshards = 2\n'
+                 'image_size = 96\nresume = true\n[eval.horizons]\nPickPlace = 50\n'
+                 '[eval.task_options.PressButtonN]\nn_presses = 2\n'
+                 '[[serve]]\nbackbone = "scripted"\nflags = ["--memory", "dynamem"]\n[serve.args]\nk = 1\n')
+    c = eval_config(p.parse_args(["eval", "--config", str(f), "--shards", "3", "--tasks", "PickPlace",
+                                  "PressButtonN", "--task-option", "PressButtonN.n_presses=1",
+                                  "--serve", "ctl=scripted-memoryless", "--serve-flags", "--memory none"]))
+    assert c.shards == 3 and c.image_size == 96 and c.resume and c.tasks == ("PickPlace", "PressButtonN")
+    assert c.horizons == {"PickPlace": 50} and c.task_options == {"PressButtonN": {"n_presses": 1}}
+    assert [(s.backbone, s.policy, dict(s.args), s.flags) for s in c.serve] == [
+        ("scripted", "scripted", {"k": "1"}, ("--memory", "dynamem", "--memory", "none")),
+        ("scripted-memoryless", "ctl", {}, ("--memory", "none"))]
+    assert build_plan(c).rollout.horizon_of("PickPlace") == 50
+    for text, msg in (("[eval]\nepisodes_per_tsk = 3\n", "did you mean 'episodes_per_task'"),
+                      ("[evl]\n", "did you mean 'eval'"),
+                      ("[[serve]]\nbackbone = 'x'\nflag = []\n", "did you mean 'flags'"),
+                      ("[eval]\nvideo = 'some'\n", "video must be"),
+                      ("[eval]\ntasks = ['PickPlace']\nshard = '0/2'\n[[serve]]\nbackbone = 'x'\n", "--shard")):
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=msg):
+            eval_config(p.parse_args(["eval", "--config", str(f), "--tasks", "PickPlace"]))
+
+
+@pytest.mark.parametrize("name", ["main.toml", "eval_example.toml"])
+def test_shipped_eval_configs_parse(name):
+    from dynamem.sim_eval.eval_cli import build_plan, eval_config
+
+    cfg = eval_config(build_parser().parse_args(["eval", "--config", str(ROOT / "configs" / name)]))
+    plan = build_plan(cfg)
+    assert len(plan.tasks) == 5 and cfg.image_size == 128
+    if name == "main.toml":
+        assert cfg.resume and cfg.report and cfg.shards == 2
+        assert [s.backbone for s in cfg.serve] == ["scripted", "scripted-memoryless"]
+        assert [(a.name, a.policy) for a in plan.arms] == [("memory", "scripted"), ("zeroed", "scripted"),
+                                                           ("control", "scripted-memoryless")]
+
+
+def test_serve_help_points_at_the_example_config():
+    text = subprocess.run([sys.executable, "-m", "dynamem.cli", "serve", "--help"], capture_output=True,
+                          text=True, timeout=60, check=False).stdout
+    assert "configs/server_example.toml" in text and "server/cli.py" not in text
+
+
+def test_serve_with_the_example_config_for_real(tmp_path):
+    """`dynamem serve --config configs/server_example.toml` (listen/namespace overridden by flags) serves."""
+    from serverprocs import make_client
+
+    port = free_port()
+    ns = f"cfg{os.getpid()}"
+    args = [sys.executable, "-m", "dynamem.cli", "serve", "--config", str(ROOT / "configs" / "server_example.toml"),
+            "--listen", f"tcp/127.0.0.1:{port}", "--namespace", ns]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sp = ServerProc(proc, f"tcp/127.0.0.1:{port}", ns, "scripted", args)
+    try:
+        wait_discoverable(sp, timeout=60)
+        c = make_client(sp, timeout_s=20.0)
+        try:
+            c.connect()
+            assert c.meta.policy == "scripted" and "scripted" in c.meta.backbone
+            assert c.meta.memory  # the [memory] table put DynaMem in front
+        finally:
+            c.close()
+    finally:
+        sp.stop()
+
+
+def test_eval_without_a_server_says_so_in_one_line(tmp_path):
+    port = free_port()  # nobody listens there
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--tasks",
+                          "PickPlace", "PressButtonN", "--seeds", "100", "--shards", "2", "--connect",
+                          f"tcp/127.0.0.1:{port}", "--progress", "none", "-o", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=120, check=False,
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    assert res.returncode != 0
+    lines = [x for x in res.stderr.splitlines() if x.startswith("dynamem eval:")]
+    assert len(lines) == 1, res.stderr
+    assert "dynamem serve scripted" in lines[0] and "--serve scripted" in lines[0]
+    assert "Traceback" not in res.stderr and "--resume" not in res.stderr and "exited with" not in res.stderr
