@@ -240,77 +240,109 @@ def build_summary(records: Sequence[Mapping], task_order: Sequence[str] = (),
 
 
 def render_markdown(summary: Mapping, runs: Sequence[Path], dups: int, videos: Mapping, plots: Mapping) -> str:
-    cells, arms, tasks = summary["cells"], summary["arms"], summary["tasks"]
-    n = sum(c["n"] for a in cells.values() for c in a.values())
-    out = ["# Evaluation report", "",
-           f"Runs: {', '.join(str(r) for r in runs)} — {n} episodes, arms {', '.join(arms)}"
-           + (f"; {dups} duplicate record(s) merged" if dups else "") + ".", "",
-           "CSR = % of stages completed in order (mean over episodes; 95% Student t interval); "
-           "TSR = % of episodes with every stage and no fail (95% Wilson interval). No interval is shown where "
-           "every episode scored the same (a t interval is degenerate there).", ""]
-    for task in tasks:
-        out += [f"## {task}", "", "| arm | policy | episodes | CSR % [95% CI] | TSR % [95% CI] | steps | rtt ms |",
-                "|---|---|---:|---|---|---:|---:|"]
-        for arm in arms:
-            c = cells.get(arm, {}).get(task)
-            if c is None:
-                continue
-            out.append(f"| {arm} | {c['policy']} | {c['n']} | {_fmt(c['csr'])}{_ci(*c['csr_ci'])} | "
-                       f"{_fmt(c['tsr'])}{_ci(*c['tsr_ci'])} | {_fmt(c['steps'], 0)} | {_fmt(c['rtt_ms'], 2)} |")
-        present = [a for a in arms if task in cells.get(a, {})]
-        per_arm = {tuple(cells[a][task]["stage_names"] or ()) for a in present}
-        names = list(per_arm.pop()) if len(per_arm) == 1 else []
-        if names:
-            out += ["", "Stage-level completion (% of episodes that completed each stage, in order):", "",
-                    "| stage | " + " | ".join(present) + " |", "|---|" + "---:|" * len(present)]
-            for k, name in enumerate(names):
-                vals = []
-                for a in present:
-                    rates = cells[a][task]["stage_rates"]
-                    vals.append(_fmt(rates[k], 0) if k < len(rates) else "–")
-                out.append(f"| {k + 1}. {name} | " + " | ".join(vals) + " |")
-        vids = [(arm, kind, v) for (arm, t, kind), v in videos.items() if t == task]
-        if vids:
-            out.append("")
-            out += [f"- {arm}, first {kind} (seed {v['seed']}): [{v['path']}]({v['path']})"
-                    for arm, kind, v in sorted(vids)]
+    """report.md: the header, one section per task, the three-arm tables, the memory-use check, per arm."""
+    out = _md_header(summary, runs, dups)
+    for task in summary["tasks"]:
+        out += _md_task(summary, task, videos)
+    out += _md_three_arm(summary.get("three_arm"))
+    out += _md_memory_used(summary.get("memory_vs_zeroed"))
+    out += _md_per_arm(summary["overall"])
+    if plots:
+        out += ["## Plots", ""] + [f"![{arm}]({p})" for arm, p in plots.items()] + [""]
+    return "\n".join(out)
+
+
+def _md_header(summary: Mapping, runs: Sequence[Path], dups: int) -> list[str]:
+    n = sum(c["n"] for a in summary["cells"].values() for c in a.values())
+    return ["# Evaluation report", "",
+            f"Runs: {', '.join(str(r) for r in runs)} — {n} episodes, arms {', '.join(summary['arms'])}"
+            + (f"; {dups} duplicate record(s) merged" if dups else "") + ".", "",
+            ("CSR = % of stages completed in order (mean over episodes; 95% Student t interval); "
+             "TSR = % of episodes with every stage and no fail (95% Wilson interval). No interval is shown where "
+             "every episode scored the same (a t interval is degenerate there)."), ""]
+
+
+def _md_task(summary: Mapping, task: str, videos: Mapping) -> list[str]:
+    """One task: the arms table, stage-level completion, links to its chosen videos."""
+    cells, arms = summary["cells"], summary["arms"]
+    out = [f"## {task}", "", "| arm | policy | episodes | CSR % [95% CI] | TSR % [95% CI] | steps | rtt ms |",
+           "|---|---|---:|---|---|---:|---:|"]
+    for arm in arms:
+        c = cells.get(arm, {}).get(task)
+        if c is None:
+            continue
+        out.append(f"| {arm} | {c['policy']} | {c['n']} | {_fmt(c['csr'])}{_ci(*c['csr_ci'])} | "
+                   f"{_fmt(c['tsr'])}{_ci(*c['tsr_ci'])} | {_fmt(c['steps'], 0)} | {_fmt(c['rtt_ms'], 2)} |")
+    out += _md_stages(cells, [a for a in arms if task in cells.get(a, {})], task)
+    vids = [(arm, kind, v) for (arm, t, kind), v in videos.items() if t == task]
+    if vids:
         out.append("")
-    three = summary.get("three_arm")
-    if three:
-        for metric in ("csr", "tsr"):
-            out += [f"## Three-arm comparison ({metric.upper()}, %; seed 000 Table 5.1 layout)", "",
-                    "control = no-memory policy; zeroed = the memory policy with its memory masked per request. "
-                    "Δ with 95% interval " + ("(Welch t)." if metric == "csr" else "(Newcombe)."), "",
-                    "| task | control | memory | zeroed | Δ memory − control | Δ memory − zeroed |",
-                    "|---|---:|---:|---:|---|---|"]
-            for task, row in three.items():
-                name = "**macro mean**" if task == "__macro__" else task
-                v = row[metric]
+        out += [f"- {arm}, first {kind} (seed {v['seed']}): [{v['path']}]({v['path']})"
+                for arm, kind, v in sorted(vids)]
+    out.append("")
+    return out
 
-                def d(x):
-                    return f"{x[0]:+.1f}" + ("" if len(x) < 3 or math.isnan(x[1]) or x[1] == x[2]
-                                             else f" [{x[1]:+.0f}, {x[2]:+.0f}]")
 
-                out.append(f"| {name} | {v['control']:.1f} | {v['memory']:.1f} | {v['zeroed']:.1f} | "
-                           f"{d(row[f'd_mc_{metric}'])} | {d(row[f'd_mz_{metric}'])} |")
-            out.append("")
-    mz = summary.get("memory_vs_zeroed")
-    if mz and mz["pairs"]:
-        out += ["## Is the memory used? (memory vs zeroed, same seeds)", "",
-                f"{mz['identical']} of {mz['pairs']} (task, seed) pairs ran identically with the memory masked "
-                "(same steps, same stage completion steps, same outcome)"
-                + (": masking the memory changes nothing — this policy does not read its memory bank."
-                   if mz["identical"] == mz["pairs"] else "."), ""]
-    out += ["## Per arm", "", "| arm | episodes | CSR % | TSR % | serving share of step | s per episode |",
-            "|---|---:|---:|---:|---:|---:|"]
-    for arm, o in summary["overall"].items():
+def _md_stages(cells: Mapping, present: Sequence[str], task: str) -> list[str]:
+    per_arm = {tuple(cells[a][task]["stage_names"] or ()) for a in present}
+    names = list(per_arm.pop()) if len(per_arm) == 1 else []
+    if not names:
+        return []
+    out = ["", "Stage-level completion (% of episodes that completed each stage, in order):", "",
+           "| stage | " + " | ".join(present) + " |", "|---|" + "---:|" * len(present)]
+    for k, name in enumerate(names):
+        vals = []
+        for a in present:
+            rates = cells[a][task]["stage_rates"]
+            vals.append(_fmt(rates[k], 0) if k < len(rates) else "–")
+        out.append(f"| {k + 1}. {name} | " + " | ".join(vals) + " |")
+    return out
+
+
+def _delta(x) -> str:
+    """A difference with its 95% interval (none where the interval is degenerate)."""
+    return f"{x[0]:+.1f}" + ("" if len(x) < 3 or math.isnan(x[1]) or x[1] == x[2]
+                             else f" [{x[1]:+.0f}, {x[2]:+.0f}]")
+
+
+def _md_three_arm(three: Mapping | None) -> list[str]:
+    if not three:
+        return []
+    out: list[str] = []
+    for metric in ("csr", "tsr"):
+        out += [f"## Three-arm comparison ({metric.upper()}, %; seed 000 Table 5.1 layout)", "",
+                "control = no-memory policy; zeroed = the memory policy with its memory masked per request. "
+                "Δ with 95% interval " + ("(Welch t)." if metric == "csr" else "(Newcombe)."), "",
+                "| task | control | memory | zeroed | Δ memory − control | Δ memory − zeroed |",
+                "|---|---:|---:|---:|---|---|"]
+        for task, row in three.items():
+            name = "**macro mean**" if task == "__macro__" else task
+            v = row[metric]
+            out.append(f"| {name} | {v['control']:.1f} | {v['memory']:.1f} | {v['zeroed']:.1f} | "
+                       f"{_delta(row[f'd_mc_{metric}'])} | {_delta(row[f'd_mz_{metric}'])} |")
+        out.append("")
+    return out
+
+
+def _md_memory_used(mz: Mapping | None) -> list[str]:
+    if not mz or not mz["pairs"]:
+        return []
+    return ["## Is the memory used? (memory vs zeroed, same seeds)", "",
+            f"{mz['identical']} of {mz['pairs']} (task, seed) pairs ran identically with the memory masked "
+            "(same steps, same stage completion steps, same outcome)"
+            + (": masking the memory changes nothing — this policy does not read its memory bank."
+               if mz["identical"] == mz["pairs"] else "."), ""]
+
+
+def _md_per_arm(overall: Mapping) -> list[str]:
+    out = ["## Per arm", "", "| arm | episodes | CSR % | TSR % | serving share of step | s per episode |",
+           "|---|---:|---:|---:|---:|---:|"]
+    for arm, o in overall.items():
         share = "–" if o["serving_share_of_step"] is None else f"{100 * o['serving_share_of_step']:.1f}%"
         out.append(f"| {arm} | {o['episodes']} | {o['csr']:.1f} | {o['tsr']:.1f} | {share} | "
                    f"{o['episode_wall_s_mean']:.1f} |")
     out.append("")
-    if plots:
-        out += ["## Plots", ""] + [f"![{arm}]({p})" for arm, p in plots.items()] + [""]
-    return "\n".join(out)
+    return out
 
 
 def _plot_arm(path: Path, arm: str, cells: Mapping, tasks: Sequence[str]) -> None:

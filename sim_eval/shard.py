@@ -203,6 +203,7 @@ def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo:
         for task, seed, arm_name in todo:
             if progress == "jsonl" and os.getppid() != parent:
                 break  # our eval parent is gone: stop rather than race a resumed run
+            prog.event(event="begin", shard=shard, task=task, seed=seed, arm=arm_name)
             try:
                 rec = eps.run(task, seed, arm_name)
             except Exception as exc:  # noqa: BLE001 - report, leave unrecorded, go on

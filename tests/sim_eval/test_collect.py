@@ -10,6 +10,7 @@ import time
 import h5py
 import numpy as np
 import pytest
+from _eval_helpers import StdoutLines
 from dynamem.sim_eval.collect import CollectConfig, collect
 from dynamem.sim_eval.demos import DemoReader
 from dynamem.sim_eval.scoring import score_flags
@@ -116,6 +117,7 @@ def test_incomplete_demo_is_dropped_on_open_and_reappended_from_its_part(tmp_pat
         assert len(r) == 2
 
 
+@pytest.mark.slow
 def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
     out = tmp_path / "demos.h5"
     cmd = [sys.executable, "-m", "dynamem.sim_eval.cli", "collect", "PickPlace", "--episodes", "5",
@@ -140,7 +142,7 @@ def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # the whole job: parent and workers, mid-episode / mid-append
         proc.wait(10)
-    time.sleep(0.5)
+    _wait_group_gone(proc.pid, timeout_s=30)
     with DemoReader(out) as r:
         killed = list(r)
     assert len(killed) >= 2
@@ -156,6 +158,18 @@ def test_sigkill_during_collect_leaves_finished_demos_valid(tmp_path):
             _check_demo_valid(d)
     assert len(seeds) == len(set(seeds)) == 5 == summary["demos"]
     assert {d.seed for d in killed} <= set(seeds)
+
+
+def _wait_group_gone(pgid: int, timeout_s: float) -> None:
+    """Until no process of the group is left (SIGKILL'd workers are reaped by init), with a deadline."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        assert time.monotonic() < deadline, "collect workers outlived SIGKILL"
+        time.sleep(0.05)
 
 
 _APPENDER = r'''
@@ -182,6 +196,7 @@ while True:  # append synthetic demos as fast as possible until killed
     part.parent.mkdir(exist_ok=True)
     write_part_file(part, ep)
     df.append_part(part)
+    print("appended", seed, flush=True)  # the test kills at some point after the k-th of these
     seed += 1
 '''
 
@@ -193,8 +208,10 @@ def test_sigkill_during_appends_never_corrupts_the_file(tmp_path):
     rng = np.random.default_rng(0)
     total_dropped = 0
     for _ in range(6):
-        proc = subprocess.Popen([sys.executable, "-c", _APPENDER, str(out)])
-        time.sleep(0.8 + float(rng.uniform(0, 0.8)))
+        proc = subprocess.Popen([sys.executable, "-c", _APPENDER, str(out)], stdout=subprocess.PIPE, text=True)
+        lines = StdoutLines(proc)
+        for _ in range(int(rng.integers(2, 4))):  # wait (with a deadline) for k appends, then kill mid-cycle
+            assert lines.get(timeout=60).startswith("appended")
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         from dynamem.sim_eval.collect import DemoFile

@@ -1,6 +1,7 @@
 """`dynamem eval` against real servers (real processes, real Zenoh, real robosuite, 64 px, short horizons).
 
-- 2 shards with an embedded scripted server + DynaMem, arms memory and zeroed, then the report;
+- 2 shards with an embedded scripted server + DynaMem, arms memory and zeroed, then the report (slow: about a
+  minute on two loaded cores);
 - kill -9 of a shard process mid-run, then ``--resume``: no episode lost, none redone, old lines untouched.
 """
 
@@ -15,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _eval_helpers import start_server
+from _eval_helpers import JsonLines, start_server
 
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 
@@ -32,13 +33,14 @@ def _records(run: Path) -> list[dict]:
     return out
 
 
+@pytest.mark.slow
 def test_two_shards_embedded_server_memory_and_zeroed_arms(tmp_path):
     run = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--serve-flags", "--memory dynamem",
          "--policy", "scripted", "--arms", "memory,zeroed", "--tasks", "PickPlace,PressButtonN", "--seeds", "7",
          "--shards", "2", *SMALL, "--namespace", f"t{os.getpid()}", "--report", "--progress", "none",
-         "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=240)
+         "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=240, check=False)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     recs = _records(run)
     assert sorted((r["arm"], r["task"]) for r in recs) == [
@@ -64,7 +66,8 @@ def test_two_shards_embedded_server_memory_and_zeroed_arms(tmp_path):
     # an existing run is not overwritten silently
     again = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--arms",
                             "memory,zeroed", "--tasks", "PickPlace,PressButtonN", "--seeds", "7", *SMALL,
-                            "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=60)
+                            "-o", str(run)], capture_output=True, text=True, env=ENV, timeout=60,
+                           check=False)
     assert again.returncode != 0 and "--resume" in again.stderr
 
 
@@ -76,15 +79,11 @@ def test_kill9_then_resume_loses_and_redoes_nothing(tmp_path):
             "--connect", sp.endpoint, "--namespace", sp.namespace, "--progress", "jsonl", "-o", str(run)]
     try:
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=ENV)
-        seen = 0
-        deadline = time.monotonic() + 120
-        for line in proc.stdout:
-            if line.startswith("{") and json.loads(line).get("event") == "episode":
-                seen += 1
-                if seen == 2:
-                    break
-            assert time.monotonic() < deadline
-        time.sleep(0.3)  # inside the third episode
+        events = JsonLines(proc)
+        for _ in range(2):
+            events.wait_for(lambda ev: ev.get("event") == "episode", timeout_s=120)
+        # the worker says when it begins an episode: kill it inside the third one
+        events.wait_for(lambda ev: ev.get("event") == "begin", timeout_s=60)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         assert proc.returncode == -signal.SIGKILL
@@ -93,8 +92,8 @@ def test_kill9_then_resume_loses_and_redoes_nothing(tmp_path):
         done_before = [(r["task"], r["seed"]) for r in _records(run)]
         assert 2 <= len(done_before) < 5
 
-        res = subprocess.run([*args, "--resume"], capture_output=True,
-                             text=True, env=ENV, timeout=180)
+        res = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=ENV, timeout=180,
+                             check=False)
         assert res.returncode == 0, res.stderr[-3000:]
         start = next(json.loads(x) for x in res.stdout.splitlines() if x.startswith('{"event": "start"'))
         assert start["done"] == len(done_before) and start["todo"] == 5 - len(done_before)
@@ -141,7 +140,7 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
         time.sleep(0.2)
     before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
     n_before = len(_records(run))
-    res = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=ENV, timeout=180)
+    res = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=ENV, timeout=180, check=False)
     assert res.returncode == 0, res.stderr[-3000:]
     for name, data in before.items():
         assert (run / "results" / name).read_bytes().startswith(data)
