@@ -2,10 +2,11 @@
 
 Flags get long, so everything can also come from a TOML file (``--config server.toml``; a commented example
 ships as ``configs/server_example.toml``). A flag given on the command line wins over the file, the file over
-the defaults (the fields of :class:`ServeConfig`, the daemon's ``BatchingConfig`` and the memory package's
-``MemoryFlags``); a key the file does not know is refused with a did-you-mean. Tables: ``[server]`` (the flags
+the defaults; a key the file does not know is refused with a did-you-mean. Tables: ``[server]`` (the flags
 with ``_``; ``ttl_s`` for ``--ttl``), ``[batching]``, ``[backbone]`` (``name`` and the factory's keyword
 arguments, like ``--arg``), ``[memory]`` (``memory``, ``encoder``, ``zero_memory``, any MemoryConfig field).
+The defaults live in one place each: :class:`ServeConfig` (taken from the daemon's ``ServerConfig``), the
+daemon's ``BatchingConfig`` and the memory package's ``MemoryFlags``.
 """
 
 from __future__ import annotations
@@ -84,6 +85,14 @@ _BATCH_KEYS = {k: k for k in _BATCH}
 _TABLES = ("server", "batching", "backbone", "memory")
 
 
+_SERVE_HELP = """Run a policy server: the backbone (DynaMem in front with --memory) over Zenoh request/response.
+
+Every flag can also come from a TOML file, --config FILE (tables [server] [batching] [backbone] [memory]; the
+keys are the flag names with '_', ttl_s for --ttl); a flag on the command line wins over the file. Every key,
+commented, with its default: configs/server_example.toml.
+"""
+
+
 def _kv(text: str) -> tuple[str, str]:
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"--arg wants key=value, got {text!r}")
@@ -101,7 +110,7 @@ def _memory_cli():
 
 def add_serve_parser(sub) -> None:
     d = ServeConfig()
-    p = sub.add_parser("serve", help="run the policy server daemon", description=__doc__,
+    p = sub.add_parser("serve", help="run the policy server daemon", description=_SERVE_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("backbone", nargs="?", default=None, help="backbone name (see --list)")
     p.add_argument("--list", action="store_true", help="list the available backbones and exit")

@@ -275,78 +275,97 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
 
     get_task_class(cfg.task)  # did-you-mean error before any process starts
     out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    parts = Path(str(out) + ".parts")
-    parts.mkdir(exist_ok=True)
-    for tmp in parts.glob("*.tmp"):
-        tmp.unlink()  # a worker died mid-write: that episode was not finished
-
+    parts = _parts_dir(out)
     demos = DemoFile(out, cfg)
     recovered = sum(demos.append_part(p) for p in sorted(parts.glob("seed_*.h5")))
     start_count = demos.count
     t0 = time.perf_counter()
-    if demos.count >= cfg.episodes:
-        try:
-            parts.rmdir()
-        except OSError:
-            pass
-        return _summary(demos, cfg, recovered, start_count, t0)
-
-    ctx = mp.get_context("spawn")
-    jobs, results = ctx.Queue(), ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(cfg, str(parts), jobs, results), daemon=True)
-             for _ in range(cfg.workers)]
-    for p in procs:
-        p.start()
-
-    next_seed = cfg.seed_start
-    in_flight = 0
-
-    def dispatch():
-        nonlocal next_seed, in_flight
-        while in_flight < cfg.workers + 1 and demos.count + in_flight < cfg.episodes:
-            while next_seed in demos.done_seeds or next_seed in demos.failed_seeds:
-                next_seed += 1
-            jobs.put(next_seed)
-            next_seed += 1
-            in_flight += 1
-
-    bar = None
-    if cfg.progress:
-        tqdm = _need("tqdm").tqdm
-        bar = tqdm(total=cfg.episodes, initial=demos.count, desc=f"collect {cfg.task}", unit="demo")
-    try:
-        dispatch()
-        while demos.count < cfg.episodes:
-            try:
-                seed, ok, path = results.get(timeout=5.0)
-            except queue.Empty:
-                dead = [p for p in procs if not p.is_alive()]
-                if dead:
-                    raise RuntimeError(f"{len(dead)} collect worker(s) died (exit codes "
-                                       f"{[p.exitcode for p in dead]}); rerun the same command to resume")
-                continue
-            in_flight -= 1
-            if ok:
-                if demos.append_part(Path(path)) and bar is not None:
-                    bar.update(1)
-            else:
-                demos.add_failed(seed)
-            dispatch()
-    finally:
-        for _ in procs:
-            jobs.put(None)
-        for p in procs:
-            p.join(timeout=30)
-            if p.is_alive():
-                p.terminate()
-        if bar is not None:
-            bar.close()
+    if demos.count < cfg.episodes:
+        _WorkerPool(cfg, demos, parts).run()
     try:
         parts.rmdir()  # only when empty: nothing left to recover
     except OSError:
         pass
     return _summary(demos, cfg, recovered, start_count, t0)
+
+
+def _parts_dir(out: Path) -> Path:
+    """``OUT.parts/``: one finished episode per file until the parent appends it (stale ``*.tmp`` removed)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = Path(str(out) + ".parts")
+    parts.mkdir(exist_ok=True)
+    for tmp in parts.glob("*.tmp"):
+        tmp.unlink()  # a worker died mid-write: that episode was not finished
+    return parts
+
+
+class _WorkerPool:
+    """``cfg.workers`` spawned processes rolling out seeds; the parent hands out seeds (at most workers + 1 in
+    flight) and appends each finished part to the demo file, until it holds ``cfg.episodes`` demos."""
+
+    def __init__(self, cfg: CollectConfig, demos: DemoFile, parts: Path):
+        self.cfg, self.demos, self.parts = cfg, demos, parts
+        self.next_seed = cfg.seed_start
+        self.in_flight = 0
+        ctx = mp.get_context("spawn")
+        self.jobs, self.results = ctx.Queue(), ctx.Queue()
+        self.procs = [ctx.Process(target=_worker, args=(cfg, str(parts), self.jobs, self.results), daemon=True)
+                      for _ in range(cfg.workers)]
+
+    def dispatch(self) -> None:
+        cfg, demos = self.cfg, self.demos
+        while self.in_flight < cfg.workers + 1 and demos.count + self.in_flight < cfg.episodes:
+            while self.next_seed in demos.done_seeds or self.next_seed in demos.failed_seeds:
+                self.next_seed += 1
+            self.jobs.put(self.next_seed)
+            self.next_seed += 1
+            self.in_flight += 1
+
+    def _next_result(self) -> tuple | None:
+        """A worker's (seed, ok, part path), or None after 5 s without one (RuntimeError if a worker died)."""
+        try:
+            return self.results.get(timeout=5.0)
+        except queue.Empty:
+            dead = [p for p in self.procs if not p.is_alive()]
+            if dead:
+                raise RuntimeError(f"{len(dead)} collect worker(s) died (exit codes "
+                                   f"{[p.exitcode for p in dead]}); rerun the same command to resume") from None
+            return None
+
+    def run(self) -> None:
+        for p in self.procs:
+            p.start()
+        bar = None
+        if self.cfg.progress:
+            tqdm = _need("tqdm").tqdm
+            bar = tqdm(total=self.cfg.episodes, initial=self.demos.count, desc=f"collect {self.cfg.task}",
+                       unit="demo")
+        try:
+            self.dispatch()
+            while self.demos.count < self.cfg.episodes:
+                got = self._next_result()
+                if got is None:
+                    continue
+                seed, ok, path = got
+                self.in_flight -= 1
+                if ok:
+                    if self.demos.append_part(Path(path)) and bar is not None:
+                        bar.update(1)
+                else:
+                    self.demos.add_failed(seed)
+                self.dispatch()
+        finally:
+            self.stop()
+            if bar is not None:
+                bar.close()
+
+    def stop(self) -> None:
+        for _ in self.procs:
+            self.jobs.put(None)
+        for p in self.procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.terminate()
 
 
 def _summary(demos: DemoFile, cfg: CollectConfig, recovered: int, start_count: int, t0: float) -> dict[str, Any]:

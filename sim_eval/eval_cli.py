@@ -1,8 +1,8 @@
 """``dynamem eval``, ``dynamem replay``, ``dynamem report``.
 
 Long flag sets live in a TOML file (``--config eval.toml``; examples: ``configs/eval_example.toml``,
-``configs/main.toml``); a flag given on the command line wins over the file, the file over the defaults (the
-fields of :class:`EvalConfig`, read through ``dynamem.config``; unknown keys are refused with a did-you-mean).
+``configs/main.toml``); a flag given on the command line wins over the file, the file over the defaults; unknown
+keys are refused with a did-you-mean.
 ``[eval]`` keys are the flag names with ``_`` (``episodes_per_task``); embedded servers are ``[[serve]]``
 tables::
 
@@ -411,7 +411,10 @@ def run_replay_cmd(args) -> int:
                        check_memory=args.check_memory, cache=args.cache, timeout_s=args.timeout)
     out = Path(args.output) if args.output else Path(args.demos).with_suffix("").parent / (
         Path(args.demos).stem + "-replay")
-    return run_replay(Path(args.demos), out, cfg, serve=args.serve, serve_args=dict(args.serve_arg or []),
+    serve_args = dict(args.serve_arg or [])
+    if args.serve == "replay":  # the replay backbone replays the command's own demo file unless told otherwise
+        serve_args.setdefault("path", str(Path(args.demos).resolve()))
+    return run_replay(Path(args.demos), out, cfg, serve=args.serve, serve_args=serve_args,
                       serve_flags=args.serve_flags)
 
 

@@ -60,7 +60,7 @@ class ResultsWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         _cut_torn_tail(self.path)
-        self._f = open(self.path, "ab")
+        self._f = open(self.path, "ab")  # noqa: SIM115 - open for the writer's life, closed by close()
 
     def append(self, record: dict) -> None:
         line = json.dumps(_jsonable(record), sort_keys=True, separators=(",", ":")) + "\n"

@@ -174,65 +174,87 @@ class EpisodeRunner:
         obs, info = env.reset(seed=int(seed))
         broker = ActionChunkBroker(client, replan=self.config.replan)
         client.begin(eid, task=task, seed=int(seed), options={"arm": arm.name})
-        frames: list[np.ndarray] = []
         frame_key = next((k for k in ("observation/image", "observation/wrist_image") if k in obs), None)
-        rtt, queue, infer, mem_ms, total, batch = (_Stat() for _ in range(6))
-        env_s = policy_s = 0.0
-        anchors = 0
-        memory_last: dict = {}
-        steps = 0
-        terminated = truncated = False
+        loop = _Loop(env, broker, frame_key if record_frames else None, privileged)
         try:
-            while True:
-                if record_frames and frame_key:
-                    frames.append(obs[frame_key])
-                send = obs if privileged else {k: v for k, v in obs.items() if not k.startswith("privileged/")}
-                t0 = time.perf_counter()
-                chunk = broker.act(send)
-                t1 = time.perf_counter()
-                policy_s += t1 - t0
-                if broker.fresh:
-                    tm = chunk.info.get("timing", {})
-                    for stat, key in ((rtt, "rtt_ms"), (queue, "queue_ms"), (infer, "infer_ms"),
-                                      (mem_ms, "memory_ms"), (total, "total_ms")):
-                        if key in tm:
-                            stat.add(float(tm[key]))
-                    batch.add(float(chunk.info.get("batch_size", 1)))
-                    mem = chunk.info.get("memory") or {}
-                    if isinstance(mem, Mapping) and mem:
-                        memory_last = _scalar_items(mem)
-                        if mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
-                            anchors += 1
-                obs, _, terminated, truncated, info = env.step(chunk.actions[0])
-                env_s += time.perf_counter() - t1
-                steps += 1
-                if terminated or truncated:
-                    break
+            obs, info = loop.run(obs, info)
         finally:
             try:
                 client.end()
             except Exception as exc:  # noqa: BLE001 - the outcome is known; a lost end only leaks a session
                 log.warning("episode end failed: %s", exc)
-        if record_frames and frame_key:
-            frames.append(obs[frame_key])
-        wall = time.perf_counter() - t_start
-        score = env.score()
-        rec = {
-            "arm": arm.name, "policy": arm.policy, "task": task, "seed": int(seed), "episode_id": eid,
-            "instruction": info.get("instruction"), "stage_names": list(info.get("stage_names", ())),
-            "stages_completed": int(score.completed), "num_stages": int(score.num_stages),
-            "completion_steps": list(score.completion_steps), "csr": float(score.csr),
-            "tsr": 100.0 if score.success else 0.0, "success": bool(score.success), "failed": bool(score.failed),
-            "fail_step": score.fail_step, "terminated": bool(terminated), "truncated": bool(truncated),
-            "steps": steps, "horizon": int(env.horizon), "wall_s": round(wall, 4),
-            "env_ms_per_step": round(1e3 * env_s / max(steps, 1), 3),
-            "policy_ms_per_step": round(1e3 * policy_s / max(steps, 1), 3),
-            "queries": broker.queries,
-            "server": {"server_id": client.server_id, "rtt_ms": rtt.mean(), "rtt_ms_p95": rtt.p95(),
-                       "queue_ms": queue.mean(), "infer_ms": infer.mean(), "memory_ms": mem_ms.mean(),
-                       "total_ms": total.mean(), "mean_batch": batch.mean(), "serving_s": rtt.s / 1e3},
-            "memory": {"anchors": anchors, **memory_last} if memory_last else {},
-            "options": dict(arm.options),
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        }
-        return rec, frames
+        if loop.frame_key:
+            loop.frames.append(obs[loop.frame_key])
+        rec = _record(env, client, arm, task, seed, eid, info, loop, broker.queries, time.perf_counter() - t_start)
+        return rec, loop.frames
+
+
+class _Loop:
+    """The closed loop of one episode: observation -> broker -> env step, until terminated or truncated;
+    keeps the step timing, the server's timing and memory info of each fresh chunk, and the frames."""
+
+    def __init__(self, env, broker, frame_key: str | None, privileged: bool):
+        self.env, self.broker, self.frame_key, self.privileged = env, broker, frame_key, privileged
+        self.frames: list[np.ndarray] = []
+        self.stats = {key: _Stat() for key in ("rtt_ms", "queue_ms", "infer_ms", "memory_ms", "total_ms")}
+        self.batch = _Stat()
+        self.env_s = self.policy_s = 0.0
+        self.anchors = self.steps = 0
+        self.memory_last: dict = {}
+        self.terminated = self.truncated = False
+
+    def _observe_chunk(self, chunk) -> None:
+        tm = chunk.info.get("timing", {})
+        for key, stat in self.stats.items():
+            if key in tm:
+                stat.add(float(tm[key]))
+        self.batch.add(float(chunk.info.get("batch_size", 1)))
+        mem = chunk.info.get("memory") or {}
+        if isinstance(mem, Mapping) and mem:
+            self.memory_last = _scalar_items(mem)
+            if mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
+                self.anchors += 1
+
+    def run(self, obs, info):
+        """Step until the episode ends; returns the last (obs, info)."""
+        while True:
+            if self.frame_key:
+                self.frames.append(obs[self.frame_key])
+            send = obs if self.privileged else {k: v for k, v in obs.items() if not k.startswith("privileged/")}
+            t0 = time.perf_counter()
+            chunk = self.broker.act(send)
+            t1 = time.perf_counter()
+            self.policy_s += t1 - t0
+            if self.broker.fresh:
+                self._observe_chunk(chunk)
+            obs, _, self.terminated, self.truncated, info = self.env.step(chunk.actions[0])
+            self.env_s += time.perf_counter() - t1
+            self.steps += 1
+            if self.terminated or self.truncated:
+                return obs, info
+
+
+def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Mapping, loop: _Loop, queries: int,
+            wall: float) -> dict:
+    """The JSON-able record of one finished episode (sim_eval.results)."""
+    score = env.score()
+    st, steps = loop.stats, loop.steps
+    return {
+        "arm": arm.name, "policy": arm.policy, "task": task, "seed": int(seed), "episode_id": eid,
+        "instruction": info.get("instruction"), "stage_names": list(info.get("stage_names", ())),
+        "stages_completed": int(score.completed), "num_stages": int(score.num_stages),
+        "completion_steps": list(score.completion_steps), "csr": float(score.csr),
+        "tsr": 100.0 if score.success else 0.0, "success": bool(score.success), "failed": bool(score.failed),
+        "fail_step": score.fail_step, "terminated": bool(loop.terminated), "truncated": bool(loop.truncated),
+        "steps": steps, "horizon": int(env.horizon), "wall_s": round(wall, 4),
+        "env_ms_per_step": round(1e3 * loop.env_s / max(steps, 1), 3),
+        "policy_ms_per_step": round(1e3 * loop.policy_s / max(steps, 1), 3),
+        "queries": queries,
+        "server": {"server_id": client.server_id, "rtt_ms": st["rtt_ms"].mean(), "rtt_ms_p95": st["rtt_ms"].p95(),
+                   "queue_ms": st["queue_ms"].mean(), "infer_ms": st["infer_ms"].mean(),
+                   "memory_ms": st["memory_ms"].mean(), "total_ms": st["total_ms"].mean(),
+                   "mean_batch": loop.batch.mean(), "serving_s": st["rtt_ms"].s / 1e3},
+        "memory": {"anchors": loop.anchors, **loop.memory_last} if loop.memory_last else {},
+        "options": dict(arm.options),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }

@@ -3,7 +3,9 @@
 Each arm gets a PolicyClient (arms reaching the same endpoints share one Zenoh session); each episode runs
 through :class:`~dynamem.sim_eval.rollout.EpisodeRunner` and is appended to the shard's results file as soon
 as it ends. Progress goes to a tqdm bar (interactive) or JSON lines on stdout (under a ``dynamem eval --shards``
-parent, which reads them).
+parent, which reads them), one object per event: ``start`` (items, done, todo), ``begin`` (an episode starts),
+``episode`` (it was recorded), ``error`` (it raised; left unrecorded for ``--resume``), ``fatal`` (a server
+cannot be reached: the one-line reason and fix), ``end``.
 """
 
 from __future__ import annotations

@@ -249,3 +249,32 @@ def test_eval_without_a_server_says_so_in_one_line(tmp_path):
     assert len(lines) == 1, res.stderr
     assert "dynamem serve scripted" in lines[0] and "--serve scripted" in lines[0]
     assert "Traceback" not in res.stderr and "--resume" not in res.stderr and "exited with" not in res.stderr
+
+
+def test_replay_with_serve_replay_defaults_the_demo_file(tmp_path):
+    """`dynamem replay demos.h5 --policy replay --serve replay`: the embedded replay backbone replays the
+    command's own demo file (no `--serve-arg path=...` needed) and gives the recorded actions back exactly."""
+    pytest.importorskip("h5py", reason="needs the sim extra")
+    import numpy as np
+    from dynamem.sim_eval.collect import CollectConfig, DemoFile, ExpertEpisode, write_part_file
+    from dynamem.sim_eval.scoring import EpisodeScore
+
+    out, T = tmp_path / "demos.h5", 12
+    rng = np.random.default_rng(0)
+    ep = ExpertEpisode(seed=0, score=EpisodeScore(2, 2, (5, 10), False), steps=T, instruction="x",
+                       stage_names=("a", "b"))
+    ep.obs = {"observation/image": list(rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8)),
+              "observation/state": list(rng.standard_normal((T, 8)).astype(np.float32))}
+    ep.actions, ep.states = list(rng.uniform(-1, 1, (T, 7)).astype(np.float32)), list(np.zeros((T, 20)))
+    ep.rewards, ep.stage, ep.fail = [0.0] * T, [0] * T, [False] * T
+    ep.stage_flags = list(np.zeros((T, 2), bool))
+    write_part_file(tmp_path / "seed_0.h5", ep)
+    cfg = CollectConfig(task="PickPlace", episodes=1, out=str(out), image_size=32, cameras=("agentview",))
+    assert DemoFile(out, cfg).append_part(tmp_path / "seed_0.h5")
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "replay", str(out), "--policy", "replay", "--serve",
+                          "replay", "--namespace", f"rp{os.getpid()}"], capture_output=True, text=True,
+                         timeout=120, check=False, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "demos-replay" / "summary.json").read_text())
+    (e,) = summary["episodes"]
+    assert e["steps"] == T and e["exact_action_steps"] == T and e["action_max_abs"] == 0.0

@@ -2,7 +2,7 @@
 horizons, its own output and namespace) and otherwise as shipped: two embedded servers from its ``[[serve]]``
 tables, the memory / zeroed / ``control=scripted-memoryless`` arms, 128 px, 2 shards over the five tasks
 (the three memory tasks besides PressButtonN included), first-failure videos, the report, and
-``resume = true``: running it again redoes nothing.
+``resume = true``: running it again redoes nothing. About 40 s on two loaded cores, so it stays in the fast suite.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ def _records(run: Path) -> list[dict]:
     return [r for p in sorted((run / "results").glob("*.jsonl")) for r in read_results(p)]
 
 
-@pytest.mark.slow
 def test_main_toml_shrunk_runs_end_to_end_and_resumes(tmp_path):
     run = tmp_path / "main"
     argv = [sys.executable, "-m", "dynamem.cli", "eval", "--config", str(ROOT / "configs" / "main.toml"),
