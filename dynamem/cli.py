@@ -10,7 +10,10 @@ import argparse
 import importlib
 import sys
 
-# (module, required): optional packages may be absent in a base install or still being written.
+from dynamem.config import ConfigError
+
+# (module, required): an ImportError in an optional one (a missing extra) drops its verbs instead of
+# breaking `dynamem`.
 _VERBS = (
     ("dynamem.server.cli", True),
     ("dynamem.client.cli", True),
@@ -42,7 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:  # a config file or flag value to fix: one line, no traceback
+        print(f"dynamem {args.verb}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

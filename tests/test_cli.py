@@ -278,3 +278,15 @@ def test_replay_with_serve_replay_defaults_the_demo_file(tmp_path):
     summary = json.loads((tmp_path / "demos-replay" / "summary.json").read_text())
     (e,) = summary["episodes"]
     assert e["steps"] == T and e["exact_action_steps"] == T and e["action_max_abs"] == 0.0
+
+
+@pytest.mark.parametrize("verb,text", [("serve", "[batching]\nmax_wait = 2\n"),
+                                       ("eval", "[eval]\ntasks = ['PickPlace']\nepisodes = 3\n")])
+def test_a_config_typo_is_one_line_with_a_suggestion(tmp_path, verb, text):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", verb, "--config", str(f), "-o" if verb == "eval"
+                          else "--name", "x"], capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    (line,) = [x for x in res.stderr.splitlines() if x.startswith(f"dynamem {verb}:")]
+    assert "did you mean" in line and str(f) in line

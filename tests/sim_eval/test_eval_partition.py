@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
-from dynamem.sim_eval.evaluate import EvalPlan, parse_seeds, parse_shard, shard_items, work_items
+from dynamem.sim_eval.plan import EvalPlan, parse_seeds, parse_shard, shard_items, work_items
 from dynamem.sim_eval.results import ResultsWriter, merge_records, read_results
 from dynamem.sim_eval.rollout import ArmSpec
 from hypothesis import given, settings
