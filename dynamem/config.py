@@ -11,8 +11,9 @@ the file, else from the dataclass. A key the dataclass does not know is refused 
 Why a small loader over argparse and not ``tyro``: the verbs' flags are a compatibility contract
 (``--arg k=v`` and ``--listen`` repeated, ``-o``, ``--serve-flags=--zero-memory``, ``--tasks A,B``), and
 tyro derives its own flag spellings and repeat rules from the types; reproducing the existing ones through
-its annotations would be more code than this module, and it would add a dependency (tyro and its own
-dependencies) to the base install that a robot-side ``dynamem serve`` image does not otherwise need.
+its annotations would be more code than this module, and it would add three packages (tyro, typeguard,
+docstring_parser) to the base install that a robot-side ``dynamem serve`` image does not otherwise need.
+argparse stays the parser; this module adds only what it lacks: the file, the precedence and the refusals.
 """
 
 from __future__ import annotations

@@ -19,14 +19,25 @@ from serverprocs import free_port
 OBS = {"observation/state": np.zeros(8, np.float32)}
 
 
-def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
-    """The first stdout line of ``proc``, read by a thread so a silent process fails the test at the deadline."""
+def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> str:
+    """The first stdout line of ``proc`` containing ``needle``, read by a thread so a silent or dead process
+    fails the test at the deadline instead of blocking it."""
     got: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: got.put(proc.stdout.readline()), daemon=True).start()
+
+    def pump():
+        for line in proc.stdout:
+            if needle in line:
+                got.put(line)
+                return
+        got.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
     try:
-        return got.get(timeout=timeout_s)
+        line = got.get(timeout=timeout_s)
     except queue.Empty:
-        raise AssertionError(f"{proc.args[3:5]} printed nothing within {timeout_s} s") from None
+        raise AssertionError(f"no {needle!r} line from {proc.args[3:5]} within {timeout_s} s") from None
+    assert line is not None, f"{proc.args[3:5]} ended without printing {needle!r}"
+    return line
 
 
 def test_clients_reach_servers_through_a_router(server_factory):
@@ -34,7 +45,7 @@ def test_clients_reach_servers_through_a_router(server_factory):
     router = subprocess.Popen([sys.executable, "-m", "dynamem.cli", "router", "--listen", f"tcp/127.0.0.1:{rport}"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        assert "zenoh router" in _first_line(router, timeout_s=30)
+        _wait_line(router, "zenoh router", timeout_s=30)
         ns = "routed"
         # two servers that know only the router; the client knows only the router
         s1 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns, wait=False)
@@ -69,7 +80,7 @@ def test_user_password_auth_via_zenoh_config(server_factory, tmp_path):
         return str(path)
 
     sp = server_factory("builtin", "--zenoh-config", conf("srv", "server", "srvpass", True), wait=False)
-    # no fixed wait: the good client's discovery (15 s) waits for the server; the bad one runs after it
+    _wait_line(sp.proc, "serving ", timeout_s=60)  # printed once the server listens and is declared
     good = PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=15, zenoh=ZenohOptions(
         mode="client", connect=(sp.endpoint,), config_file=conf("good", "robot", "s3cret")))
     try:
