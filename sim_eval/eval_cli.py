@@ -300,8 +300,8 @@ def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
     write_or_check_plan(out, plan, cfg.resume, shard=(i, n))
     try:
         errors = run_shard(plan, out, i, n, progress=cfg.progress or "bar", max_episodes=cfg.max_episodes)
-    except ServerUnreachable as exc:
-        print(f"dynamem eval: {exc}", file=sys.stderr)
+    except ServerUnreachable as exc:  # --serve does not combine with --shard: only the first fix applies
+        print(f"dynamem eval: {exc.line(embedded=False)}", file=sys.stderr)
         return 3
     print(format_summary(summarize([r for _, r in read_run(out)])))
     return 1 if errors else 0

@@ -56,20 +56,29 @@ class _Progress:
 
 
 class ServerUnreachable(RuntimeError):
-    """A shard cannot reach the server of one of its arms; the message is one line and says how to fix it."""
+    """A shard cannot reach the server of one of its arms. ``str()`` is one line with both fixes (start a
+    server, or let ``dynamem eval`` start one); :meth:`line` leaves the second out where it cannot apply."""
+
+    def __init__(self, policy: str, endpoints: tuple[str, ...], cause: str):
+        self.policy, self.endpoints, self.cause = policy, endpoints, cause
+        super().__init__(self.line())
+
+    def line(self, embedded: bool = True) -> str:
+        from .plan import DEFAULT_ENDPOINT
+
+        listen = "" if self.endpoints[0] == DEFAULT_ENDPOINT else f" --listen {self.endpoints[0]}"
+        fix = f"start one first (`dynamem serve {self.policy}{listen}`)"
+        if embedded:
+            fix += f" or let the run start it (`--serve {self.policy}`)"
+        return f"no server for policy {self.policy!r} at {', '.join(self.endpoints)} ({self.cause}); {fix}"
 
 
 def _unreachable(arm: ArmSpec, endpoints: tuple[str, ...], exc: Exception) -> ServerUnreachable:
-    from .plan import DEFAULT_ENDPOINT
-
     cause = " ".join(str(exc).split())
     cause = cause.split(" at /", 1)[0]  # Zenoh appends the Rust source location
     if len(cause) > 160:
         cause = cause[:157] + "..."
-    listen = "" if endpoints[0] == DEFAULT_ENDPOINT else f" --listen {endpoints[0]}"
-    return ServerUnreachable(
-        f"no server for policy {arm.policy!r} at {', '.join(endpoints)} ({cause}); start one first "
-        f"(`dynamem serve {arm.policy}{listen}`) or let the run start it (`--serve {arm.policy}`)")
+    return ServerUnreachable(arm.policy, endpoints, cause)
 
 
 def _clients(plan: EvalPlan, arms: Iterable[ArmSpec]):

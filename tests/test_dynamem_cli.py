@@ -290,3 +290,15 @@ def test_a_config_typo_is_one_line_with_a_suggestion(tmp_path, verb, text):
     assert res.returncode != 0 and "Traceback" not in res.stderr
     (line,) = [x for x in res.stderr.splitlines() if x.startswith(f"dynamem {verb}:")]
     assert "did you mean" in line and str(f) in line
+
+
+def test_one_shard_without_a_server_says_so_in_one_line(tmp_path):
+    """`--shard i/N` (the compose shards) cannot take `--serve`: the line names only `dynamem serve`."""
+    port = free_port()
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--tasks",
+                          "PickPlace", "--seeds", "100", "--shard", "0/2", "--connect", f"tcp/127.0.0.1:{port}",
+                          "-o", str(tmp_path / "run")], capture_output=True, text=True, timeout=120, check=False,
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    (line,) = [x for x in res.stderr.splitlines() if x.startswith("dynamem eval:")]
+    assert f"dynamem serve scripted --listen tcp/127.0.0.1:{port}" in line and "--serve" not in line
