@@ -10,7 +10,10 @@ import argparse
 import importlib
 import sys
 
-# (module, required): an optional verb module that fails to import is skipped; the core verbs work without it.
+from dynamem.config import ConfigError
+
+# (module, required): an optional verb module that fails to import (a missing extra) is skipped; the core
+# verbs work without it.
 _VERBS = (
     ("dynamem.server.cli", True),
     ("dynamem.client.cli", True),
@@ -42,7 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:  # a config file or flag value to fix: one line, no traceback
+        print(f"dynamem {args.verb}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
