@@ -28,6 +28,12 @@ class ZenohOptions:
     - ``connect``: endpoints to connect to (a router, or a peer server).
     - ``config_file``: a Zenoh JSON5 config (TLS, authentication); loaded first.
     - ``multicast_scouting``: off by default; turn on only on a trusted LAN.
+    - ``shared_memory``: Zenoh's same-host shared-memory transport. ``None`` (default): on in client mode,
+      off in peer and router mode, so a server decides (a link uses shared memory only when both ends enable
+      it) and ``dynamem serve --zenoh-shm`` alone turns it on. On, a same-host message over 3 KB travels
+      through a shared segment instead of the socket (faster for large observations), but a long-lived
+      server keeps every connecting process's 16 MiB segment mapped and locked until it exits
+      (docs/operations.md has the measured trade-off).
     """
 
     mode: str = "peer"
@@ -35,6 +41,7 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     multicast_scouting: bool = False
+    shared_memory: bool | None = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -56,6 +63,14 @@ class ZenohOptions:
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
+        # Zenoh 1.10 enables shared memory by default: a same-host peer puts every message over 3 KB into its
+        # own 16 MiB pool, and the receiving process attaches that segment and keeps it mlocked until it exits,
+        # with no setting that detaches it (eclipse-zenoh/zenoh#1700, #2787). For a server that sees a new
+        # client process per shard, retry or worker, that is ~17 MB of locked RSS per client process ever seen.
+        # So a server (peer/router) leaves it off unless asked; a client keeps it on, which costs it at most one
+        # segment per SHM-enabled server it talks to. Always written: the option, not a config file, decides.
+        shm = self.mode == "client" if self.shared_memory is None else bool(self.shared_memory)
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
         for key, value in self.extra.items():
             conf.insert_json5(key, json.dumps(value))
         return conf

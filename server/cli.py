@@ -8,6 +8,8 @@ command line wins over the file, the file over the defaults::
     namespace = "default"
     listen = ["tcp/127.0.0.1:7447"]
     connect = []
+    allow_remote = false             # needed for an all-interfaces listen such as tcp/0.0.0.0:7447
+    zenoh_shm = false                # Zenoh shared memory for same-host clients (docs/operations.md)
     zenoh_config = "zenoh-tls.json5" # TLS / user-password, passed to Zenoh as is
     ttl_s = 300
     [batching]
@@ -33,7 +35,8 @@ log = logging.getLogger("dynamem.server")
 
 _SERVER_KEYS = {"name": "name", "namespace": "namespace", "server_id": "server_id", "listen": "listen",
                 "connect": "connect", "zenoh_config": "zenoh_config", "multicast": "multicast", "ttl_s": "ttl",
-                "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format"}
+                "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format",
+                "zenoh_shm": "zenoh_shm", "allow_remote": "allow_remote"}
 _BATCH_KEYS = {"max_batch": "max_batch", "max_wait_ms": "max_wait_ms", "workers": "workers",
                "queue_capacity": "queue_capacity"}
 
@@ -66,6 +69,11 @@ def add_serve_parser(sub) -> None:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (e.g. a router)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, user/password), loaded first")
     p.add_argument("--multicast", action="store_true", default=None, help="enable multicast scouting (off)")
+    p.add_argument("--allow-remote", action="store_true", default=None,
+                   help="allow an all-interfaces --listen such as tcp/0.0.0.0:7447 (refused without it)")
+    p.add_argument("--zenoh-shm", action="store_true", default=None,
+                   help="enable Zenoh shared memory for same-host clients: faster for large observations, but "
+                        "~17 MB locked per client process ever connected (off; see docs/operations.md)")
     p.add_argument("--arg", action="append", type=_kv, default=None, metavar="KEY=VALUE",
                    help="backbone factory argument (repeatable)")
     p.add_argument("--max-batch", type=int, help="most requests per backbone call (default 16; 1: no batching)")
@@ -93,7 +101,7 @@ def _merge(args, table: dict, keymap: dict) -> None:
 def build_server(args):
     """argparse namespace (+ config file) -> PolicyServer (not started)."""
     from .adapters import make_backbone
-    from .daemon import BatchingConfig, PolicyServer, ServerConfig
+    from .daemon import BatchingConfig, PolicyServer, ServerConfig, check_listen_endpoints
 
     conf = tomllib.loads(args.config.read_text()) if getattr(args, "config", None) else {}
     _merge(args, conf.get("server", {}), _SERVER_KEYS)
@@ -110,9 +118,11 @@ def build_server(args):
         policy = mem.wrap_from_args(policy, args)
     limits = Limits(max_payload_bytes=int(float(args.max_payload_mb) * 1024 * 1024)) if args.max_payload_mb \
         else Limits()
-    zopts = ZenohOptions(mode="peer", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
+    listen = tuple(args.listen or [DEFAULT_ENDPOINT])
+    check_listen_endpoints(listen, bool(args.allow_remote))
+    zopts = ZenohOptions(mode="peer", listen=listen,
                          connect=tuple(args.connect or ()), config_file=args.zenoh_config,
-                         multicast_scouting=bool(args.multicast))
+                         multicast_scouting=bool(args.multicast), shared_memory=bool(args.zenoh_shm))
     b = BatchingConfig(**{k: getattr(args, v) for k, v in _BATCH_KEYS.items() if getattr(args, v) is not None})
     cfg = ServerConfig(policy_name=args.name or backbone, namespace=args.namespace or "default",
                        server_id=args.server_id or "", zenoh=zopts, batching=b,

@@ -437,3 +437,39 @@ class PolicyServer:
             for eid in self.sessions.evict_idle():
                 log.info("episode evicted", extra={"event": "evict", "episode_id": eid,
                                                   "ttl_s": self.config.session_ttl_s})
+
+
+def check_listen_endpoints(endpoints, allow_remote: bool = False) -> list[str]:
+    """Refuse an all-interfaces listen endpoint unless ``allow_remote``; warn about every non-loopback one.
+
+    A policy server executes whatever observations reach it, so it listens on loopback unless told otherwise.
+    ``tcp/0.0.0.0:7447`` or ``tcp/[::]:7447`` (every interface, every network this host is on) raises
+    ``ValueError`` without ``allow_remote`` (``dynamem serve --allow-remote``). Any endpoint that is not
+    loopback (a host address, a host name other than ``localhost``, or an allowed wildcard) is logged as a
+    warning at start-up, so an exposed server is visible in its log. Returns the non-loopback endpoints.
+    """
+    import ipaddress
+
+    exposed = []
+    for ep in endpoints:
+        proto, _, rest = str(ep).partition("/")
+        if proto.startswith("unixsock") or proto in ("unixpipe", "vsock"):
+            continue  # not an IP network endpoint
+        addr = rest.split("?", 1)[0].split("#", 1)[0]
+        host = addr[1:addr.index("]")] if addr.startswith("[") and "]" in addr else addr.rsplit(":", 1)[0]
+        try:
+            ip = ipaddress.ip_address(host)
+        except ValueError:
+            ip = None
+        if host == "localhost" or (ip is not None and ip.is_loopback):
+            continue
+        wildcard = host in ("", "*") or (ip is not None and ip.is_unspecified)
+        if wildcard and not allow_remote:
+            raise ValueError(f"listen endpoint {ep!r} accepts connections on every network interface; pass "
+                             f"--allow-remote to mean it (and use --zenoh-config with TLS and user/password), or "
+                             f"listen on tcp/127.0.0.1:<port> or one host address")
+        log.warning("listening on a non-loopback endpoint %s: any host that can reach it can drive this policy "
+                    "(use TLS and user/password via --zenoh-config)", ep,
+                    extra={"event": "exposed_endpoint", "endpoint": str(ep)})
+        exposed.append(str(ep))
+    return exposed
