@@ -70,8 +70,17 @@ class MemoryProjector(nn.Module):
         return t.numpy().astype(np.float32, copy=True)
 
     def load_npz(self, path: str) -> MemoryProjector:
-        with np.load(path, allow_pickle=False) as z:
-            w, b = z["weight"], z["bias"]
+        """Load weights saved by :meth:`save_npz`. A file that needs pickle (object arrays, a pickled ``.npy``)
+        is refused with ``ValueError``: unpickling a downloaded file runs whatever code it carries."""
+        try:
+            z = np.load(path, allow_pickle=False)
+        except ValueError as exc:  # not an archive: a pickle, or garbage
+            raise ValueError(_refusal(path, exc)) from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError(f"projector weights {path} are a single .npy array; save weight, bias (and "
+                             f"bank_embed) with numpy.savez, e.g. MemoryProjector.save_npz")
+        with z:
+            w, b = _read(z, "weight", path), _read(z, "bias", path)
             if w.shape != (self.token_dim, self.in_dim) or b.shape != (self.token_dim,):
                 raise ValueError(f"projector weights in {path} are weight{w.shape} bias{b.shape}; this bank and "
                                  f"backbone need weight({self.token_dim}, {self.in_dim}) bias({self.token_dim},)")
@@ -79,7 +88,7 @@ class MemoryProjector(nn.Module):
                 self.linear.weight.copy_(torch.from_numpy(w.astype(np.float32)))
                 self.linear.bias.copy_(torch.from_numpy(b.astype(np.float32)))
                 if "bank_embed" in z.files:
-                    e = z["bank_embed"]
+                    e = _read(z, "bank_embed", path)
                     if e.shape != (self.n_banks, self.token_dim):
                         raise ValueError(f"bank_embed in {path} is {e.shape}, need ({self.n_banks}, "
                                          f"{self.token_dim})")
@@ -89,3 +98,20 @@ class MemoryProjector(nn.Module):
     def save_npz(self, path: str) -> None:
         np.savez(path, weight=self.linear.weight.detach().numpy(), bias=self.linear.bias.detach().numpy(),
                  bank_embed=self.bank_embed.detach().numpy())
+
+
+def _refusal(path: str, exc: Exception) -> str:
+    return (f"projector weights {path} cannot be loaded without pickle ({exc}); pickle is refused because loading "
+            f"it runs arbitrary code. Re-save the arrays as plain numeric .npz (numpy.savez of float32 arrays)")
+
+
+def _read(z, key: str, path: str) -> np.ndarray:
+    if key not in z.files:
+        raise ValueError(f"projector weights {path} have no {key!r} array (found {sorted(z.files)})")
+    try:
+        arr = z[key]
+    except ValueError as exc:  # an object array: numpy refuses it without allow_pickle
+        raise ValueError(_refusal(path, exc)) from None
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"projector weights {path}: {key!r} is {arr.dtype}; save it as float32")
+    return arr
