@@ -76,8 +76,8 @@ class MemoryProjector(nn.Module):
             z = np.load(path, allow_pickle=False)
         except ValueError as exc:  # not an archive: a pickle, or garbage
             raise ValueError(_refusal(path, exc)) from None
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise ValueError(f"projector weights {path} are a single .npy array; save weight, bias (and "
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a bad file, not a bad argument type: ValueError
+            raise ValueError(f"projector weights {path} are a single .npy array; save weight, bias (and "  # noqa: TRY004
                              f"bank_embed) with numpy.savez, e.g. MemoryProjector.save_npz")
         with z:
             w, b = _read(z, "weight", path), _read(z, "bias", path)
