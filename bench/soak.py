@@ -224,7 +224,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--procs", type=int, default=24, help="short-lived client processes measured (24)")
     p.add_argument("--warmup-procs", type=int, default=4, help="client processes before the first sample (4)")
-    p.add_argument("--acts-per-proc", type=int, default=10, help="acts per short-lived client process (10)")
+    p.add_argument("--acts-per-proc", type=int, default=40,
+                   help="acts per short-lived client process (40: Zenoh sets up a client's shared-memory pool "
+                        "lazily; with only a few acts a process may exit before using it)")
     p.add_argument("--requests", type=int, default=10_000, help="acts measured on one long-lived client (10000)")
     p.add_argument("--warmup-requests", type=int, default=2_000, help="acts before the first sample (2000)")
     p.add_argument("--episodes", type=int, default=500, help="DynaMem episodes measured (500)")
