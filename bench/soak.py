@@ -13,7 +13,8 @@ and with it on (``--zenoh-shm``, the old default and the baseline of the ratios)
   ``--episodes`` short episodes (begin, ``--episode-steps`` acts with a gripper flip so anchors fire and the bank
   is written, end) after ``--warmup-episodes``. Target <= 5 MB.
 - ``rtt_ms_{400k,10k}_shm_{off,on}``: median act round trip, noop backbone, two 256x256x3 (or 40x40x3) images,
-  a client in this process (what shared memory buys, for the trade-off in docs/operations.md).
+  a client in this process, calls alternating between a server with shared memory off and one with it on
+  (what shared memory buys, for the trade-off in docs/operations.md).
 
 Growth figures are scaled linearly from the measured counts (the defaults keep the run near 2-3 minutes on two
 busy cores; raise the counts for a longer soak)::
@@ -165,23 +166,36 @@ class Server:
                 self.proc.wait(5)
 
 
-def rtt_ms(server: Server, side: int, calls: int) -> float:
+def rtt_ms(side: int, calls: int) -> dict:
+    """Median act round trip against a noop server with shared memory off and one with it on. Both run at once
+    and the timed calls alternate between them in blocks of 50, so load from elsewhere on the machine falls on
+    both figures alike."""
     from dynamem.client import PolicyClient
     from dynamem.protocol.transport import ZenohOptions
 
     obs = obs_for(0, side, images=2)
-    with PolicyClient(server.name, namespace=server.namespace,
-                      zenoh=ZenohOptions(mode="client", connect=(server.endpoint,))) as c:
-        c.begin(task="rtt")
-        for _ in range(max(10, calls // 10)):
-            c.act(obs)
-        times = []
-        for _ in range(calls):
-            t = time.perf_counter()
-            c.act(obs)
-            times.append(time.perf_counter() - t)
-        c.end()
-    return round(statistics.median(times) * 1e3, 3)
+    servers = {"off": Server("noop"), "on": Server("noop", "--zenoh-shm")}
+    clients = {}
+    try:
+        for k, srv in servers.items():
+            clients[k] = PolicyClient(srv.name, namespace=srv.namespace,
+                                      zenoh=ZenohOptions(mode="client", connect=(srv.endpoint,)))
+            clients[k].begin(task="rtt")
+            for _ in range(50):
+                clients[k].act(obs)
+        times: dict[str, list[float]] = {"off": [], "on": []}
+        for _ in range(max(1, calls // 50)):
+            for k, c in clients.items():
+                for _ in range(50):
+                    t = time.perf_counter()
+                    c.act(obs)
+                    times[k].append(time.perf_counter() - t)
+        return {k: round(statistics.median(v) * 1e3, 3) for k, v in times.items()}
+    finally:
+        for c in clients.values():
+            c.close()
+        for srv in servers.values():
+            srv.stop()
 
 
 def growth(before: dict, after: dict, count: int, per: int) -> float:
@@ -211,12 +225,6 @@ def soak(shm: bool, a) -> dict:
         out["rss_growth_mb_per_1k_episodes"] = growth(s0, s1, a.episodes, 1000)
     finally:
         srv.stop()
-    for kb, side in (("400k", 256), ("10k", 40)):
-        srv = Server("noop", *flag)
-        try:
-            out[f"rtt_ms_{kb}"] = rtt_ms(srv, side, a.rtt_calls)
-        finally:
-            srv.stop()
     return out
 
 
@@ -232,7 +240,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=500, help="DynaMem episodes measured (500)")
     p.add_argument("--warmup-episodes", type=int, default=100, help="DynaMem episodes before the sample (100)")
     p.add_argument("--episode-steps", type=int, default=8, help="acts per DynaMem episode (8)")
-    p.add_argument("--rtt-calls", type=int, default=300, help="timed acts per round-trip figure (300)")
+    p.add_argument("--rtt-calls", type=int, default=1000, help="timed acts per round-trip figure (1000)")
     p.add_argument("--client", nargs=8, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.client:
@@ -250,10 +258,10 @@ def main(argv=None) -> int:
                 "vmlck_mb_after_client_procs_shm": on["vmlck_mb_after_client_procs"],
                 "rss_start_mb": off["rss_start_mb"], "rss_end_mb": off["rss_end_mb"],
                 "rss_start_mb_shm": on["rss_start_mb"], "rss_end_mb_shm": on["rss_end_mb"]})
-    for kb in ("400k", "10k"):
-        res[f"rtt_ms_{kb}_shm_off"] = off[f"rtt_ms_{kb}"]
-        res[f"rtt_ms_{kb}_shm_on"] = on[f"rtt_ms_{kb}"]
-        res[f"rtt_{kb}_ratio_off_vs_on"] = round(off[f"rtt_ms_{kb}"] / on[f"rtt_ms_{kb}"], 3)
+    for kb, side in (("400k", 256), ("10k", 40)):
+        r = rtt_ms(side, a.rtt_calls)
+        res[f"rtt_ms_{kb}_shm_off"], res[f"rtt_ms_{kb}_shm_on"] = r["off"], r["on"]
+        res[f"rtt_{kb}_ratio_off_vs_on"] = round(r["off"] / r["on"], 3)
     res["targets"] = TARGETS
     res["meets_targets"] = all(res[k] <= v for k, v in TARGETS.items()) and res["vmlck_mb_after_client_procs"] < 1
     res["counts"] = {"procs": a.procs, "acts_per_proc": a.acts_per_proc, "requests": a.requests,
