@@ -16,11 +16,11 @@ and with it on (``--zenoh-shm``, the old default and the baseline of the ratios)
   a client in this process, calls alternating between a server with shared memory off and one with it on
   (what shared memory buys, for the trade-off in docs/operations.md).
 
-Growth figures are scaled linearly from the measured counts (the defaults keep the run near 2-3 minutes on two
-busy cores; raise the counts for a longer soak)::
+Growth figures are scaled linearly from the measured counts (the defaults take about 1 minute on two busy cores;
+raise the counts for a longer soak)::
 
     .venv/bin/python bench/soak.py
-    .venv/bin/python bench/soak.py --procs 100 --requests 20000 --episodes 2000     # ~10 minutes
+    .venv/bin/python bench/soak.py --procs 100 --requests 20000 --episodes 1000     # about 3 minutes
 """
 
 from __future__ import annotations
@@ -28,10 +28,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import socket
 import statistics
 import subprocess
 import sys
+import threading
 import time
 import uuid
 
@@ -105,13 +107,13 @@ class Server:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint, "--namespace",
              self.namespace, "--ttl", "600", *extra], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if line.startswith("serving "):
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        try:  # logs go to stderr; stdout carries the one start-up line
+            if lines.get(timeout=timeout).startswith("serving "):
                 return
-            if not line and self.proc.poll() is not None:
-                break
+        except queue.Empty:
+            pass
         self.stop()
         raise RuntimeError(f"dynamem serve {backbone} {' '.join(extra)} did not start")
 
