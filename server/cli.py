@@ -44,6 +44,8 @@ class ServeConfig:
     connect: tuple[str, ...] = ()
     zenoh_config: str | None = None
     multicast: bool = False
+    allow_remote: bool = False               # needed for an all-interfaces listen such as tcp/0.0.0.0:7447
+    zenoh_shm: bool = False                  # Zenoh shared memory for same-host clients (docs/operations.md)
     ttl_s: float = _SERVER_DEFAULTS.session_ttl_s
     max_sessions: int = _SERVER_DEFAULTS.max_sessions
     max_payload_mb: float = _SERVER_DEFAULTS.limits.max_payload_bytes / (1024 * 1024)
@@ -70,7 +72,8 @@ class ServeConfig:
 
     def server_config(self) -> ServerConfig:
         zopts = ZenohOptions(mode="peer", listen=self.listen, connect=self.connect,
-                             config_file=self.zenoh_config, multicast_scouting=self.multicast)
+                             config_file=self.zenoh_config, multicast_scouting=self.multicast,
+                             shared_memory=self.zenoh_shm)
         return ServerConfig(policy_name=self.policy_name, namespace=self.namespace, server_id=self.server_id,
                             zenoh=zopts, batching=self.batching, session_ttl_s=float(self.ttl_s),
                             max_sessions=int(self.max_sessions),
@@ -80,7 +83,8 @@ class ServeConfig:
 # [server] key -> argparse dest; [batching] keys are the dests themselves.
 _SERVER_KEYS = {"name": "name", "namespace": "namespace", "server_id": "server_id", "listen": "listen",
                 "connect": "connect", "zenoh_config": "zenoh_config", "multicast": "multicast", "ttl_s": "ttl",
-                "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format"}
+                "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format",
+                "zenoh_shm": "zenoh_shm", "allow_remote": "allow_remote"}
 _BATCH_KEYS = {k: k for k in _BATCH}
 _TABLES = ("server", "batching", "backbone", "memory")
 
@@ -123,6 +127,11 @@ def add_serve_parser(sub) -> None:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (e.g. a router)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, user/password), loaded first")
     p.add_argument("--multicast", action="store_true", default=None, help="enable multicast scouting (off)")
+    p.add_argument("--allow-remote", action="store_true", default=None,
+                   help="allow an all-interfaces --listen such as tcp/0.0.0.0:7447 (refused without it)")
+    p.add_argument("--zenoh-shm", action="store_true", default=None,
+                   help="enable Zenoh shared memory for same-host clients: faster for large observations, but "
+                        "~17 MB locked per client process ever connected (off; see docs/operations.md)")
     p.add_argument("--arg", action="append", type=_kv, default=None, metavar="KEY=VALUE",
                    help="backbone factory argument (repeatable)")
     p.add_argument("--max-batch", type=int, help=f"most requests per backbone call (default {_BATCH['max_batch']}; "
@@ -174,9 +183,10 @@ def serve_config(args: argparse.Namespace) -> ServeConfig:
 def build_server(args):
     """argparse namespace (+ config file) -> PolicyServer (not started)."""
     from .adapters import make_backbone
-    from .daemon import PolicyServer
+    from .daemon import PolicyServer, check_listen_endpoints
 
     cfg = args if isinstance(args, ServeConfig) else serve_config(args)
+    check_listen_endpoints(cfg.listen, cfg.allow_remote)
     policy = make_backbone(cfg.backbone, **dict(cfg.backbone_args))
     if cfg.memory is not None:
         policy = cfg.memory.wrap(policy)
