@@ -29,6 +29,7 @@ _LAZY: dict[str, str] = {
     "scripted": "dynamem.server.adapters.scripted",
     "scripted-memoryless": "dynamem.server.adapters.scripted",
     "replay": "dynamem.server.adapters.replay",
+    "openpi-remote": "dynamem.server.adapters.openpi_remote",
 }
 
 
