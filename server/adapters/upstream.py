@@ -180,6 +180,7 @@ class RemotePolicy(BasePolicy):
 
     def describe(self) -> dict[str, Any]:
         return {"backbone": self.name, "upstream": list(self.urls), "timeout_s": self.timeout_s,
+                "memory": {"reaches_backbone": False, "note": self.memory_note},
                 "obs_map": self.obs_map.describe(), "memory_path": self.memory_note,
                 "upstream_metadata": _jsonable(self.upstream_metadata)}
 
@@ -215,11 +216,37 @@ class RemotePolicy(BasePolicy):
             st = ctx.state[self.name]
         return st
 
-    def _pick_url(self) -> str:
+    def _connect_any(self, st: dict[str, Any], ctx: EpisodeContext) -> None:
+        """Connect the episode to the upstream with the fewest open episodes; one that cannot be reached is
+        skipped for the next (the error names the last one tried)."""
         with self._lock:
-            url = min(self.urls, key=lambda u: self._load[u])
-            self._load[url] += 1
-            return url
+            order = sorted(self.urls, key=lambda u: self._load[u])
+        last: UpstreamError | None = None
+        for url in order:
+            with self._lock:
+                self._load[url] += 1
+            st["url"] = url
+            try:
+                st["conn"] = self._connect(url, ctx)
+            except UpstreamError as exc:
+                self._drop(st)
+                if exc.reason != "unreachable":
+                    raise
+                last = exc
+                continue
+            except BaseException:
+                self._drop(st)
+                raise
+            st["connects"] += 1
+            try:
+                if st["connects"] == 1:
+                    self._on_new_episode(st["conn"], ctx)
+            except BaseException:
+                self._drop(st)
+                raise
+            return
+        assert last is not None
+        raise last
 
     def _drop(self, st: dict[str, Any]) -> None:
         conn, url = st.get("conn"), st.get("url")
@@ -247,15 +274,7 @@ class RemotePolicy(BasePolicy):
     def _act(self, obs: dict, ctx: EpisodeContext, st: dict[str, Any]) -> ActionChunk:
         body = self.obs_map.apply(obs, st["history"])
         if st["conn"] is None:
-            st["url"] = self._pick_url()
-            try:
-                st["conn"] = self._connect(st["url"], ctx)
-                st["connects"] += 1
-                if st["connects"] == 1:
-                    self._on_new_episode(st["conn"], ctx)
-            except BaseException:
-                self._drop(st)
-                raise
+            self._connect_any(st, ctx)
         url = st["url"]
         try:
             raw, info = self._infer(st["conn"], body, ctx)

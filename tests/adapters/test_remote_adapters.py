@@ -1,0 +1,176 @@
+"""The remote adapters end to end: each upstream (openpi's real server, or a contract fake of the others) in its
+own process on 127.0.0.1, a real ``dynamem serve <adapter>`` process in front of it, real Zenoh clients.
+
+For every adapter: normal chunks (each episode gets the answer to its own observation, with the upstream's
+timing), the upstream's error answer (our ``internal`` error, no traceback on our wire, the episode goes on), a
+slow upstream (an episode on the other upstream is served while one request is held), an upstream timeout
+(typed, the next act reconnects), and an upstream that dies mid-request (a typed error, the server keeps
+serving).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import threading
+import uuid
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from serverprocs import make_client, start_server
+from upstream_fakes import reference_chunk, start_fake
+
+from dynamem.protocol import EpisodeContext, InternalError
+
+
+def _have(*mods: str) -> bool:
+    return all(importlib.util.find_spec(m) is not None for m in mods)
+
+
+def obs_for(i: int, prompt: str = "go") -> dict:
+    rng = np.random.default_rng(i)
+    return {"observation/state": rng.standard_normal(8).astype(np.float32),
+            "observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+            "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+            "prompt": prompt}
+
+
+@dataclass
+class Kind:
+    backbone: str
+    fake: str
+    needs: tuple[str, ...]
+    expected: Callable[[dict], np.ndarray]
+    timing_key: str  # the key of the upstream's own timing/extra in info["upstream"]
+    args: tuple[str, ...] = ()
+
+
+def _exp_openpi(obs):
+    return reference_chunk(obs["observation/image"], obs["observation/state"], "", 10, 7)
+
+
+KINDS = {
+    "openpi": Kind("openpi-remote", "openpi", ("websockets", "openpi_server"), _exp_openpi, "server_timing"),
+}
+
+
+def _skip_unless(kind: Kind):
+    if not _have(*kind.needs):
+        pytest.skip(f"{kind.backbone} needs {', '.join(kind.needs)} (pip install 'dynamem[dev]')")
+
+
+@pytest.fixture(scope="module", params=sorted(KINDS))
+def stack(request, tmp_path_factory):
+    """Two upstreams A and B and one server spreading episodes over them."""
+    kind = KINDS[request.param]
+    _skip_unless(kind)
+    fakes = [start_fake(kind.fake), start_fake(kind.fake)]
+    sp = None
+    try:
+        sp = start_server(kind.backbone, "--arg", f"url={fakes[0].url},{fakes[1].url}", "--arg", "timeout_s=30",
+                          "--workers", "4", "--max-batch", "1", "--ttl", "600", *kind.args)
+        yield kind, fakes, sp, tmp_path_factory.mktemp(kind.fake)
+    finally:
+        if sp is not None:
+            sp.stop()
+        for f in fakes:
+            f.kill()
+
+
+def test_normal_chunks_each_episode_its_own(stack):
+    kind, _, sp, _ = stack
+    with make_client(sp, timeout_s=15) as a, make_client(sp, timeout_s=15) as b:
+        meta = a.meta
+        assert meta.backbone == kind.backbone
+        assert meta.memory.get("reaches_backbone") is False
+        a.begin(task="t")
+        b.begin(task="t")
+        for step in range(3):
+            for j, c in enumerate((a, b)):
+                obs = obs_for(10 * j + step)
+                chunk = c.act(obs)
+                assert chunk.actions.shape == (meta.spec.chunk_len, meta.spec.action_dim)
+                np.testing.assert_allclose(chunk.actions, kind.expected(obs)[: meta.spec.chunk_len], atol=1e-5)
+                assert kind.timing_key in chunk.info["upstream"]
+
+
+def test_upstream_error_is_internal_without_traceback(stack):
+    kind, _, sp, _ = stack
+    with make_client(sp, timeout_s=15) as c:
+        c.begin()
+        c.act(obs_for(1))
+        with pytest.raises(InternalError) as ei:
+            c.act(obs_for(2, prompt="boom"))
+        assert ei.value.details["reason"] in ("upstream_error", "bad_reply")
+        text = ei.value.message + repr(ei.value.details)
+        assert "Traceback" not in text and "on purpose" not in text
+        obs = obs_for(3)
+        np.testing.assert_allclose(c.act(obs).actions, kind.expected(obs)[: c.spec.chunk_len], atol=1e-5)
+
+
+def test_slow_upstream_does_not_hold_up_other_episodes(stack):
+    kind, _, sp, tmp = stack
+    gate = tmp / f"gate-{uuid.uuid4().hex}"
+    with make_client(sp, timeout_s=60) as slow, make_client(sp, timeout_s=15) as other:
+        slow.begin()
+        slow.act(obs_for(1))   # connects to the least-loaded upstream
+        other.begin()
+        other.act(obs_for(2))  # ... and this one to the other upstream
+        held: dict = {}
+        t = threading.Thread(target=lambda: held.setdefault("chunk", slow.act(obs_for(3, prompt=f"wait:{gate}"))))
+        t.start()
+        try:
+            for i in range(4):
+                obs = obs_for(20 + i)
+                np.testing.assert_allclose(other.act(obs).actions, kind.expected(obs)[: other.spec.chunk_len],
+                                           atol=1e-5)
+            assert t.is_alive() and "chunk" not in held  # the held request is still held: only the gate frees it
+        finally:
+            gate.touch()
+            t.join(60)
+        assert "chunk" in held
+        np.testing.assert_allclose(held["chunk"].actions, kind.expected(obs_for(3))[: slow.spec.chunk_len],
+                                   atol=1e-5)
+
+
+def test_upstream_timeout_is_typed_and_the_episode_reconnects(stack, tmp_path):
+    kind, fakes, _, _ = stack
+    from dynamem.server.adapters import make_backbone
+
+    gate = tmp_path / "gate"
+    policy = make_backbone(kind.backbone, url=fakes[0].url, timeout_s=0.5)
+    ctx = EpisodeContext("timeout-episode")
+    policy.setup_episode(ctx)
+    try:
+        with pytest.raises(InternalError) as ei:
+            policy.act(obs_for(1, prompt=f"wait:{gate}"), ctx)
+        assert ei.value.details["reason"] == "timeout"
+        gate.touch()
+        policy.timeout_s = 30.0
+        obs = obs_for(2)
+        np.testing.assert_allclose(policy.act(obs, ctx).actions, kind.expected(obs)[: policy.spec.chunk_len],
+                                   atol=1e-5)
+    finally:
+        policy.release(ctx)
+
+
+def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
+    kind, fakes, sp, _ = stack
+    with make_client(sp, timeout_s=15) as doomed, make_client(sp, timeout_s=15) as other:
+        doomed.begin()
+        doomed.act(obs_for(1))
+        other.begin()
+        other.act(obs_for(2))
+        with pytest.raises(InternalError) as ei:  # not RequestTimeout: our server answers
+            doomed.act(obs_for(3, prompt="die"))
+        assert ei.value.details["reason"] in ("closed", "timeout")
+        doomed.health()  # the server itself answers
+        obs = obs_for(4)
+        np.testing.assert_allclose(other.act(obs).actions, kind.expected(obs)[: other.spec.chunk_len], atol=1e-5)
+        with make_client(sp, timeout_s=15) as fresh:  # the dead upstream is skipped for the live one
+            fresh.begin()
+            obs = obs_for(5)
+            np.testing.assert_allclose(fresh.act(obs).actions, kind.expected(obs)[: fresh.spec.chunk_len],
+                                       atol=1e-5)
