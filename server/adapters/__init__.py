@@ -30,6 +30,9 @@ _LAZY: dict[str, str] = {
     "scripted-memoryless": "dynamem.server.adapters.scripted",
     "replay": "dynamem.server.adapters.replay",
     "openpi-remote": "dynamem.server.adapters.openpi_remote",
+    "cosmos-http": "dynamem.server.adapters.cosmos_http",
+    "dreamzero-ws": "dynamem.server.adapters.dreamzero_ws",
+    "gr00t-zmq": "dynamem.server.adapters.gr00t_zmq",
 }
 
 

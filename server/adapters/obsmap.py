@@ -55,19 +55,21 @@ class ImageField:
 
 @dataclass(frozen=True)
 class StateField:
-    """A slice ``[start, stop)`` of our proprio state vector -> an upstream ``dst`` path, zero-padded to ``pad_to``
-    entries when given; ``batch_dims`` leading singleton axes."""
+    """A slice ``[start, stop)`` of one of our float vectors (``src``: the proprio state by default, or e.g. the
+    joint positions) -> an upstream ``dst`` path, zero-padded to ``pad_to`` entries when given; ``batch_dims``
+    leading singleton axes."""
 
     dst: Path
     start: int = 0
     stop: int | None = None
     pad_to: int | None = None
     batch_dims: int = 0
+    src: str = STATE_KEY
 
     def describe(self) -> str:
         stop = "" if self.stop is None else str(self.stop)
         pad = f", padded to {self.pad_to}" if self.pad_to else ""
-        return f"{STATE_KEY}[{self.start}:{stop}] -> {_fmt_path(self.dst)}{pad}"
+        return f"{self.src}[{self.start}:{stop}] -> {_fmt_path(self.dst)}{pad}"
 
 
 @dataclass(frozen=True)
@@ -136,8 +138,9 @@ class ObsMap:
             if f.frames < 1 or f.frames > 64:
                 raise ValueError(f"{self.name}: frames must be in 1..64, got {f.frames}")
         for s in self.state:
-            stop = self.state_dim if s.stop is None else s.stop
-            if s.start < 0 or (stop is not None and (stop <= s.start or (self.state_dim and stop > self.state_dim))):
+            dim = self.state_dim if s.src == STATE_KEY else None
+            stop = dim if s.stop is None else s.stop
+            if s.start < 0 or (stop is not None and (stop <= s.start or (dim and stop > dim))):
                 raise ValueError(f"{self.name}: state slice [{s.start}:{s.stop}] does not fit a state of "
                                  f"{self.state_dim} entries")
             if s.pad_to is not None and stop is not None and s.pad_to < stop - s.start:
@@ -152,10 +155,10 @@ class ObsMap:
             if a is None or a.dtype != "uint8" or len(a.shape) != 3:
                 raise ValueError(f"{self.name}: the map reads image {f.src!r} but the spec does not declare it as an "
                                  "(H, W, 3) uint8 image")
-        if self.state:
-            a = spec.observation.get(STATE_KEY)
+        for src in {s.src for s in self.state}:
+            a = spec.observation.get(src)
             if a is None or a.dtype != "float32":
-                raise ValueError(f"{self.name}: the map reads {STATE_KEY!r} but the spec does not declare it float32")
+                raise ValueError(f"{self.name}: the map reads {src!r} but the spec does not declare it float32")
         if (spec.chunk_len, spec.action_dim) != (self.chunk_len, self.action_dim):
             raise ValueError(f"{self.name}: the spec's chunk ({spec.chunk_len}, {spec.action_dim}) differs from the "
                              f"map's ({self.chunk_len}, {self.action_dim})")
@@ -165,8 +168,9 @@ class ObsMap:
         obs: dict[str, ArraySpec] = {}
         for f in self.images:
             obs[f.src] = ArraySpec((None, None, 3), "uint8", required=f.required)
-        if self.state:
-            obs[STATE_KEY] = ArraySpec((self.state_dim,) if self.state_dim else (None,), "float32")
+        for src in dict.fromkeys(s.src for s in self.state):
+            fixed = src == STATE_KEY and self.state_dim
+            obs[src] = ArraySpec((self.state_dim,) if fixed else (None,), "float32")
         if self.prompt_dst is not None:
             obs[PROMPT_KEY] = ArraySpec((), "str", required=False)
         spec = PolicySpec(observation=obs, action_dim=self.action_dim, chunk_len=self.chunk_len,
@@ -191,7 +195,7 @@ class ObsMap:
     # ---------------------------------------------------------------- running
     def new_history(self) -> dict[str, list[np.ndarray]]:
         """Per-episode frame history for image stacks (keep it in ``ctx.state``)."""
-        return {f.src: [] for f in self.images if f.frames > 1}
+        return {_fmt_path(f.dst): [] for f in self.images if f.frames > 1}
 
     def apply(self, obs: Mapping[str, Any], history: dict[str, list[np.ndarray]] | None = None) -> dict[str, Any]:
         """Our observation -> the upstream's request body (nested dict). Raises :class:`BadRequest` for a missing
@@ -208,23 +212,24 @@ class ObsMap:
                 img = np.zeros((*f.size, 3), np.uint8)
             img = resize_image(np.asarray(img), f.size, f.resize)
             if f.frames > 1:
-                hist = history.setdefault(f.src, []) if history is not None else []
+                hist = history.setdefault(_fmt_path(f.dst), []) if history is not None else []
                 hist.append(img)
                 del hist[:-f.frames]
                 frames = [hist[0]] * (f.frames - len(hist)) + hist
                 img = np.stack(frames)
             _put(out, f.dst, img.reshape((1,) * f.batch_dims + img.shape))
-        if self.state:
-            state = np.asarray(obs[STATE_KEY], np.float32).ravel()
-            for s in self.state:
-                stop = state.size if s.stop is None else s.stop
-                if stop > state.size:
-                    raise BadRequest(f"{self.name}: {STATE_KEY!r} has {state.size} entries; the map reads "
-                                     f"[{s.start}:{stop}]")
-                v = state[s.start:stop]
-                if s.pad_to is not None and v.size < s.pad_to:
-                    v = np.concatenate([v, np.zeros(s.pad_to - v.size, np.float32)])
-                _put(out, s.dst, np.ascontiguousarray(v.reshape((1,) * s.batch_dims + v.shape)))
+        for s in self.state:
+            if s.src not in obs:
+                raise BadRequest(f"{self.name} needs {s.src!r} (it becomes upstream {_fmt_path(s.dst)!r})")
+            state = np.asarray(obs[s.src], np.float32).ravel()
+            stop = state.size if s.stop is None else s.stop
+            if stop > state.size:
+                raise BadRequest(f"{self.name}: {s.src!r} has {state.size} entries; the map reads "
+                                 f"[{s.start}:{stop}]")
+            v = state[s.start:stop]
+            if s.pad_to is not None and v.size < s.pad_to:
+                v = np.concatenate([v, np.zeros(s.pad_to - v.size, np.float32)])
+            _put(out, s.dst, np.ascontiguousarray(v.reshape((1,) * s.batch_dims + v.shape)))
         if self.prompt_dst is not None:
             text = obs.get(PROMPT_KEY, "")
             _put(out, self.prompt_dst, [[text]] if self.prompt_nest else text)

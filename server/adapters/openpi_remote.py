@@ -15,6 +15,7 @@ The observation map (``dynamem serve --list``) follows openpi's LIBERO example: 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Any
 
@@ -63,18 +64,19 @@ class OpenpiRemotePolicy(RemotePolicy):
         from websockets.sync.client import connect
 
         try:
+            # entered by hand: the connection outlives this call (held per episode, closed on release)
             ws = connect(url, open_timeout=self.connect_timeout_s, close_timeout=1.0, compression=None,
-                         max_size=self.max_reply_bytes)
+                         max_size=self.max_reply_bytes).__enter__()
         except (OSError, TimeoutError, websockets.exceptions.WebSocketException) as exc:
             raise UpstreamError(f"cannot reach the upstream openpi server at {url} ({type(exc).__name__}: "
                                 f"{exc}); is it running?", upstream=url, reason="unreachable") from None
         try:
             frame = ws.recv(timeout=self.timeout_s)
             if isinstance(frame, str):
-                raise ValueError("its first frame is text, not the msgpack metadata frame")
+                raise TypeError("its first frame is text, not the msgpack metadata frame")
             metadata = msgpack_numpy_unpackb(frame, self.max_reply_bytes)
             if not isinstance(metadata, dict):
-                raise ValueError(f"its metadata frame is a {type(metadata).__name__}, not a map")
+                raise TypeError(f"its metadata frame is a {type(metadata).__name__}, not a map")
         except Exception as exc:  # noqa: BLE001 - every failure here means: not an openpi server we can use
             ws.close()
             reason = "timeout" if isinstance(exc, TimeoutError) else "bad_reply"
@@ -115,10 +117,8 @@ class OpenpiRemotePolicy(RemotePolicy):
         return out["actions"], info
 
     def _close(self, ws: Any) -> None:
-        try:
+        with contextlib.suppress(Exception):
             ws.close()
-        except Exception:  # noqa: BLE001 - already gone
-            pass
 
 
 def _as_bool(v: Any) -> bool:

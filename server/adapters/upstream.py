@@ -216,11 +216,11 @@ class RemotePolicy(BasePolicy):
             st = ctx.state[self.name]
         return st
 
-    def _connect_any(self, st: dict[str, Any], ctx: EpisodeContext) -> None:
+    def _connect_any(self, st: dict[str, Any], ctx: EpisodeContext, skip: set[str] = frozenset()) -> None:
         """Connect the episode to the upstream with the fewest open episodes; one that cannot be reached is
         skipped for the next (the error names the last one tried)."""
         with self._lock:
-            order = sorted(self.urls, key=lambda u: self._load[u])
+            order = sorted((u for u in self.urls if u not in skip), key=lambda u: self._load[u])
         last: UpstreamError | None = None
         for url in order:
             with self._lock:
@@ -245,7 +245,8 @@ class RemotePolicy(BasePolicy):
                 self._drop(st)
                 raise
             return
-        assert last is not None
+        if last is None:
+            raise UpstreamError("no upstream left to try", upstream=",".join(self.urls), reason="unreachable")
         raise last
 
     def _drop(self, st: dict[str, Any]) -> None:
@@ -273,21 +274,31 @@ class RemotePolicy(BasePolicy):
 
     def _act(self, obs: dict, ctx: EpisodeContext, st: dict[str, Any]) -> ActionChunk:
         body = self.obs_map.apply(obs, st["history"])
-        if st["conn"] is None:
-            self._connect_any(st, ctx)
-        url = st["url"]
-        try:
-            raw, info = self._infer(st["conn"], body, ctx)
-            actions = self.obs_map.actions_from(raw, f"the upstream {self.name} server at {url}")
-        except RemoteError:
-            self._drop(st)
-            raise
-        except ValueError as exc:
-            self._drop(st)
-            log.warning("upstream reply unusable", extra={"event": "upstream_bad_reply", "upstream": url,
-                                                          "episode_id": ctx.episode_id, "error": str(exc)})
-            raise UpstreamError(f"the upstream {self.name} server at {url} answered something unusable: {exc}",
-                                upstream=url, reason="bad_reply") from None
+        skip: set[str] = set()
+        while True:
+            if st["conn"] is None:
+                self._connect_any(st, ctx, skip)
+            url = st["url"]
+            try:
+                raw, info = self._infer(st["conn"], body, ctx)
+                actions = self.obs_map.actions_from(raw, f"the upstream {self.name} server at {url}")
+                break
+            except UpstreamError as exc:
+                self._drop(st)
+                # refused before anything was delivered (a lazily connecting client): try another upstream
+                if exc.reason == "unreachable" and len(skip) + 1 < len(self.urls):
+                    skip.add(url)
+                    continue
+                raise
+            except RemoteError:
+                self._drop(st)
+                raise
+            except ValueError as exc:
+                self._drop(st)
+                log.warning("upstream reply unusable", extra={"event": "upstream_bad_reply", "upstream": url,
+                                                              "episode_id": ctx.episode_id, "error": str(exc)})
+                raise UpstreamError(f"the upstream {self.name} server at {url} answered something unusable: {exc}",
+                                    upstream=url, reason="bad_reply") from None
         st["calls"] += 1
         return ActionChunk(actions, {"upstream": _jsonable(info)} if info else {})
 

@@ -13,16 +13,14 @@ from __future__ import annotations
 import importlib.util
 import threading
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import pytest
-
+from dynamem.protocol import EpisodeContext, InternalError
 from serverprocs import make_client, start_server
 from upstream_fakes import reference_chunk, start_fake
-
-from dynamem.protocol import EpisodeContext, InternalError
 
 
 def _have(*mods: str) -> bool:
@@ -34,6 +32,7 @@ def obs_for(i: int, prompt: str = "go") -> dict:
     return {"observation/state": rng.standard_normal(8).astype(np.float32),
             "observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
             "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+            "observation/joint_pos": rng.standard_normal(7).astype(np.float32),
             "prompt": prompt}
 
 
@@ -43,16 +42,39 @@ class Kind:
     fake: str
     needs: tuple[str, ...]
     expected: Callable[[dict], np.ndarray]
-    timing_key: str  # the key of the upstream's own timing/extra in info["upstream"]
+    timing_key: str | None  # the key of the upstream's own timing/extra in info["upstream"]
     args: tuple[str, ...] = ()
+    horizon: int = 10
 
 
 def _exp_openpi(obs):
     return reference_chunk(obs["observation/image"], obs["observation/state"], "", 10, 7)
 
 
+def _exp_cosmos(obs):
+    from dynamem.server.adapters.obsmap import interpolate_chunk
+
+    chunk = reference_chunk(obs["observation/image"], obs["observation/state"], "", 10, 7)
+    return interpolate_chunk(chunk, 10.0, 20.0, 20, (6,))
+
+
+def _exp_dreamzero(obs):
+    from dynamem.server.adapters.obsmap import resize_image
+
+    state = np.concatenate([obs["observation/joint_pos"][:7], obs["observation/state"][6:7]])
+    return reference_chunk(resize_image(obs["observation/image"], (180, 320)), state, "", 10, 8)
+
+
+def _exp_gr00t(obs):
+    return reference_chunk(obs["observation/image"], obs["observation/state"], "", 16, 7)
+
+
 KINDS = {
     "openpi": Kind("openpi-remote", "openpi", ("websockets", "openpi_server"), _exp_openpi, "server_timing"),
+    "cosmos": Kind("cosmos-http", "cosmos", ("httpx", "fastapi", "uvicorn", "json_numpy"), _exp_cosmos,
+                   "value_prediction"),
+    "dreamzero": Kind("dreamzero-ws", "dreamzero", ("websockets", "openpi_client"), _exp_dreamzero, "session_id"),
+    "gr00t": Kind("gr00t-zmq", "gr00t", ("zmq", "openpi_client"), _exp_gr00t, None, horizon=16),
 }
 
 
@@ -66,7 +88,7 @@ def stack(request, tmp_path_factory):
     """Two upstreams A and B and one server spreading episodes over them."""
     kind = KINDS[request.param]
     _skip_unless(kind)
-    fakes = [start_fake(kind.fake), start_fake(kind.fake)]
+    fakes = [start_fake(kind.fake, horizon=kind.horizon), start_fake(kind.fake, horizon=kind.horizon)]
     sp = None
     try:
         sp = start_server(kind.backbone, "--arg", f"url={fakes[0].url},{fakes[1].url}", "--arg", "timeout_s=30",
@@ -93,7 +115,8 @@ def test_normal_chunks_each_episode_its_own(stack):
                 chunk = c.act(obs)
                 assert chunk.actions.shape == (meta.spec.chunk_len, meta.spec.action_dim)
                 np.testing.assert_allclose(chunk.actions, kind.expected(obs)[: meta.spec.chunk_len], atol=1e-5)
-                assert kind.timing_key in chunk.info["upstream"]
+                if kind.timing_key:
+                    assert kind.timing_key in chunk.info["upstream"]
 
 
 def test_upstream_error_is_internal_without_traceback(stack):
@@ -157,7 +180,7 @@ def test_upstream_timeout_is_typed_and_the_episode_reconnects(stack, tmp_path):
 
 
 def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
-    kind, fakes, sp, _ = stack
+    kind, _, sp, _ = stack
     with make_client(sp, timeout_s=15) as doomed, make_client(sp, timeout_s=15) as other:
         doomed.begin()
         doomed.act(obs_for(1))

@@ -19,7 +19,6 @@ check that an action came from its own observation. Behaviour is steered by the 
 A fake writes a line ``ready`` on stdout when it serves.
 """
 
-from __future__ import annotations
 
 import argparse
 import os
@@ -261,7 +260,7 @@ class FakeProc:
                 self.proc.wait(5)
 
 
-def start_fake(kind: str, port: int | None = None, horizon: int = 10, dim: int = 7,
+def start_fake(kind: str, port: "int | None" = None, horizon: int = 10, dim: int = 7,
                timeout_s: float = 60.0) -> FakeProc:
     """Start a fake in a subprocess on 127.0.0.1 and wait (bounded) for its ``ready`` line."""
     import selectors
