@@ -194,11 +194,12 @@ def build_server(args):
 
 
 def run_serve(args) -> int:
-    from .adapters import available_backbones
     from .logs import setup_logging
 
     if args.list:
-        print("\n".join(available_backbones()))
+        from .adapters.obsmap import list_backbones
+
+        print(list_backbones())
         return 0
     try:
         cfg = serve_config(args)

@@ -41,6 +41,9 @@ COSMOS_MAP = ObsMap(
 )
 """Cosmos Policy's single-arm layout: agent view and wrist camera, 8-D proprio, 7-D actions."""
 
+LISTING = {"cosmos-http": ("cosmos", "a Cosmos Policy server (POST /act, json_numpy; chunk interpolated)", COSMOS_MAP)}
+"""What ``dynamem serve --list`` shows."""
+
 
 class CosmosHttpPolicy(RemotePolicy):
     """Our backbone is a Cosmos Policy ``POST /act`` server (see the module docstring)."""

@@ -45,6 +45,9 @@ DREAMZERO_MAP = ObsMap(
 """DROID's layout: our agent view feeds both exterior cameras (a two-camera rig maps its second camera there),
 our gripper qpos[0] is the gripper position."""
 
+LISTING = {"dreamzero-ws": ("dreamzero", "a DreamZero websocket server (session_id = episode id)", DREAMZERO_MAP)}
+"""What ``dynamem serve --list`` shows."""
+
 
 class DreamZeroPolicy(OpenpiRemotePolicy):
     """Our backbone is a DreamZero websocket server (see the module docstring)."""

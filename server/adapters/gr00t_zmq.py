@@ -46,6 +46,9 @@ GR00T_MAP = ObsMap(
 )
 """A single-arm embodiment: ego and wrist views, eef pose 6 + gripper 2, actions arm 6 + gripper 1."""
 
+LISTING = {"gr00t-zmq": ("gr00t", "a GR00T ZMQ policy service (tcp://; get_action/reset/ping)", GR00T_MAP)}
+"""What ``dynamem serve --list`` shows."""
+
 ACTION_PARTS = ("arm", "gripper")
 """``action`` parts of the reply, concatenated in this order."""
 

@@ -326,3 +326,41 @@ def default_images(size: tuple[int, int] | None, names: tuple[Path, Path], frame
     return (ImageField(IMAGE_KEYS[0], names[0], size, frames=frames, batch_dims=batch_dims),
             ImageField(IMAGE_KEYS[1], names[1], size, frames=frames, batch_dims=batch_dims,
                        required=wrist_required))
+
+
+def list_backbones() -> str:
+    """The text of ``dynamem serve --list``: every backbone name; for the remote adapters also the extra that
+    installs their client, what they talk to, and their observation map. An adapter module lists itself in a
+    module-level ``LISTING = {name: (extra, summary, ObsMap)}``."""
+    import importlib
+
+    from . import _LAZY, available_backbones
+
+    lines: list[str] = []
+    for name in available_backbones():
+        listing = None
+        module = _LAZY.get(name)
+        if module is not None and module.rsplit(".", 1)[-1] in _LISTED_MODULES:
+            try:
+                listing = getattr(importlib.import_module(module), "LISTING", {}).get(name)
+            except ImportError as exc:
+                lines.append(f"{name}  (cannot import {module}: {exc})")
+                continue
+        if listing is None:
+            lines.append(name)
+            continue
+        extra, summary, m = listing
+        lines.append(f"{name}  [pip install 'dynamem[{extra}]']  {summary}")
+        d = m.describe()
+        for key in ("images", "state"):
+            for item in d[key]:
+                lines.append(f"    {key[:-1] if key == 'images' else key}: {item}")
+        if d.get("prompt"):
+            lines.append(f"    prompt: {d['prompt']}")
+        for k, v in (d.get("constants") or {}).items():
+            lines.append(f"    constant: {k} = {v!r}")
+        lines.append(f"    chunk: {d['chunk']}")
+    return "\n".join(lines)
+
+
+_LISTED_MODULES = ("openpi_remote", "cosmos_http", "dreamzero_ws", "gr00t_zmq", "pi05")

@@ -42,6 +42,9 @@ OPENPI_MAP = ObsMap(
 )
 """openpi's LIBERO observation layout (examples/libero/main.py in openpi)."""
 
+LISTING = {"openpi-remote": ("openpi-remote", "any openpi websocket policy server (ws://; metadata frame, msgpack_numpy)", OPENPI_MAP)}
+"""What ``dynamem serve --list`` shows."""
+
 _TRACEBACK_LOG_CHARS = 4000
 
 
