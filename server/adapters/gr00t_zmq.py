@@ -99,7 +99,7 @@ class Gr00tZmqPolicy(RemotePolicy):
         zmq = self._zmq
         timeout_ms = int(1000 * (timeout_s or self.timeout_s))
         try:
-            conn.sock.send(msgpack_numpy_packb({"endpoint": endpoint, "data": data}), flags=zmq.NOBLOCK)
+            conn.sock.send(msgpack_numpy_packb({"endpoint": endpoint, "data": data}), flags=zmq.NOBLOCK, copy=False)
             events = dict(conn.poller.poll(timeout_ms))
             if conn.sock in events:
                 raw = conn.sock.recv(flags=zmq.NOBLOCK)

@@ -201,6 +201,7 @@ class ObsMap:
         """Our observation -> the upstream's request body (nested dict). Raises :class:`BadRequest` for a missing
         required key or a state vector too short for the layout."""
         out: dict[str, Any] = {}
+        resized: dict[tuple, np.ndarray] = {}  # one camera feeding two upstream cameras is resized once
         for f in self.images:
             img = obs.get(f.src)
             if img is None:
@@ -210,7 +211,10 @@ class ObsMap:
                 if f.size is None:
                     continue
                 img = np.zeros((*f.size, 3), np.uint8)
-            img = resize_image(np.asarray(img), f.size, f.resize)
+            key = (f.src, f.size, f.resize)
+            if key not in resized:
+                resized[key] = resize_image(np.asarray(img), f.size, f.resize)
+            img = resized[key]
             if f.frames > 1:
                 hist = history.setdefault(_fmt_path(f.dst), []) if history is not None else []
                 hist.append(img)

@@ -12,15 +12,16 @@ from dataclasses import replace
 import msgpack
 import numpy as np
 import pytest
-
-from serverprocs import free_port
-from upstream_fakes import start_fake
-
 from dynamem.protocol import BadRequest
 from dynamem.server.adapters.obsmap import ImageField, ObsMap, StateField, interpolate_chunk, resize_image
 from dynamem.server.adapters.upstream import (
-    json_numpy_dumps, json_numpy_loads, msgpack_numpy_packb, msgpack_numpy_unpackb,
+    json_numpy_dumps,
+    json_numpy_loads,
+    msgpack_numpy_packb,
+    msgpack_numpy_unpackb,
 )
+from serverprocs import free_port
+from upstream_fakes import start_fake
 
 
 def test_resize_with_pad_keeps_aspect_and_centres():
@@ -33,6 +34,14 @@ def test_resize_with_pad_keeps_aspect_and_centres():
     assert resize_image(img, (50, 50), "stretch").shape == (50, 50, 3)
     with pytest.raises(BadRequest):
         resize_image(np.zeros((4, 4), np.uint8), (2, 2))
+
+
+def test_resize_with_pad_is_openpis():
+    image_tools = pytest.importorskip("openpi_client.image_tools", reason="openpi-client is in the dev extra")
+    rng = np.random.default_rng(0)
+    for shape, size in (((224, 224, 3), (180, 320)), ((256, 200, 3), (224, 224)), ((48, 64, 3), (224, 224))):
+        img = rng.integers(0, 255, shape, dtype=np.uint8)
+        np.testing.assert_array_equal(resize_image(img, size), image_tools.resize_with_pad(img, *size))
 
 
 def test_interpolation_to_the_control_rate():
@@ -122,7 +131,7 @@ def test_json_numpy_matches_the_published_package():
 
 def _serve(*args, timeout=60):
     return subprocess.run([sys.executable, "-m", "dynamem.cli", "serve", *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, check=False)
 
 
 def test_serve_list_shows_extras_and_maps():
