@@ -179,6 +179,40 @@ def test_upstream_timeout_is_typed_and_the_episode_reconnects(stack, tmp_path):
         policy.release(ctx)
 
 
+def test_batch_fans_out_and_a_failed_batch_is_not_sent_twice(stack):
+    """``act_batch`` (a server with --max-batch > 1): each request its own upstream call; when one fails the
+    server re-runs each request alone and the adapter answers from what the upstream already said."""
+    kind, fakes, _, _ = stack
+    from dynamem.server.adapters import make_backbone
+
+    policy = make_backbone(kind.backbone, url=f"{fakes[0].url},{fakes[1].url}", timeout_s=30)
+    ctxs = [EpisodeContext(f"batch-{i}-{uuid.uuid4().hex[:6]}", step=0) for i in range(3)]
+    for c in ctxs:
+        policy.setup_episode(c)
+    try:
+        obs = [obs_for(40 + i) for i in range(3)]
+        for chunk, o in zip(policy.act_batch(obs, ctxs), obs):
+            np.testing.assert_allclose(chunk.actions, kind.expected(o)[: policy.spec.chunk_len], atol=1e-5)
+        for c in ctxs:
+            c.step = 1
+        obs[1] = obs_for(50, prompt="boom")
+        with pytest.raises(InternalError):
+            policy.act_batch(obs, ctxs)
+        calls = [c.state[kind.backbone]["calls"] for c in ctxs]
+        assert calls == [2, 1, 2]
+        again = policy.act(obs[0], ctxs[0])  # the server's per-request re-run
+        np.testing.assert_allclose(again.actions, kind.expected(obs[0])[: policy.spec.chunk_len], atol=1e-5)
+        with pytest.raises(InternalError):
+            policy.act(obs[1], ctxs[1])
+        assert [c.state[kind.backbone]["calls"] for c in ctxs] == calls  # nothing sent twice
+        ctxs[0].step = 2
+        policy.act(obs[0], ctxs[0])
+        assert ctxs[0].state[kind.backbone]["calls"] == 3
+    finally:
+        for c in ctxs:
+            policy.release(c)
+
+
 def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
     kind, _, sp, _ = stack
     with make_client(sp, timeout_s=15) as doomed, make_client(sp, timeout_s=15) as other:
