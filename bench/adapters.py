@@ -17,7 +17,8 @@ two 224x224 RGB cameras, an 8-D state and a prompt.
 - with ``--served``: ``served_ms``, a ``PolicyClient`` act through a real ``dynamem serve <adapter>`` process
   (Zenoh hop + server), and ``served_added_ms`` = served_ms - direct_ms.
 
-Rounds of direct and adapter calls alternate, so drift on a shared machine hits both alike.
+The three paths alternate call by call; each ratio is the median over rounds of the round's adapter median over
+the round's baseline median (``ratio_per_round`` lists them), so drift on a shared machine hits all alike.
 
 Usage: ``python bench/adapters.py [--calls 200] [--rounds 5] [--served] [--only openpi,cosmos]``
 """
@@ -149,17 +150,27 @@ def bench_one(kind: str, calls: int, rounds: int, served: bool) -> dict:
         for _ in range(10):  # warm both paths
             call(direct_body(kind, obs))
             policy.act(obs, ctx)
-        direct, adapter, bare = [], [], []
+        paths = {"direct": lambda: call(direct_body(kind, obs)), "adapter": lambda: policy.act(obs, ctx),
+                 "bare": lambda: call(prebuilt)}
+        times: dict[str, list[float]] = {k: [] for k in paths}
+        ratios: dict[str, list[float]] = {"direct": [], "bare": []}
         for _ in range(rounds):
-            direct += timed(lambda: call(direct_body(kind, obs)), calls)
-            adapter += timed(lambda: policy.act(obs, ctx), calls)
-            bare += timed(lambda: call(prebuilt), calls)
+            per = {k: [] for k in paths}
+            for _ in range(calls):  # the paths alternate call by call: drift hits all three alike
+                for k, fn in paths.items():
+                    per[k] += timed(fn, 1)
+            med = {k: statistics.median(v) for k, v in per.items()}
+            for k, rs in ratios.items():
+                rs.append(med["adapter"] / med[k])
+            for k, v in per.items():
+                times[k] += v
         close()
         policy.release(ctx)
-        d, a, b = statistics.median(direct), statistics.median(adapter), statistics.median(bare)
-        res = {"direct_ms": round(d, 3), "adapter_ms": round(a, 3), "ratio": round(a / d, 3),
-               "added_ms": round(a - d, 3), "direct_prebuilt_ms": round(b, 3),
-               "ratio_vs_prebuilt": round(a / b, 3), "calls": calls * rounds}
+        d, a, b = (statistics.median(times[k]) for k in ("direct", "adapter", "bare"))
+        res = {"direct_ms": round(d, 3), "adapter_ms": round(a, 3),
+               "ratio": round(statistics.median(ratios["direct"]), 3), "added_ms": round(a - d, 3), "direct_prebuilt_ms": round(b, 3),
+               "ratio_vs_prebuilt": round(statistics.median(ratios["bare"]), 3), "calls": calls * rounds,
+               "ratio_per_round": [round(r, 3) for r in ratios["direct"]]}
         if served:
             res.update(bench_served(backbone, fake.url, obs, calls, d))
         return res
