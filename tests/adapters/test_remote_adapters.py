@@ -33,6 +33,7 @@ def obs_for(i: int, prompt: str = "go") -> dict:
             "observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
             "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
             "observation/joint_pos": rng.standard_normal(7).astype(np.float32),
+            "observation/prev_action": rng.standard_normal(7).astype(np.float32),
             "prompt": prompt}
 
 
@@ -211,6 +212,28 @@ def test_batch_fans_out_and_a_failed_batch_is_not_sent_twice(stack):
     finally:
         for c in ctxs:
             policy.release(c)
+
+
+def test_dynamem_runs_in_front_of_a_remote_adapter(stack):
+    """The bank, anchors and per-step records run on our server; the backbone's actions are its own (its wire
+    takes no memory)."""
+    kind, fakes, _, _ = stack
+    from dynamem.memory.config import MemoryConfig
+    from dynamem.memory.middleware import DynaMem
+    from dynamem.server.adapters import make_backbone
+
+    policy = DynaMem(make_backbone(kind.backbone, url=fakes[0].url, timeout_s=30), MemoryConfig())
+    ctx = EpisodeContext(f"mem-{uuid.uuid4().hex[:6]}")
+    policy.setup_episode(ctx)
+    try:
+        for step in range(3):
+            ctx.step = step
+            obs = obs_for(60 + step)
+            chunk = policy.act(obs, ctx)
+            np.testing.assert_allclose(chunk.actions, kind.expected(obs)[: policy.spec.chunk_len], atol=1e-5)
+            assert chunk.info["memory"]["step"] == step
+    finally:
+        policy.release(ctx)
 
 
 def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
