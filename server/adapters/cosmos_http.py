@@ -67,7 +67,13 @@ class CosmosHttpPolicy(RemotePolicy):
 
         url = str(ctx.state[self.name]["url"])
         try:
-            r = client.post("/act", content=json_numpy_dumps(body))
+            with client.stream("POST", "/act", content=json_numpy_dumps(body)) as r:
+                content = bytearray()
+                for part in r.iter_bytes():
+                    content += part
+                    if len(content) > self.max_reply_bytes:
+                        raise ValueError(f"a reply over the {self.max_reply_bytes}-byte limit (--arg max_reply_mb)")
+                content = bytes(content)
         except httpx.TimeoutException:
             raise UpstreamError(f"the upstream Cosmos Policy server at {url} did not answer within "
                                 f"{self.timeout_s:g} s", upstream=url, reason="timeout") from None
@@ -77,13 +83,14 @@ class CosmosHttpPolicy(RemotePolicy):
         except httpx.HTTPError as exc:
             raise UpstreamError(f"the connection to the upstream Cosmos Policy server at {url} failed "
                                 f"({type(exc).__name__})", upstream=url, reason="closed") from None
-        if len(r.content) > self.max_reply_bytes:
-            raise ValueError(f"a reply of {len(r.content)} bytes (over the limit)")
-        out = json_numpy_loads(r.content, self.max_reply_bytes) if r.content else None
+        try:
+            out = json_numpy_loads(content, self.max_reply_bytes) if content else None
+        except ValueError:  # not JSON: an error page
+            out = None
         if r.status_code != 200 or out == "error" or not isinstance(out, dict):
             log.error("upstream Cosmos Policy server failed", extra={
                 "event": "upstream_error", "upstream": url, "episode_id": ctx.episode_id,
-                "status": r.status_code, "body": r.text[:2000]})
+                "status": r.status_code, "body": content[:2000].decode("utf-8", "replace")})
             raise UpstreamError(f"the upstream Cosmos Policy server at {url} failed on this observation (it "
                                 f"answered {'error' if out == 'error' else r.status_code}; see this server's log)",
                                 upstream=url, reason="upstream_error")

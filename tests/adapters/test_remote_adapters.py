@@ -236,6 +236,22 @@ def test_dynamem_runs_in_front_of_a_remote_adapter(stack):
         policy.release(ctx)
 
 
+def test_an_oversized_upstream_reply_is_refused(stack):
+    kind, fakes, _, _ = stack
+    from dynamem.server.adapters import make_backbone
+
+    kw = {} if kind.fake == "cosmos" else {"probe": "false"}
+    policy = make_backbone(kind.backbone, url=fakes[0].url, max_reply_mb=16 / (1024 * 1024), **kw)
+    ctx = EpisodeContext(f"big-{uuid.uuid4().hex[:6]}")
+    policy.setup_episode(ctx)
+    try:
+        with pytest.raises(InternalError) as ei:
+            policy.act(obs_for(1), ctx)
+        assert ei.value.details["reason"] in ("bad_reply", "closed", "unreachable")
+    finally:
+        policy.release(ctx)
+
+
 def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
     kind, _, sp, _ = stack
     with make_client(sp, timeout_s=15) as doomed, make_client(sp, timeout_s=15) as other:
