@@ -4,7 +4,8 @@ url=ws://gpu-box:8000``).
 DreamZero's wire (RoboArena style, msgpack_numpy frames): on connect the server sends a config frame
 (``needs_session_id``, ``image_resolution``, ``action_space``, ...); every message we send carries ``endpoint``
 (``"infer"`` or ``"reset"``) and ``session_id``: a new session id resets the upstream's per-episode state
-(DreamZero keeps a video context), so the session id is our episode id and each episode starts clean. The
+(DreamZero keeps a video context), so the session id is our episode id and each episode starts clean; at
+episode end the adapter sends ``reset`` for it, so the upstream frees that context. The
 observation is DROID's layout: two exterior cameras as multi-frame stacks (T, H, W, 3) at the server's
 resolution, the wrist camera, 7 joint positions and the gripper position; the reply is a bare (N, 8) array
 (7 joint actions + gripper). A failure is a text frame (logged here, never forwarded) and a closed connection.
@@ -80,6 +81,12 @@ class DreamZeroPolicy(OpenpiRemotePolicy):
                 raise ValueError(f"a reply map without 'actions' (keys: {sorted(map(str, out))})")
             return out["actions"], {}
         return out, {"session_id": ctx.episode_id}
+
+
+    def _on_episode_end(self, ws: Any, url: str, episode_id: str) -> None:
+        """``reset`` for the episode's session id: the upstream frees its video context."""
+        ws.send(msgpack_numpy_packb({"endpoint": "reset", "session_id": episode_id}))
+        ws.recv(timeout=min(self.timeout_s, 5.0))
 
 
 @register_backbone("dreamzero-ws")

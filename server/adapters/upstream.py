@@ -218,9 +218,33 @@ class RemotePolicy(BasePolicy):
                                 "connects": 0}
 
     def release(self, ctx: EpisodeContext) -> None:
+        """Episode end: the connection is handed to a pool thread that tells the upstream the episode ended
+        (:meth:`_on_episode_end`, where the wire has such a message) and closes it; the server's episode-end
+        handling never waits on the upstream."""
         st = ctx.state.pop(self.name, None)
-        if st:
-            self._drop(st)
+        if not st:
+            return
+        conn, url = st.get("conn"), st.get("url")
+        st["conn"] = None
+        self._drop(st)
+        if conn is not None:
+            try:
+                self._pool.submit(self._end_and_close, conn, url, ctx.episode_id)
+            except RuntimeError:  # the pool is shut down
+                self._close(conn)
+
+    def _end_and_close(self, conn: Any, url: str, episode_id: str) -> None:
+        try:
+            self._on_episode_end(conn, url, episode_id)
+        except Exception as exc:  # noqa: BLE001 - the episode is over either way
+            log.info("upstream episode end not acknowledged", extra={"event": "upstream_end_failed",
+                                                                      "upstream": url, "episode_id": episode_id,
+                                                                      "error": str(exc)})
+        finally:
+            self._close(conn)
+
+    def _on_episode_end(self, conn: Any, url: str, episode_id: str) -> None:
+        """Tell the upstream an episode ended (free its per-episode state). Default: nothing."""
 
     def _state(self, ctx: EpisodeContext) -> dict[str, Any]:
         st = ctx.state.get(self.name)

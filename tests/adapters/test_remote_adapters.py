@@ -252,6 +252,34 @@ def test_an_oversized_upstream_reply_is_refused(stack):
         policy.release(ctx)
 
 
+def test_dreamzero_session_is_reset_at_episode_end():
+    _skip_unless(KINDS["dreamzero"])
+    import time
+
+    from dynamem.server.adapters import make_backbone
+    from dynamem.server.adapters.upstream import msgpack_numpy_unpackb
+    from websockets.sync.client import connect
+
+    def live_sessions(url: str) -> list:
+        with connect(url, open_timeout=5) as ws:
+            return msgpack_numpy_unpackb(ws.recv(timeout=5), 1 << 20)["live_sessions"]
+
+    fake = start_fake("dreamzero")
+    try:
+        policy = make_backbone("dreamzero-ws", url=fake.url, timeout_s=30)
+        ctx = EpisodeContext(f"dz-{uuid.uuid4().hex[:6]}")
+        policy.setup_episode(ctx)
+        policy.act(obs_for(1), ctx)
+        assert ctx.episode_id in live_sessions(fake.url)  # the session id is our episode id
+        policy.release(ctx)
+        deadline = time.monotonic() + 30
+        while ctx.episode_id in live_sessions(fake.url) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ctx.episode_id not in live_sessions(fake.url)
+    finally:
+        fake.kill()
+
+
 def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
     kind, _, sp, _ = stack
     with make_client(sp, timeout_s=15) as doomed, make_client(sp, timeout_s=15) as other:

@@ -160,7 +160,8 @@ def run_dreamzero(port: int, horizon: int, dim: int) -> None:
         packer = msgpack_numpy.Packer()
         await ws.send(packer.pack({"needs_session_id": True, "action_space": "joint_position",
                                    "image_resolution": [180, 320], "n_external_cameras": 2,
-                                   "needs_wrist_camera": True, "fake": "dreamzero contract fake"}))
+                                   "needs_wrist_camera": True, "fake": "dreamzero contract fake",
+                                   "live_sessions": sorted(sessions)}))
         async for frame in ws:
             try:
                 msg = msgpack_numpy.unpackb(frame)
