@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+from typing import Any
 
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
 
 
-def register(sub) -> None:
+def register(sub: Any) -> None:
     p = sub.add_parser("info", help="print the meta of every discovered server")
     p.add_argument("--namespace", default="default")
     p.add_argument("--policy", default=None, help="only servers of this policy name")
@@ -18,26 +20,25 @@ def register(sub) -> None:
     p.set_defaults(func=run_info)
 
 
-def run_info(args) -> int:
-    from dynamem.protocol import DEFAULT_LIMITS, Meta
-    from dynamem.protocol.transport import open_session
+def run_info(args: argparse.Namespace) -> int:
+    from dynamem.protocol import DEFAULT_LIMITS, DynamemError, Meta, decode_message
 
-    from .policy_client import _decode_reply, discover_servers
+    from .transport import ZenohTransport
 
     opts = ZenohOptions(mode="client", connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
                         config_file=args.zenoh_config)
-    session = open_session(opts)
+    transport = ZenohTransport.open(opts, limits=DEFAULT_LIMITS)
     try:
-        servers = discover_servers(session, args.namespace, args.policy, timeout_s=args.timeout)
+        servers = transport.discover(args.namespace, args.policy, args.timeout)
         if not servers:
             print(f"no servers found in namespace {args.namespace!r} via {list(opts.connect)}")
             return 1
         for keys in servers:
-            meta = None
-            for reply in session.get(keys.endpoint("meta"), timeout=args.timeout):
-                meta = _decode_reply(reply, Meta, DEFAULT_LIMITS)
-            if meta is None:
-                print(f"{keys.token}: no meta reply")
+            try:
+                meta: Meta = decode_message(transport.request(keys, "meta", b"", args.timeout), Meta,
+                                            DEFAULT_LIMITS)
+            except DynamemError as exc:
+                print(f"{keys.token}: no meta reply ({exc})")
                 continue
             if args.json:
                 print(json.dumps(meta.to_wire(), default=str))
@@ -49,5 +50,5 @@ def run_info(args) -> int:
                       f"  observation {', '.join(spec.observation) or '(anything)'}\n"
                       f"  batching {json.dumps(dict(meta.batching))}")
     finally:
-        session.close()
+        transport.close()
     return 0

@@ -1,4 +1,4 @@
-"""``PolicyClient``: a remote :class:`~dynamem.protocol.BasePolicy` over Zenoh.
+"""``PolicyClient``: a remote :class:`~dynamem.protocol.BasePolicy` over a transport (Zenoh by default).
 
 The thesis's four-line patch for an existing eval loop::
 
@@ -10,11 +10,12 @@ The thesis's four-line patch for an existing eval loop::
 openpi-style loops use the same object as an openpi-client policy: ``infer(obs) -> {"actions": (H, D)}`` and
 ``reset()`` (which forwards end + begin).
 
-Failure mapping (every call has a timeout): an error reply becomes its typed exception (``UnknownEpisode``,
-``BadRequest``, ...); no reply at all within the timeout is ``RequestTimeout``; a server whose liveliness token
-disappeared, or a key nobody serves any more, is ``ServerGone``; after that the episode is lost
+Failure mapping (every call has a timeout; the table is in dynamem.protocol.transport): an error reply becomes
+its typed exception (``UnknownEpisode``, ``BadRequest``, ...); no reply while the server's liveliness token is
+still there is ``RequestTimeout``; no reply and the token gone is ``ServerGone``, after which the episode is lost
 (``EpisodeLost`` on the next act) and the next ``begin`` re-discovers a live server. One client drives one
-episode stream at a time (not thread-safe); many clients may share one Zenoh session (``session=``).
+episode stream at a time (not thread-safe); many clients may share one Zenoh session (``session=``) or one
+transport (``transport=``, e.g. :class:`~dynamem.client.InProcessTransport` for a server in this process).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import logging
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from dynamem.protocol import (
     DEFAULT_LIMITS,
@@ -33,14 +35,12 @@ from dynamem.protocol import (
     BasePolicy,
     EpisodeContext,
     EpisodeLost,
-    ErrorReply,
     Health,
     Limits,
     Meta,
     NoServerFound,
     PolicySpec,
     RemoteError,
-    RequestTimeout,
     ResetReply,
     ResetRequest,
     ServerGone,
@@ -49,15 +49,18 @@ from dynamem.protocol import (
     TooLarge,
     decode_message,
     packb,
-    policy_selector,
-    unpackb,
 )
-from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
+from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
+
+from .transport import Transport, ZenohTransport
+
+if TYPE_CHECKING:
+    import zenoh
 
 __all__ = ["ClientConfig", "PolicyClient", "discover_servers"]
 
 log = logging.getLogger("dynamem.client")
-_PUT = None  # zenoh.SampleKind.PUT, bound on first client (zenoh is imported lazily)
+_M = TypeVar("_M")
 
 
 @dataclass(frozen=True)
@@ -76,50 +79,47 @@ class ClientConfig:
     limits: Limits = DEFAULT_LIMITS
 
 
-def _decode_reply(reply, cls, limits: Limits):
-    if reply.ok is not None:
-        return decode_message(reply.ok.payload.to_bytes(), cls, limits)
-    raw = reply.err.payload.to_bytes()
+def discover_servers(session: zenoh.Session | Transport, namespace: str, policy: str | None,
+                     timeout_s: float = 1.0) -> list[ServerKeys]:
+    """Live servers (by liveliness token) of ``policy`` (or all policies) in ``namespace``, through a Zenoh
+    session or a :class:`~dynamem.client.Transport`."""
+    import zenoh
+
+    if not isinstance(session, zenoh.Session):
+        return session.discover(namespace, policy, timeout_s)
+    t = ZenohTransport(session)
     try:
-        err = ErrorReply.from_wire(unpackb(raw, limits))
-    except RemoteError:
-        text = raw[:200].decode("utf-8", "replace")
-        if "timeout" in text.lower():
-            raise RequestTimeout(f"Zenoh reported a timeout: {text}") from None
-        raise RemoteError(f"undecodable error reply: {text!r}") from None
-    raise err.to_exception()
-
-
-def discover_servers(session, namespace: str, policy: str | None, timeout_s: float = 1.0) -> list[ServerKeys]:
-    """Live servers (by liveliness token) of ``policy`` (or all policies) in ``namespace``."""
-    found = []
-    for r in session.liveliness().get(policy_selector(namespace, policy), timeout=timeout_s):
-        if r.ok is not None:
-            try:
-                found.append(ServerKeys.from_token(str(r.ok.key_expr)))
-            except ValueError:
-                continue
-    return sorted(set(found), key=lambda k: k.token)
+        return t.discover(namespace, policy, timeout_s)
+    finally:
+        t.close()
 
 
 class PolicyClient(BasePolicy):
-    def __init__(self, policy: str | ClientConfig, *, session=None, expect: PolicySpec | None = None, **kwargs):
-        self.config = policy if isinstance(policy, ClientConfig) else ClientConfig(policy=policy, **kwargs)
-        global _PUT
-        import zenoh
+    """A remote policy. ``transport=``: reach servers through it (the caller closes it); ``session=``: through
+    this Zenoh session (the caller closes it); neither: open a Zenoh session from ``config.zenoh``."""
 
-        _PUT = zenoh.SampleKind.PUT
-        self._own_session = session is None
-        self._z = session if session is not None else open_session(self.config.zenoh)
+    def __init__(self, policy: str | ClientConfig, *, session: zenoh.Session | None = None,
+                 transport: Transport | None = None, expect: PolicySpec | None = None, **kwargs: Any):
+        self.config = policy if isinstance(policy, ClientConfig) else ClientConfig(policy=policy, **kwargs)
+        if transport is not None and session is not None:
+            raise ValueError("give PolicyClient a session= or a transport=, not both")
+        self._own_transport = transport is None
+        self._t: Transport
+        if transport is not None:
+            self._t = transport
+        elif session is not None:
+            self._t = ZenohTransport(session, limits=self.config.limits)
+        else:
+            self._t = ZenohTransport.open(self.config.zenoh, limits=self.config.limits)
         self._expect = expect
         self._keys: ServerKeys | None = None
         self._meta: Meta | None = None
-        self._alive: dict[str, bool] = {}
-        # A channel, not a Python callback: a callback subscriber runs a non-daemon Python thread that keeps
-        # the interpreter from exiting until it is undeclared (measured), and costs a thread per client.
-        self._sub = self._z.liveliness().declare_subscriber(
-            policy_selector(self.config.namespace, self.config.policy), zenoh.handlers.FifoChannel(1024),
-            history=True)
+        try:
+            self._t.watch(self.config.namespace, self.config.policy)
+        except Exception:
+            if self._own_transport:
+                self._t.close()
+            raise
         self.episode_id: str | None = None
         self.step = 0
         self._lost = False
@@ -127,25 +127,20 @@ class PolicyClient(BasePolicy):
         self._closed = False
 
     # ---------------------------------------------------------------- discovery
-    def _poll_liveliness(self) -> None:
-        while (sample := self._sub.try_recv()) is not None:
-            try:
-                keys = ServerKeys.from_token(str(sample.key_expr))
-            except ValueError:
-                continue
-            self._alive[keys.server_id] = sample.kind == _PUT
+    @property
+    def transport(self) -> Transport:
+        return self._t
 
     def _server_alive(self) -> bool:
-        self._poll_liveliness()
-        return self._keys is not None and self._alive.get(self._keys.server_id, True)
+        return self._keys is not None and self._t.alive(self._keys)
 
     def connect(self, timeout_s: float | None = None) -> Meta:
         """Wait for a live server of the policy, read and check its meta. Returns the meta."""
         timeout = self.config.discover_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
         while True:
-            servers = [k for k in discover_servers(self._z, self.config.namespace, self.config.policy,
-                                                   timeout_s=min(1.0, max(0.05, deadline - time.monotonic())))
+            servers = [k for k in self._t.discover(self.config.namespace, self.config.policy,
+                                                   min(1.0, max(0.05, deadline - time.monotonic())))
                        if self.config.server_id in (None, k.server_id)]
             if servers:
                 break
@@ -158,8 +153,6 @@ class PolicyClient(BasePolicy):
             time.sleep(0.1)
         # spread clients over servers: each client picks by its own random id
         self._keys = servers[uuid.uuid4().int % len(servers)]
-        self._poll_liveliness()
-        self._alive[self._keys.server_id] = True
         self._meta = self._request("meta", b"", Meta)
         if self._expect is not None:
             self._check_spec(self._meta.spec)
@@ -191,25 +184,24 @@ class PolicyClient(BasePolicy):
         return self._keys.server_id if self._keys else None
 
     # ---------------------------------------------------------------- requests
-    def _request(self, endpoint: str, payload: bytes, cls, timeout_s: float | None = None):
+    def _request(self, endpoint: str, payload: bytes, cls: type[_M], timeout_s: float | None = None) -> _M:
         if self._closed:
             raise RuntimeError("this PolicyClient is closed")
         if self._keys is None:
             self.connect()
+        keys = self._keys
+        assert keys is not None  # connect() set it or raised
         if len(payload) > self.config.limits.max_payload_bytes:
             raise TooLarge(f"request is {len(payload)} bytes, over the client limit of "
                            f"{self.config.limits.max_payload_bytes}")
         timeout = self.config.timeout_s if timeout_s is None else timeout_s
-        key = self._keys.endpoint(endpoint)
-        t0 = time.monotonic()
-        for reply in self._z.get(key, payload=payload, timeout=timeout):
-            return _decode_reply(reply, cls, self.config.limits)
-        elapsed = time.monotonic() - t0
-        sid = self._keys.server_id
-        if not self._server_alive() or elapsed < 0.5 * timeout:
+        try:
+            raw = self._t.request(keys, endpoint, payload, timeout)
+        except ServerGone:
             self._keys, self._meta = None, None
-            raise ServerGone(f"server {sid!r} is gone (no queryable answers {key}); the next begin re-discovers")
-        raise RequestTimeout(f"no reply from server {sid!r} on {endpoint} within {timeout:g} s")
+            raise
+        msg: _M = decode_message(raw, cls, self.config.limits)
+        return msg
 
     def health(self) -> Health:
         return self._request("health", b"", Health)
@@ -289,12 +281,8 @@ class PolicyClient(BasePolicy):
         except Exception:  # noqa: BLE001 - closing anyway
             pass
         self._closed = True
-        try:
-            self._sub.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
-        if self._own_session:
-            self._z.close()
+        if self._own_transport:
+            self._t.close()
 
     def __enter__(self):
         return self

@@ -14,8 +14,11 @@
     │   └── InternalError            internal          the backbone raised; the server logged the traceback
     └── TransportError               nothing came back, or nothing to talk to (never crosses the wire)
         ├── NoServerFound            discovery found no live server of that policy within the timeout
-        ├── RequestTimeout           a request got no reply at all within its timeout (Zenoh's silence)
-        └── ServerGone               the server's liveliness token disappeared
+        ├── RequestTimeout           a request got no reply within its timeout while the server is still live
+        ├── ServerGone               the request got no reply and the server's liveliness token is gone
+        ├── TransportClosed          the Zenoh session (or in-process transport) was closed under the call
+        ├── TransportUnavailable     a Zenoh session could not be opened (endpoint refused, port taken, ...)
+        └── BadReply                 a reply came back that is not a dynamem message (a foreign queryable)
 
 Every ``RemoteError`` carries a stable ``code`` string; :func:`error_from_code` maps a code that arrived in an
 error reply back to its class, so ``except UnknownEpisode`` works on the client exactly as on the server.
@@ -39,6 +42,9 @@ __all__ = [
     "NoServerFound",
     "RequestTimeout",
     "ServerGone",
+    "TransportClosed",
+    "TransportUnavailable",
+    "BadReply",
     "ERROR_CODES",
     "error_from_code",
 ]
@@ -105,6 +111,21 @@ class RequestTimeout(TransportError):
 
 class ServerGone(TransportError):
     pass
+
+
+class TransportClosed(TransportError):
+    """The session this call needs was closed (by ``close()`` or from another thread). Open a new client."""
+
+
+class TransportUnavailable(TransportError, RuntimeError):
+    """A Zenoh session could not be opened; the message names the endpoint and Zenoh's reason.
+
+    Also a ``RuntimeError``: callers written against earlier releases catch that."""
+
+
+class BadReply(TransportError):
+    """Something answered on a dynamem key with bytes that are not a dynamem reply (wrong program on the key,
+    or a corrupted payload). The message shows the first bytes."""
 
 
 ERROR_CODES: dict[str, type[RemoteError]] = {

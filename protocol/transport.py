@@ -1,19 +1,68 @@
-"""Zenoh session set-up shared by the server, the clients and the router.
+"""Zenoh session set-up shared by the server, the clients and the router, and the one place where Zenoh's
+failures become dynamem exceptions.
 
 Defaults are the safe ones measured on this kind of machine (DESIGN.md): explicit endpoints, multicast
 scouting off (nothing is announced on the LAN), the server listening on loopback only, requesters in client
 mode (peer-mode requesters mesh with each other through gossip, which is pointless traffic for a thin client).
 A Zenoh JSON5 config file, if given, is loaded first (TLS certificates, user/password, ...); the explicit
 options are written on top of it, so ``--listen`` and ``--connect`` always mean what they say.
+
+How Zenoh 1.10 (Python) reports each failure of ``session.get`` on one server's key, measured on 127.0.0.1
+(tests/server/test_zenoh_errors.py replays every row against real sessions) and what it becomes here:
+
+==============================================  ======================================  =======================
+situation                                       what ``get`` yields                     exception
+==============================================  ======================================  =======================
+no queryable on the key                         no reply, at once                       ServerGone / Timeout *
+queryable drops the query without replying      no reply, at once                       RequestTimeout *
+queryable holds the query past the timeout      ``reply_err(b"Timeout")``, zenoh/string RequestTimeout *
+queryable undeclared while holding the query    no reply, when it is undeclared         ServerGone *
+server session closed / killed mid-request      no reply, when the link drops           ServerGone *
+our own session closed (before or during)       ``ZError('session closed')`` or nothing TransportClosed
+an error reply that is not a dynamem message    ``reply_err(<bytes>)``                  BadReply
+a dynamem error reply ``{v, code, message}``    ``reply_err(<msgpack>)``                its RemoteError class
+open: nothing listens / port taken / bad host   ``zenoh.open`` raises ``ZError``        TransportUnavailable
+==============================================  ======================================  =======================
+
+``*``: "no reply" never means anything by itself (and how fast it came says nothing either): the caller's
+liveliness check decides. The server's liveliness token gone: ``ServerGone``; still there: ``RequestTimeout``.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
-__all__ = ["ZenohOptions", "open_session", "DEFAULT_ENDPOINT"]
+from .codec import DEFAULT_LIMITS, Limits, unpackb
+from .errors import (
+    BadReply,
+    DynamemError,
+    RemoteError,
+    RequestTimeout,
+    ServerGone,
+    TransportClosed,
+    TransportError,
+    TransportUnavailable,
+)
+from .messages import ErrorReply
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = [
+    "ZenohOptions",
+    "open_session",
+    "DEFAULT_ENDPOINT",
+    "Reply",
+    "NoReply",
+    "map_zenoh_errors",
+    "zenoh_reply_payload",
+    "raise_error_reply",
+]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _MODES = ("peer", "client", "router")
@@ -35,9 +84,9 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     multicast_scouting: bool = False
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.mode not in _MODES:
             raise ValueError(f"zenoh mode must be one of {_MODES}, got {self.mode!r}")
         for ep in (*self.listen, *self.connect):
@@ -46,7 +95,7 @@ class ZenohOptions:
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise ValueError(f"zenoh config file {self.config_file!r} does not exist")
 
-    def to_config(self):
+    def to_config(self) -> zenoh.Config:
         import zenoh
 
         conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
@@ -61,12 +110,80 @@ class ZenohOptions:
         return conf
 
 
-def open_session(opts: ZenohOptions):
-    """Open a Zenoh session; errors name the endpoint that failed."""
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a Zenoh session; a failure is :class:`TransportUnavailable` naming the endpoint and Zenoh's reason."""
+    import zenoh
+
+    where = ", ".join(opts.listen or opts.connect) or "default endpoints"
+    with map_zenoh_errors(f"could not open a Zenoh {opts.mode} session on {where}", failure=TransportUnavailable):
+        return zenoh.open(opts.to_config())
+    raise AssertionError("unreachable")  # map_zenoh_errors re-raises every failure
+
+
+class Reply(Protocol):
+    """How a server handler answers one request, exactly once: ``ok`` with the reply message's bytes, or ``err``
+    with an encoded :class:`~dynamem.protocol.ErrorReply`. The Zenoh layer maps these onto ``query.reply`` /
+    ``query.reply_err``; the in-process transport onto a waiting caller."""
+
+    def ok(self, payload: bytes) -> None: ...
+
+    def err(self, payload: bytes) -> None: ...
+
+
+class NoReply(Exception):
+    """Raised inside :func:`map_zenoh_errors` when a query ended without an answer; the context manager turns it
+    into ``TransportClosed``, ``ServerGone`` or ``RequestTimeout``. Never escapes it."""
+
+
+def raise_error_reply(raw: bytes, limits: Limits = DEFAULT_LIMITS) -> None:
+    """Raise the typed exception an error reply's bytes carry (:class:`BadReply` if they are not one)."""
+    try:
+        err = ErrorReply.from_wire(unpackb(raw, limits))
+    except RemoteError:
+        raise BadReply(f"undecodable error reply ({len(raw)} bytes): {raw[:120]!r}") from None
+    raise err.to_exception()
+
+
+def zenoh_reply_payload(replies: Iterable[Any], limits: Limits = DEFAULT_LIMITS) -> bytes:
+    """The ok payload of the first reply a Zenoh ``get`` yielded. An error reply raises its typed exception;
+    Zenoh's own timeout reply, or no reply at all, raises :class:`NoReply` (for :func:`map_zenoh_errors`)."""
+    import zenoh
+
+    for reply in replies:
+        if reply.ok is not None:
+            return bytes(reply.ok.payload.to_bytes())
+        raw = bytes(reply.err.payload.to_bytes())
+        if reply.err.encoding == zenoh.Encoding.ZENOH_STRING and raw == b"Timeout":
+            raise NoReply("zenoh: the query timed out")
+        raise_error_reply(raw, limits)
+    raise NoReply("zenoh: the query ended without a reply")
+
+
+@contextmanager
+def map_zenoh_errors(what: str, *, closed: Callable[[], bool] | None = None,
+                     gone: Callable[[], bool] | None = None,
+                     failure: type[TransportError] = TransportError) -> Iterator[None]:
+    """The one place where Zenoh's failures become dynamem exceptions (the table in this module's docstring).
+
+    ``what`` starts every message (say what was being done and with whom). ``closed()`` tells whether our own
+    session is closed, ``gone()`` whether the peer's liveliness token is gone; both are asked only after a
+    failure. ``failure`` is the class for any other ``ZError`` (``TransportUnavailable`` when opening).
+    Dynamem's own exceptions pass through unchanged.
+    """
     import zenoh
 
     try:
-        return zenoh.open(opts.to_config())
-    except Exception as exc:  # zenoh raises a bare ZError
-        where = ", ".join(opts.listen or opts.connect) or "default endpoints"
-        raise RuntimeError(f"could not open a Zenoh {opts.mode} session on {where}: {exc}") from exc
+        yield
+    except DynamemError:
+        raise
+    except NoReply as exc:
+        if closed is not None and closed():
+            raise TransportClosed(f"{what}: the Zenoh session was closed during the request") from None
+        if gone is not None and gone():
+            raise ServerGone(f"{what}: no reply and the server's liveliness token is gone; the next begin "
+                             "re-discovers a live server") from None
+        raise RequestTimeout(f"{what}: no reply ({exc}) while the server is still live") from None
+    except zenoh.ZError as exc:
+        if closed is not None and closed():
+            raise TransportClosed(f"{what}: the Zenoh session is closed ({exc})") from None
+        raise failure(f"{what}: {exc}") from None

@@ -17,6 +17,12 @@ requests accumulate into bigger batches. A slow batch holds one worker; the othe
 from the queue themselves: one thread hand-off between receipt and inference, measured ~0.1 ms cheaper per
 request than a separate batcher thread feeding an executor.)
 
+Request handling knows nothing of Zenoh: :meth:`PolicyServer.handle` takes an endpoint name, the payload bytes
+and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). The Zenoh layer
+(``start()``) feeds it from the queryables' channels and maps the reply onto ``query.reply`` / ``reply_err``;
+``start(zenoh=False)`` runs the same workers, queue and sessions with no Zenoh at all, for an in-process
+transport (``dynamem.client.InProcessTransport``).
+
 Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
 SIGTERM/SIGINT: withdraw the liveliness token, stop taking queries, answer everything already received, close.
 """
@@ -41,6 +47,7 @@ from dynamem.protocol import (
     DEFAULT_LIMITS,
     ActReply,
     ActRequest,
+    BadRequest,
     BasePolicy,
     ErrorReply,
     Health,
@@ -55,7 +62,7 @@ from dynamem.protocol import (
     decode_message,
     packb,
 )
-from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
+from dynamem.protocol.transport import DEFAULT_ENDPOINT, Reply, ZenohOptions, open_session
 
 from .sessions import EpisodeSession, SessionStore
 
@@ -95,7 +102,7 @@ class ServerConfig:
 
 @dataclass
 class _Pending:
-    query: object
+    reply: Reply
     req: ActRequest
     session: EpisodeSession
     t_recv: float
@@ -175,8 +182,30 @@ def _fingerprint(desc: dict) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+class _ZenohReply:
+    """A :class:`Reply` onto one Zenoh query: ``reply`` / ``reply_err``, then drop (the query ends)."""
+
+    __slots__ = ("_query", "_key")
+
+    def __init__(self, query, key: str):
+        self._query, self._key = query, key
+
+    def ok(self, payload: bytes) -> None:
+        try:
+            self._query.reply(self._key, payload)
+        finally:
+            self._query.drop()
+
+    def err(self, payload: bytes) -> None:
+        try:
+            self._query.reply_err(payload)
+        finally:
+            self._query.drop()
+
+
 class PolicyServer:
-    """Serve ``policy`` under ``config``. ``start()`` returns once every queryable and the token are declared."""
+    """Serve ``policy`` under ``config``. ``start()`` returns once every queryable and the token are declared;
+    ``start(zenoh=False)`` serves only through :meth:`handle` (in-process)."""
 
     def __init__(self, policy: BasePolicy, config: ServerConfig = ServerConfig()):
         self.policy = policy
@@ -208,29 +237,47 @@ class PolicyServer:
         )
         self._meta_bytes = packb(self.meta.to_wire())
         self._zsession = None
+        self._queryables: dict = {}
+        self._token = None
+        self._running = False
+        self._handlers = {"act": self._on_act, "reset": self._on_reset, "meta": self._on_meta,
+                          "health": self._on_health}
 
     # ---------------------------------------------------------------- lifecycle
-    def start(self) -> "PolicyServer":
-        import zenoh
-
-        self._zsession = open_session(self.config.zenoh)
-        z = self._zsession
-        self._queryables = {}
-        for name, fn in (("act", self._on_act), ("reset", self._on_reset), ("meta", self._on_meta),
-                         ("health", self._on_health)):
-            cap = self.config.batching.queue_capacity if name == "act" else 64
-            q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
-            self._queryables[name] = q
-            self._spawn(f"recv-{name}", self._receive, q, fn)
+    def start(self, *, zenoh: bool = True) -> "PolicyServer":
+        """Start the workers and the janitor; with ``zenoh`` (the default) also open the Zenoh session, declare
+        the queryables and, last, the liveliness token (so a client that sees the token can be answered)."""
+        if self._running:
+            raise RuntimeError("this PolicyServer is already started")
+        if zenoh:
+            self._zsession = open_session(self.config.zenoh)
         for i in range(self.config.batching.workers):
             self._spawn(f"worker-{i}", self._worker)
         self._spawn("janitor", self._janitor)
-        self._token = z.liveliness().declare_token(self.keys.token)
+        if zenoh:
+            self._start_zenoh()
+        self._running = True
         log.info("server started", extra={"event": "start", "server_id": self.keys.server_id,
                                           "policy": self.config.policy_name, "key": self.keys.token,
-                                          "listen": list(self.config.zenoh.listen),
+                                          "listen": list(self.config.zenoh.listen) if zenoh else "in-process",
                                           "backbone": self.meta.backbone})
         return self
+
+    def _start_zenoh(self) -> None:
+        import zenoh
+
+        z = self._zsession
+        for name in self._handlers:
+            cap = self.config.batching.queue_capacity if name == "act" else 64
+            q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
+            self._queryables[name] = q
+            self._spawn(f"recv-{name}", self._receive, q, name)
+        self._token = z.liveliness().declare_token(self.keys.token)
+
+    @property
+    def accepting(self) -> bool:
+        """True between ``start()`` and ``shutdown()``: what the liveliness token says over Zenoh."""
+        return self._running and not self._draining
 
     def _spawn(self, name, fn, *args):
         t = threading.Thread(target=fn, args=args, name=f"dynamem-{name}", daemon=True)
@@ -239,7 +286,7 @@ class PolicyServer:
 
     def serve_forever(self) -> None:
         """Start (if needed), then block until SIGTERM/SIGINT, then shut down gracefully."""
-        if self._zsession is None:
+        if not self._running:
             self.start()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self._stop.set())
@@ -255,7 +302,8 @@ class PolicyServer:
         log.info("shutting down: token withdrawn, answering in-flight requests",
                  extra={"event": "shutdown", "queued": len(self._queue)})
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         except Exception:  # noqa: BLE001 - already gone
             pass
         for q in self._queryables.values():
@@ -269,7 +317,8 @@ class PolicyServer:
             if t.name.startswith("dynamem-worker"):
                 t.join(max(0.0, deadline - time.monotonic()))
         self.sessions.clear()
-        self._zsession.close()
+        if self._zsession is not None:
+            self._zsession.close()
         log.info("server stopped", extra={"event": "stopped", **self._counts()})
 
     def __enter__(self):
@@ -279,49 +328,46 @@ class PolicyServer:
         self.shutdown()
 
     # ---------------------------------------------------------------- plumbing
-    def _receive(self, queryable, fn) -> None:
+    def handle(self, endpoint: str, payload: bytes, reply: Reply, t_recv: float | None = None) -> None:
+        """Serve one request: ``payload`` for ``endpoint`` (meta, act, reset, health), answered exactly once
+        through ``reply`` (act: later, by a worker). Never raises: every failure becomes a typed error reply."""
+        t = time.perf_counter() if t_recv is None else t_recv
+        try:
+            fn = self._handlers.get(endpoint)
+            if fn is None:
+                raise BadRequest(f"no endpoint {endpoint!r}; one of {sorted(self._handlers)}")
+            self.config.limits.check_payload(len(payload))
+            fn(payload, reply, t)
+        except RemoteError as exc:
+            self._reply_error(reply, exc)
+        except Exception as exc:  # noqa: BLE001 - the server keeps serving
+            log.exception("handler failed", extra={"event": "internal_error"})
+            self._reply_error(reply, InternalError(f"server error ({type(exc).__name__}); see server log"))
+
+    def _receive(self, queryable, endpoint: str) -> None:
         handler = queryable.handler
+        key = self.keys.endpoint(endpoint)
         while True:
             try:
                 query = handler.recv()
             except Exception:  # ZError: channel empty and closed after undeclare
                 return
             t = time.perf_counter()
-            try:
-                fn(query, t)
-            except RemoteError as exc:
-                self._reply_error(query, exc)
-            except Exception as exc:  # noqa: BLE001 - the server keeps serving
-                log.exception("handler failed", extra={"event": "internal_error"})
-                self._reply_error(query, InternalError(f"server error ({type(exc).__name__}); see server log"))
+            p = query.payload
+            self.handle(endpoint, p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
 
-    def _payload(self, query) -> bytes:
-        p = query.payload
-        data = p.to_bytes() if p is not None else b""
-        self.config.limits.check_payload(len(data))
-        return data
-
-    def _reply_error(self, query, exc: RemoteError) -> None:
+    def _reply_error(self, reply: Reply, exc: RemoteError) -> None:
         self.stats["errors"] += 1
         self.stats[f"error_{exc.code}"] += 1
         log.info("error reply", extra={"event": "error_reply", "code": exc.code, "detail": exc.message})
-        try:
-            query.reply_err(ErrorReply.from_exception(exc).encode())
-        finally:
-            query.drop()
-
-    def _reply(self, query, endpoint: str, payload: bytes) -> None:
-        try:
-            query.reply(self.keys.endpoint(endpoint), payload)
-        finally:
-            query.drop()
+        reply.err(ErrorReply.from_exception(exc).encode())
 
     # ---------------------------------------------------------------- endpoints
-    def _on_meta(self, query, t) -> None:
-        self._reply(query, "meta", self._meta_bytes)
+    def _on_meta(self, payload: bytes, reply: Reply, t) -> None:
+        reply.ok(self._meta_bytes)
 
-    def _on_health(self, query, t) -> None:
-        self._reply(query, "health", packb(self.health().to_wire()))
+    def _on_health(self, payload: bytes, reply: Reply, t) -> None:
+        reply.ok(packb(self.health().to_wire()))
 
     def health(self) -> Health:
         n = sum(self._batch_sizes.values())
@@ -335,8 +381,8 @@ class PolicyServer:
         return {"served": h.served, "errors": h.errors, "batches": h.batches, "mean_batch": h.mean_batch,
                 "evicted": self.sessions.evicted}
 
-    def _on_reset(self, query, t) -> None:
-        req = decode_message(self._payload(query), ResetRequest, self.config.limits)
+    def _on_reset(self, payload: bytes, reply: Reply, t) -> None:
+        req = decode_message(payload, ResetRequest, self.config.limits)
         if req.event == "begin":
             if self._draining:
                 raise Overloaded("server is shutting down; begin the episode on another server")
@@ -348,13 +394,13 @@ class PolicyServer:
             sess = self.sessions.end(req.episode_id)
             info = sess.summary()
             log.info("episode end", extra={"event": "end", "episode_id": req.episode_id, **info})
-        self._reply(query, "reset", packb(ResetReply(req.episode_id, req.event, info).to_wire()))
+        reply.ok(packb(ResetReply(req.episode_id, req.event, info).to_wire()))
 
-    def _on_act(self, query, t_recv) -> None:
-        req = decode_message(self._payload(query), ActRequest, self.config.limits)
+    def _on_act(self, payload: bytes, reply: Reply, t_recv) -> None:
+        req = decode_message(payload, ActRequest, self.config.limits)
         sess = self.sessions.get(req.episode_id)
         self.policy.spec.validate(req.obs)
-        if not self._queue.put(_Pending(query, req, sess, t_recv)):
+        if not self._queue.put(_Pending(reply, req, sess, t_recv)):
             raise Overloaded(f"{self._queue.capacity} act requests are already queued; retry with backoff or "
                              "add servers")
 
@@ -407,17 +453,17 @@ class PolicyServer:
 
     def _answer(self, p: _Pending, res, t_start: float, t_end: float, batch_size: int) -> None:
         if isinstance(res, RemoteError):
-            return self._reply_error(p.query, res)
+            return self._reply_error(p.reply, res)
         if isinstance(res, Exception):
             log.error("backbone failed", exc_info=res, extra={"event": "backbone_error",
                                                               "episode_id": p.req.episode_id})
-            return self._reply_error(p.query, InternalError(
+            return self._reply_error(p.reply, InternalError(
                 f"the backbone raised {type(res).__name__} on this observation; see the server log"))
         actions = np.ascontiguousarray(res.actions, dtype=np.float32)
         spec = self.policy.spec
         if actions.shape != (spec.chunk_len, spec.action_dim) or not np.isfinite(actions).all():
             log.error("backbone returned a bad chunk", extra={"event": "bad_chunk", "shape": list(actions.shape)})
-            return self._reply_error(p.query, InternalError(
+            return self._reply_error(p.reply, InternalError(
                 f"the backbone returned an invalid chunk {actions.shape} (non-finite or not "
                 f"({spec.chunk_len}, {spec.action_dim})); see the server log"))
         info = dict(res.info)
@@ -429,7 +475,7 @@ class PolicyServer:
                   "memory_ms": memory_ms, "total_ms": (now - p.t_recv) * 1e3}
         reply = ActReply(p.req.episode_id, p.req.step, actions, timing, memory, batch_size, info)
         self.stats["served"] += 1
-        self._reply(p.query, "act", packb(reply.to_wire()))
+        p.reply.ok(packb(reply.to_wire()))
 
     def _janitor(self) -> None:
         period = max(0.2, min(5.0, self.config.session_ttl_s / 4))

@@ -1,0 +1,263 @@
+"""How a client reaches servers: the :class:`Transport` seam, over Zenoh or in-process.
+
+A transport knows four things and nothing about policies::
+
+    request(keys, endpoint, payload, timeout_s) -> reply bytes     raises the exception tree (protocol/errors.py)
+    discover(namespace, policy, timeout_s)      -> [ServerKeys]     live servers by liveliness token
+    watch(namespace, policy); alive(keys)       -> bool             liveliness, polled (no callback thread)
+    close()
+
+:class:`ZenohTransport` is what :class:`~dynamem.client.PolicyClient` uses by default (one Zenoh session, its
+failures mapped by :func:`~dynamem.protocol.transport.map_zenoh_errors`). :class:`InProcessTransport` calls a
+started ``PolicyServer``'s request handler directly (``PolicyServer(policy, config).start(zenoh=False)``): the
+same decoding, sessions, queue, batching workers and error replies, no network, so server logic can be tested
+and embedded without Zenoh.
+
+The module lives in ``client/`` (not ``protocol/``) because it is the requester's side; the server never imports
+it, and it never imports the server (the in-process transport is typed against :class:`InProcessServer`).
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING, Any, Protocol
+
+from dynamem.protocol import (
+    DEFAULT_LIMITS,
+    Limits,
+    RequestTimeout,
+    ServerGone,
+    ServerKeys,
+    TransportClosed,
+    policy_selector,
+)
+from dynamem.protocol.transport import (
+    Reply,
+    ZenohOptions,
+    map_zenoh_errors,
+    open_session,
+    raise_error_reply,
+    zenoh_reply_payload,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["Transport", "ZenohTransport", "InProcessTransport", "InProcessServer"]
+
+
+class Transport(Protocol):
+    """The requester's view of the network. Every method may raise ``TransportError`` subclasses; ``request``
+    also raises the ``RemoteError`` an error reply carries."""
+
+    def request(self, keys: ServerKeys, endpoint: str, payload: bytes, timeout_s: float) -> bytes:
+        """Send ``payload`` to ``endpoint`` of server ``keys``; the ok reply's bytes."""
+        ...
+
+    def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
+        """Live servers of ``policy`` (all policies if None) in ``namespace``, sorted by token."""
+        ...
+
+    def watch(self, namespace: str, policy: str | None) -> None:
+        """Start following the liveliness of those servers (so :meth:`alive` sees them leave)."""
+        ...
+
+    def alive(self, keys: ServerKeys) -> bool:
+        """False once the server's liveliness token is known to be gone."""
+        ...
+
+    def close(self) -> None:
+        ...
+
+
+class ZenohTransport:
+    """A :class:`Transport` over one Zenoh session.
+
+    ``ZenohTransport(session)`` wraps a session the caller owns (``close()`` leaves it open);
+    :meth:`open` opens one from :class:`~dynamem.protocol.transport.ZenohOptions` and closes it on ``close()``.
+    Liveliness is followed through FIFO-channel subscribers polled on demand: a callback subscriber would run a
+    non-daemon Python thread that keeps the interpreter alive until undeclared (measured).
+    """
+
+    def __init__(self, session: zenoh.Session, *, limits: Limits = DEFAULT_LIMITS, own_session: bool = False):
+        import zenoh
+
+        self.session = session
+        self.limits = limits
+        self._own = own_session
+        self._put = zenoh.SampleKind.PUT
+        self._subs: dict[str, Any] = {}
+        self._alive: dict[str, bool] = {}
+        self._closed = False
+
+    @classmethod
+    def open(cls, options: ZenohOptions, *, limits: Limits = DEFAULT_LIMITS) -> ZenohTransport:
+        """Open a session (``TransportUnavailable`` naming the endpoint if Zenoh refuses) owned by the transport."""
+        return cls(open_session(options), limits=limits, own_session=True)
+
+    def _is_closed(self) -> bool:
+        return self._closed or bool(self.session.is_closed())
+
+    def request(self, keys: ServerKeys, endpoint: str, payload: bytes, timeout_s: float) -> bytes:
+        with map_zenoh_errors(f"{endpoint} request to server {keys.server_id!r}", closed=self._is_closed,
+                              gone=lambda: self._gone(keys)):
+            if self._closed:
+                raise TransportClosed("this transport is closed")
+            replies = self.session.get(keys.endpoint(endpoint), payload=payload, timeout=timeout_s)
+            return zenoh_reply_payload(replies, self.limits)
+        raise AssertionError("unreachable")  # map_zenoh_errors re-raises every failure
+
+    def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
+        found: set[ServerKeys] = set()
+        with map_zenoh_errors(f"discovering servers in namespace {namespace!r}", closed=self._is_closed):
+            if self._closed:
+                raise TransportClosed("this transport is closed")
+            for r in self.session.liveliness().get(policy_selector(namespace, policy), timeout=timeout_s):
+                if r.ok is not None:
+                    try:
+                        found.add(ServerKeys.from_token(str(r.ok.key_expr)))
+                    except ValueError:
+                        continue
+        self._poll()
+        for k in found:
+            self._alive[k.token] = True
+        return sorted(found, key=lambda k: k.token)
+
+    def watch(self, namespace: str, policy: str | None) -> None:
+        import zenoh
+
+        sel = policy_selector(namespace, policy)
+        if sel in self._subs:
+            return
+        with map_zenoh_errors(f"watching liveliness of {sel}", closed=self._is_closed):
+            self._subs[sel] = self.session.liveliness().declare_subscriber(
+                sel, zenoh.handlers.FifoChannel(1024), history=True)
+
+    def _poll(self) -> None:
+        for sub in list(self._subs.values()):
+            while (sample := sub.try_recv()) is not None:
+                self._alive[str(sample.key_expr)] = sample.kind == self._put
+
+    def alive(self, keys: ServerKeys) -> bool:
+        if self._closed:
+            return False
+        self._poll()
+        return self._alive.get(keys.token, True)
+
+    def _gone(self, keys: ServerKeys) -> bool:
+        """After a request got no reply: is the server's token gone? Asks the network, not only the watch."""
+        self._poll()
+        if self._alive.get(keys.token) is False:
+            return True
+        try:
+            for r in self.session.liveliness().get(keys.token, timeout=2.0):
+                if r.ok is not None:
+                    return False
+        except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
+            return False
+        self._alive[keys.token] = False
+        return True
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for sub in self._subs.values():
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed already
+                pass
+        self._subs.clear()
+        if self._own:
+            self.session.close()
+
+
+class InProcessServer(Protocol):
+    """What :class:`InProcessTransport` needs of a server (``dynamem.server.PolicyServer`` has it)."""
+
+    @property
+    def keys(self) -> ServerKeys: ...
+
+    @property
+    def accepting(self) -> bool: ...
+
+    def handle(self, endpoint: str, payload: bytes, reply: Reply, t_recv: float | None = None) -> None: ...
+
+
+class _Waiter:
+    """A :class:`Reply` the caller blocks on."""
+
+    __slots__ = ("_event", "payload", "failed")
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.payload = b""
+        self.failed = False
+
+    def ok(self, payload: bytes) -> None:
+        self.payload = payload
+        self._event.set()
+
+    def err(self, payload: bytes) -> None:
+        self.payload, self.failed = payload, True
+        self._event.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        return self._event.wait(timeout_s)
+
+
+class InProcessTransport:
+    """A :class:`Transport` that hands each request to a started server's ``handle`` in this process.
+
+    The server runs its real receivers' logic, queue and workers (``start(zenoh=False)``); a request's reply
+    arrives from whichever thread answers it. A server that has begun shutting down is gone: ``discover`` no
+    longer lists it and a request to it raises ``ServerGone``, as its withdrawn token would over Zenoh.
+    """
+
+    def __init__(self, *servers: InProcessServer, limits: Limits = DEFAULT_LIMITS):
+        self._servers = list(servers)
+        self.limits = limits
+        self._closed = False
+
+    def add(self, server: InProcessServer) -> None:
+        """Make another server discoverable (e.g. a replacement after a shutdown)."""
+        self._servers.append(server)
+
+    def _find(self, keys: ServerKeys) -> InProcessServer | None:
+        for s in self._servers:
+            if s.keys == keys and s.accepting:
+                return s
+        return None
+
+    def request(self, keys: ServerKeys, endpoint: str, payload: bytes, timeout_s: float) -> bytes:
+        what = f"{endpoint} request to server {keys.server_id!r}"
+        if self._closed:
+            raise TransportClosed(f"{what}: this transport is closed")
+        server = self._find(keys)
+        if server is None:
+            raise ServerGone(f"{what}: the server has shut down; the next begin re-discovers a live server")
+        waiter = _Waiter()
+        server.handle(endpoint, bytes(payload), waiter)
+        if not waiter.wait(timeout_s):
+            if self._find(keys) is None:
+                raise ServerGone(f"{what}: no reply and the server has shut down")
+            raise RequestTimeout(f"{what}: no reply within {timeout_s:g} s while the server is still live")
+        if waiter.failed:
+            raise_error_reply(waiter.payload, self.limits)
+        return waiter.payload
+
+    def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
+        if self._closed:
+            raise TransportClosed("discovery: this transport is closed")
+        found = {s.keys for s in self._servers if s.accepting and s.keys.ns == namespace
+                 and policy in (None, s.keys.policy)}
+        return sorted(found, key=lambda k: k.token)
+
+    def watch(self, namespace: str, policy: str | None) -> None:
+        return None
+
+    def alive(self, keys: ServerKeys) -> bool:
+        return not self._closed and self._find(keys) is not None
+
+    def close(self) -> None:
+        self._closed = True
