@@ -99,10 +99,10 @@ class ZenohTransport:
         return self._closed or bool(self.session.is_closed())
 
     def request(self, keys: ServerKeys, endpoint: str, payload: bytes, timeout_s: float) -> bytes:
-        with map_zenoh_errors(f"{endpoint} request to server {keys.server_id!r}", closed=self._is_closed,
-                              gone=lambda: self._gone(keys)):
+        what = f"{endpoint} request to server {keys.server_id!r}"
+        with map_zenoh_errors(what, closed=self._is_closed, gone=lambda: self._gone(keys)):
             if self._closed:
-                raise TransportClosed("this transport is closed")
+                raise TransportClosed(f"{what}: this transport is closed")
             replies = self.session.get(keys.endpoint(endpoint), payload=payload, timeout=timeout_s)
             return zenoh_reply_payload(replies, self.limits)
         raise AssertionError("unreachable")  # map_zenoh_errors re-raises every failure

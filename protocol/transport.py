@@ -15,8 +15,9 @@ situation                                       what ``get`` yields             
 ==============================================  ======================================  =======================
 no queryable on the key                         no reply, at once                       ServerGone / Timeout *
 queryable drops the query without replying      no reply, at once                       RequestTimeout *
-queryable holds the query past the timeout      ``reply_err(b"Timeout")``, zenoh/string RequestTimeout *
-queryable undeclared while holding the query    no reply, when it is undeclared         ServerGone *
+queryable holds the query past the timeout      ``reply_err(b"Timeout")`` **           RequestTimeout *
+channel queryable undeclared, query unreceived  no reply, when it is undeclared         ServerGone *
+queryable undeclared, its query object held     ``reply_err(b"Timeout")`` ** at timeout ServerGone *
 server session closed / killed mid-request      no reply, when the link drops           ServerGone *
 our own session closed (before or during)       ``ZError('session closed')`` or nothing TransportClosed
 an error reply that is not a dynamem message    ``reply_err(<bytes>)``                  BadReply
@@ -24,6 +25,8 @@ a dynamem error reply ``{v, code, message}``    ``reply_err(<msgpack>)``        
 open: nothing listens / port taken / bad host   ``zenoh.open`` raises ``ZError``        TransportUnavailable
 ==============================================  ======================================  =======================
 
+``**``: encoded ``zenoh/string`` (the requester's own timer) or ``zenoh/bytes`` (the replier's), sometimes
+both; these exact 7 bytes cannot be a dynamem error reply (always a msgpack map).
 ``*``: "no reply" never means anything by itself (and how fast it came says nothing either): the caller's
 liveliness check decides. The server's liveliness token gone: ``ServerGone``; still there: ``RequestTimeout``.
 """
@@ -153,7 +156,7 @@ def zenoh_reply_payload(replies: Iterable[Any], limits: Limits = DEFAULT_LIMITS)
         if reply.ok is not None:
             return bytes(reply.ok.payload.to_bytes())
         raw = bytes(reply.err.payload.to_bytes())
-        if reply.err.encoding == zenoh.Encoding.ZENOH_STRING and raw == b"Timeout":
+        if raw == b"Timeout" and reply.err.encoding in (zenoh.Encoding.ZENOH_STRING, zenoh.Encoding.ZENOH_BYTES):
             raise NoReply("zenoh: the query timed out")
         raise_error_reply(raw, limits)
     raise NoReply("zenoh: the query ended without a reply")

@@ -1,4 +1,5 @@
-"""Shared fixtures: real `dynamem serve` processes on 127.0.0.1 (helpers in serverprocs.py)."""
+"""Suite-wide set-up. Server fixtures (real `dynamem serve` processes, in-process servers) come from the
+serverprocs plugin; see tests/serverprocs.py."""
 
 from __future__ import annotations
 
@@ -6,27 +7,13 @@ import os
 
 import pytest
 
-from serverprocs import ServerProc, free_port, make_client, start_server, wait_discoverable  # noqa: F401 (re-exported)
+pytest.register_assert_rewrite("serverprocs")
+
+from serverprocs import free_port, make_client, start_server  # noqa: E402 (after the rewrite hook)
+
+pytest_plugins = ["serverprocs"]
+
+# Read by tests/sim_eval/_eval_helpers.py, which loads this file by path.
+__all__ = ["free_port", "make_client", "start_server"]
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-@pytest.fixture
-def server_factory():
-    started = []
-
-    def factory(*args, **kw):
-        sp = start_server(*args, **kw)
-        started.append(sp)
-        return sp
-
-    yield factory
-    for sp in started:
-        sp.stop()
-
-
-@pytest.fixture(scope="module")
-def builtin_server():
-    sp = start_server("builtin", "--arg", "allow_sleep=true", "--ttl", "600", "--workers", "4")
-    yield sp
-    sp.stop()

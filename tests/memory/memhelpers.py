@@ -3,11 +3,6 @@
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-import time
 import uuid
 
 import numpy as np
@@ -19,6 +14,7 @@ torch.set_num_threads(1)
 from dynamem.memory.encoders import BuiltinCausalEncoder
 from dynamem.memory.synthetic import synthetic_episode, write_episode_file
 from dynamem.memory.window import SlidingWindowEncoder
+from dynamem.server.launch import ServerProcess
 
 SIZE = 64
 
@@ -28,52 +24,27 @@ def random_frames(n, size=64, seed=0):
     return rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Served:
-    """`dynamem serve BACKBONE ARGS...` in a subprocess on a free loopback port."""
+    """`dynamem serve BACKBONE ARGS...` in a subprocess on a free loopback port (dynamem.server.launch), ready
+    (token visible, meta answering) when the constructor returns."""
 
     def __init__(self, backbone: str, *args: str):
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.namespace = f"m{uuid.uuid4().hex[:8]}"
-        self.name = backbone
-        cmd = [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint,
-               "--namespace", self.namespace, "--name", self.name, *args]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env={**os.environ, "OMP_NUM_THREADS": "1"})
+        self._sp = ServerProcess(backbone, *args, namespace=f"m{uuid.uuid4().hex[:8]}",
+                                 env={"OMP_NUM_THREADS": "1"}).start()
+        self.endpoint, self.namespace, self.name = self._sp.endpoint, self._sp.namespace, self._sp.name
+        self.proc = self._sp.proc
 
-    def client(self, timeout_s: float = 30.0):
+    def client(self, timeout_s: float = 20.0):
         from dynamem.client import PolicyClient
         from dynamem.protocol.transport import ZenohOptions
 
-        deadline = time.monotonic() + timeout_s
-        last = None
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}):\n{self.proc.stdout.read()}")
-            try:
-                c = PolicyClient(self.name, namespace=self.namespace, timeout_s=20.0, discover_timeout_s=2.0,
-                                 zenoh=ZenohOptions(mode="client", connect=(self.endpoint,)))
-                c.connect()
-                return c
-            except Exception as exc:  # noqa: BLE001 - not up yet
-                last = exc
-                time.sleep(0.3)
-        raise TimeoutError(f"server not reachable on {self.endpoint}: {last}")
+        c = PolicyClient(self.name, namespace=self.namespace, timeout_s=timeout_s, discover_timeout_s=10.0,
+                         zenoh=ZenohOptions(mode="client", connect=(self.endpoint,)))
+        c.connect()
+        return c
 
     def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-
+        self._sp.stop()
 
 
 @pytest.fixture(scope="session")

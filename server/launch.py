@@ -1,0 +1,171 @@
+"""Run ``dynamem serve`` as a real subprocess on a free loopback port, and know when it is ready.
+
+Used by the tests, the benchmarks and anything that embeds a server next to a client::
+
+    with ServerProcess("builtin", "--workers", "2") as sp:      # returns once the server answers meta
+        client = PolicyClient(sp.name, namespace=sp.namespace,
+                              zenoh=ZenohOptions(mode="client", connect=(sp.endpoint,)))
+
+Ready means observable, not "some time has passed": the server's liveliness token is visible from a client
+session on its endpoint and its ``meta`` queryable answers (the token is declared after the queryables).
+Stopping sends SIGTERM (graceful drain), then SIGKILL past a deadline. The server's output goes to a temporary
+file (a pipe nobody reads would block a chatty server), read back by :meth:`ServerProcess.output`.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+import weakref
+from typing import Any
+
+from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message, policy_selector
+from dynamem.protocol.transport import ZenohOptions, map_zenoh_errors, open_session, zenoh_reply_payload
+
+__all__ = ["free_port", "ServerProcess"]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+class ServerProcess:
+    """``dynamem serve BACKBONE EXTRA...`` listening on ``tcp/127.0.0.1:<port>`` in namespace ``namespace``.
+
+    ``port``/``namespace``/``name`` default to a free port, a fresh random namespace and the backbone name.
+    ``client_config``: a Zenoh JSON5 file the readiness check's session loads (e.g. user/password when the
+    server demands authentication). ``env``: extra environment variables for the server process.
+    """
+
+    def __init__(self, backbone: str = "builtin", *extra: str, port: int | None = None,
+                 namespace: str | None = None, name: str | None = None, env: dict[str, str] | None = None,
+                 client_config: str | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
+        self.name = name or backbone
+        self.client_config = client_config
+        self.args = [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint,
+                     "--namespace", self.namespace, "--name", self.name, *extra]
+        self._env = {**os.environ, **(env or {})}
+        self._log: str | None = None
+        self.proc: subprocess.Popen[str] | None = None
+        self.keys: ServerKeys | None = None
+        self.meta: Meta | None = None
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self, *, wait: bool = True, timeout_s: float = 60.0) -> ServerProcess:
+        """Spawn the process; with ``wait``, return only once it is ready (see :meth:`wait_ready`)."""
+        if self.proc is not None:
+            raise RuntimeError("this ServerProcess was already started")
+        fd, self._log = tempfile.mkstemp(prefix="dynamem-serve-", suffix=".log")
+        os.close(fd)
+        weakref.finalize(self, _unlink, self._log)
+        with open(self._log, "a") as out:  # O_APPEND: our reads never move the server's write position
+            self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, text=True,
+                                         env=self._env)
+        if wait:
+            self.wait_ready(timeout_s)
+        return self
+
+    def wait_ready(self, timeout_s: float = 60.0) -> Meta:
+        """Block until the server's token is visible and its meta answers, or raise: ``RuntimeError`` (with the
+        server's output) if it exits first, ``TimeoutError`` past ``timeout_s``. Returns its meta."""
+        deadline = time.monotonic() + timeout_s
+        opts = ZenohOptions(mode="client", connect=(self.endpoint,), config_file=self.client_config)
+        session: Any = None
+        last: Exception | None = None
+        try:
+            while time.monotonic() < deadline:
+                self._check_running()
+                try:
+                    if session is None:
+                        session = open_session(opts)  # refused until the server listens
+                    meta = self._probe(session, min(1.0, max(0.1, deadline - time.monotonic())))
+                    if meta is not None:
+                        return meta
+                except TransportError as exc:
+                    last = exc
+                time.sleep(0.05)
+            self._check_running()
+            raise TimeoutError(f"server on {self.endpoint} not ready within {timeout_s:g} s (last: {last}); "
+                               f"its output:\n{self.output()}")
+        finally:
+            if session is not None:
+                session.close()
+
+    def _probe(self, session: Any, timeout_s: float) -> Meta | None:
+        with map_zenoh_errors(f"readiness check of {self.endpoint}", closed=session.is_closed):
+            keys = []
+            for r in session.liveliness().get(policy_selector(self.namespace, self.name), timeout=timeout_s):
+                if r.ok is not None:
+                    keys.append(ServerKeys.from_token(str(r.ok.key_expr)))
+            if not keys:
+                return None
+            raw = zenoh_reply_payload(session.get(keys[0].endpoint("meta"), timeout=timeout_s))
+        self.keys = keys[0]
+        self.meta = decode_message(raw, Meta, DEFAULT_LIMITS)
+        return self.meta
+
+    def _check_running(self) -> None:
+        if self.proc is None:
+            raise RuntimeError("this ServerProcess was not started")
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"server exited early ({self.proc.returncode}):\n{self.output()}")
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def send_signal(self, sig: int) -> None:
+        """Send ``sig`` to the server process (e.g. ``signal.SIGTERM`` to watch a graceful drain)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int | None:
+        """Send ``sig`` (SIGTERM: drain and exit), wait up to ``timeout_s``, then SIGKILL. Returns the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        """SIGKILL: the server vanishes without withdrawing anything (a crash)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def output(self) -> str:
+        """Everything the server printed so far."""
+        if self._log is None:
+            return ""
+        with open(self._log, errors="replace") as f:
+            return f.read()
+
+    def __enter__(self) -> ServerProcess:
+        return self if self.proc is not None else self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
