@@ -7,5 +7,13 @@ from .broker import ActionChunkBroker
 from .policy_client import ClientConfig, PolicyClient, discover_servers
 from .transport import InProcessServer, InProcessTransport, Transport, ZenohTransport
 
-__all__ = ["ActionChunkBroker", "ClientConfig", "PolicyClient", "discover_servers", "InProcessServer",
-           "InProcessTransport", "Transport", "ZenohTransport"]
+__all__ = [
+           "ActionChunkBroker",
+           "ClientConfig",
+           "InProcessServer",
+           "InProcessTransport",
+           "PolicyClient",
+           "Transport",
+           "ZenohTransport",
+           "discover_servers",
+]

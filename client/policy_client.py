@@ -23,8 +23,8 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from dynamem.protocol import (
@@ -278,8 +278,8 @@ class PolicyClient(BasePolicy):
         try:
             if end_episode and self.episode_id is not None and not self._lost and self._server_alive():
                 self.end()
-        except Exception:  # noqa: BLE001 - closing anyway
-            pass
+        except Exception as exc:  # noqa: BLE001 - closing anyway
+            log.debug("episode end on close failed: %s", exc)
         self._closed = True
         if self._own_transport:
             self._t.close()

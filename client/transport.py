@@ -2,7 +2,7 @@
 
 A transport knows four things and nothing about policies::
 
-    request(keys, endpoint, payload, timeout_s) -> reply bytes     raises the exception tree (protocol/errors.py)
+    request(keys, endpoint, payload, timeout_s) -> reply bytes   (raises the tree of protocol/errors.py)
     discover(namespace, policy, timeout_s)      -> [ServerKeys]     live servers by liveliness token
     watch(namespace, policy); alive(keys)       -> bool             liveliness, polled (no callback thread)
     close()
@@ -13,13 +13,16 @@ started ``PolicyServer``'s request handler directly (``PolicyServer(policy, conf
 same decoding, sessions, queue, batching workers and error replies, no network, so server logic can be tested
 and embedded without Zenoh.
 
-The module lives in ``client/`` (not ``protocol/``) because it is the requester's side; the server never imports
-it, and it never imports the server (the in-process transport is typed against :class:`InProcessServer`).
+The module lives in ``client/`` (not ``protocol/``) because it is the requester's side; the server never
+imports it, and it never imports the server (the in-process transport is typed against
+:class:`InProcessServer`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
+import time
 from typing import TYPE_CHECKING, Any, Protocol
 
 from dynamem.protocol import (
@@ -43,7 +46,7 @@ from dynamem.protocol.transport import (
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["Transport", "ZenohTransport", "InProcessTransport", "InProcessServer"]
+__all__ = ["InProcessServer", "InProcessTransport", "Transport", "ZenohTransport"]
 
 
 class Transport(Protocol):
@@ -74,14 +77,18 @@ class ZenohTransport:
     """A :class:`Transport` over one Zenoh session.
 
     ``ZenohTransport(session)`` wraps a session the caller owns (``close()`` leaves it open);
-    :meth:`open` opens one from :class:`~dynamem.protocol.transport.ZenohOptions` and closes it on ``close()``.
-    Liveliness is followed through FIFO-channel subscribers polled on demand: a callback subscriber would run a
-    non-daemon Python thread that keeps the interpreter alive until undeclared (measured).
+    :meth:`open` opens one from :class:`~dynamem.protocol.transport.ZenohOptions` and closes it on
+    ``close()``. Liveliness is followed through FIFO-channel subscribers polled on demand: a callback
+    subscriber would run a non-daemon Python thread that keeps the interpreter alive until undeclared.
+    ``gone_grace_s``: after a request got no reply, how long to watch for the server's token to leave before
+    calling it a ``RequestTimeout`` rather than ``ServerGone`` (only on that failure path).
     """
 
-    def __init__(self, session: zenoh.Session, *, limits: Limits = DEFAULT_LIMITS, own_session: bool = False):
+    def __init__(self, session: zenoh.Session, *, limits: Limits = DEFAULT_LIMITS, own_session: bool = False,
+                 gone_grace_s: float = 1.0):
         import zenoh
 
+        self.gone_grace_s = gone_grace_s
         self.session = session
         self.limits = limits
         self._own = own_session
@@ -92,7 +99,7 @@ class ZenohTransport:
 
     @classmethod
     def open(cls, options: ZenohOptions, *, limits: Limits = DEFAULT_LIMITS) -> ZenohTransport:
-        """Open a session (``TransportUnavailable`` naming the endpoint if Zenoh refuses) owned by the transport."""
+        """Open a session owned by the transport (``TransportUnavailable`` naming the endpoint if refused)."""
         return cls(open_session(options), limits=limits, own_session=True)
 
     def _is_closed(self) -> bool:
@@ -145,28 +152,33 @@ class ZenohTransport:
         return self._alive.get(keys.token, True)
 
     def _gone(self, keys: ServerKeys) -> bool:
-        """After a request got no reply: is the server's token gone? Asks the network, not only the watch."""
-        self._poll()
-        if self._alive.get(keys.token) is False:
-            return True
-        try:
-            for r in self.session.liveliness().get(keys.token, timeout=2.0):
-                if r.ok is not None:
-                    return False
-        except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
-            return False
-        self._alive[keys.token] = False
-        return True
+        """After a request got no reply: is the server's token gone? A crashed server's link drop ends the query
+        and withdraws its token as two separate events, so the token is watched for up to ``gone_grace_s``
+        (the watch channel and a liveliness query of the network) before the answer is "still live"."""
+        deadline = time.monotonic() + self.gone_grace_s
+        tick = threading.Event()
+        while True:
+            self._poll()
+            if self._alive.get(keys.token) is False:
+                return True
+            try:
+                listed = any(r.ok is not None for r in self.session.liveliness().get(keys.token, timeout=1.0))
+            except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
+                return False
+            if not listed:
+                self._alive[keys.token] = False
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            tick.wait(0.05)
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         for sub in self._subs.values():
-            try:
+            with contextlib.suppress(Exception):  # the session may be closed already
                 sub.undeclare()
-            except Exception:  # noqa: BLE001 - the session may be closed already
-                pass
         self._subs.clear()
         if self._own:
             self.session.close()
@@ -187,7 +199,7 @@ class InProcessServer(Protocol):
 class _Waiter:
     """A :class:`Reply` the caller blocks on."""
 
-    __slots__ = ("_event", "payload", "failed")
+    __slots__ = ("_event", "failed", "payload")
 
     def __init__(self) -> None:
         self._event = threading.Event()
@@ -209,9 +221,11 @@ class _Waiter:
 class InProcessTransport:
     """A :class:`Transport` that hands each request to a started server's ``handle`` in this process.
 
-    The server runs its real receivers' logic, queue and workers (``start(zenoh=False)``); a request's reply
-    arrives from whichever thread answers it. A server that has begun shutting down is gone: ``discover`` no
-    longer lists it and a request to it raises ``ServerGone``, as its withdrawn token would over Zenoh.
+    The server runs its real receivers' logic, queue and workers (``start(zenoh=False)``). ``act`` replies
+    come from a worker and ``timeout_s`` bounds the wait for them; meta, health and reset are answered on the
+    calling thread (as a Zenoh receiver thread would answer them), so their ``timeout_s`` is not a bound:
+    ending an episode waits for that episode's act in flight. A server that has begun shutting down is gone:
+    ``discover`` no longer lists it and a request to it raises ``ServerGone``, as its withdrawn token would over Zenoh.
     """
 
     def __init__(self, *servers: InProcessServer, limits: Limits = DEFAULT_LIMITS):

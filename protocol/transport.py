@@ -10,25 +10,27 @@ options are written on top of it, so ``--listen`` and ``--connect`` always mean 
 How Zenoh 1.10 (Python) reports each failure of ``session.get`` on one server's key, measured on 127.0.0.1
 (tests/server/test_zenoh_errors.py replays every row against real sessions) and what it becomes here:
 
-==============================================  ======================================  =======================
+==============================================  ======================================  ===================
 situation                                       what ``get`` yields                     exception
-==============================================  ======================================  =======================
-no queryable on the key                         no reply, at once                       ServerGone / Timeout *
+==============================================  ======================================  ===================
+no queryable on the key                         no reply, at once                       * (token decides)
 queryable drops the query without replying      no reply, at once                       RequestTimeout *
-queryable holds the query past the timeout      ``reply_err(b"Timeout")`` **           RequestTimeout *
-channel queryable undeclared, query unreceived  no reply, when it is undeclared         ServerGone *
+queryable holds the query past the timeout      ``reply_err(b"Timeout")`` **            RequestTimeout *
+shutdown: queryable undeclared, query dropped   no reply, when the query is dropped     ServerGone *
 queryable undeclared, its query object held     ``reply_err(b"Timeout")`` ** at timeout ServerGone *
 server session closed / killed mid-request      no reply, when the link drops           ServerGone *
 our own session closed (before or during)       ``ZError('session closed')`` or nothing TransportClosed
 an error reply that is not a dynamem message    ``reply_err(<bytes>)``                  BadReply
 a dynamem error reply ``{v, code, message}``    ``reply_err(<msgpack>)``                its RemoteError class
 open: nothing listens / port taken / bad host   ``zenoh.open`` raises ``ZError``        TransportUnavailable
-==============================================  ======================================  =======================
+==============================================  ======================================  ===================
 
 ``**``: encoded ``zenoh/string`` (the requester's own timer) or ``zenoh/bytes`` (the replier's), sometimes
 both; these exact 7 bytes cannot be a dynamem error reply (always a msgpack map).
 ``*``: "no reply" never means anything by itself (and how fast it came says nothing either): the caller's
 liveliness check decides. The server's liveliness token gone: ``ServerGone``; still there: ``RequestTimeout``.
+(A killed server's link drop ends the query a moment before its token is withdrawn, so ``ZenohTransport``
+watches the token for a short grace period before it answers "still there".)
 """
 
 from __future__ import annotations
@@ -57,14 +59,14 @@ if TYPE_CHECKING:
     import zenoh
 
 __all__ = [
-    "ZenohOptions",
-    "open_session",
     "DEFAULT_ENDPOINT",
-    "Reply",
     "NoReply",
+    "Reply",
+    "ZenohOptions",
     "map_zenoh_errors",
-    "zenoh_reply_payload",
+    "open_session",
     "raise_error_reply",
+    "zenoh_reply_payload",
 ]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -114,18 +116,19 @@ class ZenohOptions:
 
 
 def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a Zenoh session; a failure is :class:`TransportUnavailable` naming the endpoint and Zenoh's reason."""
+    """Open a Zenoh session; a failure is :class:`TransportUnavailable` naming the endpoint and the reason."""
     import zenoh
 
     where = ", ".join(opts.listen or opts.connect) or "default endpoints"
-    with map_zenoh_errors(f"could not open a Zenoh {opts.mode} session on {where}", failure=TransportUnavailable):
+    what = f"could not open a Zenoh {opts.mode} session on {where}"
+    with map_zenoh_errors(what, failure=TransportUnavailable):
         return zenoh.open(opts.to_config())
     raise AssertionError("unreachable")  # map_zenoh_errors re-raises every failure
 
 
 class Reply(Protocol):
-    """How a server handler answers one request, exactly once: ``ok`` with the reply message's bytes, or ``err``
-    with an encoded :class:`~dynamem.protocol.ErrorReply`. The Zenoh layer maps these onto ``query.reply`` /
+    """How a server handler answers one request, exactly once: ``ok`` with the reply message's bytes, or
+    ``err`` with an encoded :class:`~dynamem.protocol.ErrorReply`. The Zenoh layer maps these onto ``query.reply`` /
     ``query.reply_err``; the in-process transport onto a waiting caller."""
 
     def ok(self, payload: bytes) -> None: ...
@@ -134,8 +137,8 @@ class Reply(Protocol):
 
 
 class NoReply(Exception):
-    """Raised inside :func:`map_zenoh_errors` when a query ended without an answer; the context manager turns it
-    into ``TransportClosed``, ``ServerGone`` or ``RequestTimeout``. Never escapes it."""
+    """Raised inside :func:`map_zenoh_errors` when a query ended without an answer; the context manager turns
+    it into ``TransportClosed``, ``ServerGone`` or ``RequestTimeout``. Never escapes it."""
 
 
 def raise_error_reply(raw: bytes, limits: Limits = DEFAULT_LIMITS) -> None:
@@ -156,7 +159,8 @@ def zenoh_reply_payload(replies: Iterable[Any], limits: Limits = DEFAULT_LIMITS)
         if reply.ok is not None:
             return bytes(reply.ok.payload.to_bytes())
         raw = bytes(reply.err.payload.to_bytes())
-        if raw == b"Timeout" and reply.err.encoding in (zenoh.Encoding.ZENOH_STRING, zenoh.Encoding.ZENOH_BYTES):
+        zenoh_own = (zenoh.Encoding.ZENOH_STRING, zenoh.Encoding.ZENOH_BYTES)
+        if raw == b"Timeout" and reply.err.encoding in zenoh_own:
             raise NoReply("zenoh: the query timed out")
         raise_error_reply(raw, limits)
     raise NoReply("zenoh: the query ended without a reply")

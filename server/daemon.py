@@ -30,6 +30,7 @@ SIGTERM/SIGINT: withdraw the liveliness token, stop taking queries, answer every
 from __future__ import annotations
 
 import collections
+import contextlib
 import hashlib
 import json
 import logging
@@ -42,7 +43,6 @@ import uuid
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-
 from dynamem.protocol import (
     DEFAULT_LIMITS,
     ActReply,
@@ -66,7 +66,7 @@ from dynamem.protocol.transport import DEFAULT_ENDPOINT, Reply, ZenohOptions, op
 
 from .sessions import EpisodeSession, SessionStore
 
-__all__ = ["BatchingConfig", "ServerConfig", "PolicyServer"]
+__all__ = ["BatchingConfig", "PolicyServer", "ServerConfig"]
 
 log = logging.getLogger("dynamem.server")
 
@@ -185,7 +185,7 @@ def _fingerprint(desc: dict) -> str:
 class _ZenohReply:
     """A :class:`Reply` onto one Zenoh query: ``reply`` / ``reply_err``, then drop (the query ends)."""
 
-    __slots__ = ("_query", "_key")
+    __slots__ = ("_key", "_query")
 
     def __init__(self, query, key: str):
         self._query, self._key = query, key
@@ -244,7 +244,7 @@ class PolicyServer:
                           "health": self._on_health}
 
     # ---------------------------------------------------------------- lifecycle
-    def start(self, *, zenoh: bool = True) -> "PolicyServer":
+    def start(self, *, zenoh: bool = True) -> PolicyServer:
         """Start the workers and the janitor; with ``zenoh`` (the default) also open the Zenoh session, declare
         the queryables and, last, the liveliness token (so a client that sees the token can be answered)."""
         if self._running:
@@ -301,11 +301,9 @@ class PolicyServer:
         self._stop.set()
         log.info("shutting down: token withdrawn, answering in-flight requests",
                  extra={"event": "shutdown", "queued": len(self._queue)})
-        try:
-            if self._token is not None:
+        if self._token is not None:
+            with contextlib.suppress(Exception):  # already gone
                 self._token.undeclare()
-        except Exception:  # noqa: BLE001 - already gone
-            pass
         for q in self._queryables.values():
             q.undeclare()  # receivers drain their channels, then exit
         deadline = time.monotonic() + self.config.drain_timeout_s
@@ -340,7 +338,7 @@ class PolicyServer:
             fn(payload, reply, t)
         except RemoteError as exc:
             self._reply_error(reply, exc)
-        except Exception as exc:  # noqa: BLE001 - the server keeps serving
+        except Exception as exc:
             log.exception("handler failed", extra={"event": "internal_error"})
             self._reply_error(reply, InternalError(f"server error ({type(exc).__name__}); see server log"))
 
@@ -350,7 +348,7 @@ class PolicyServer:
         while True:
             try:
                 query = handler.recv()
-            except Exception:  # ZError: channel empty and closed after undeclare
+            except Exception:  # noqa: BLE001 - ZError: channel empty and closed after undeclare
                 return
             t = time.perf_counter()
             p = query.payload

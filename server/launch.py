@@ -23,12 +23,12 @@ import tempfile
 import time
 import uuid
 import weakref
-from typing import Any
+from typing import Any, Self
 
-from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message, policy_selector
+from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message
 from dynamem.protocol.transport import ZenohOptions, map_zenoh_errors, open_session, zenoh_reply_payload
 
-__all__ = ["free_port", "ServerProcess"]
+__all__ = ["ServerProcess", "free_port"]
 
 
 def free_port() -> int:
@@ -62,16 +62,22 @@ class ServerProcess:
         self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
         self.name = name or backbone
         self.client_config = client_config
+        if "--server-id" in extra:
+            self.server_id = extra[list(extra).index("--server-id") + 1]
+            own_id: tuple[str, ...] = ()
+        else:  # known in advance, so readiness waits for this server's token and no other's
+            self.server_id = f"{self.name}-{uuid.uuid4().hex[:10]}"
+            own_id = ("--server-id", self.server_id)
+        self.keys = ServerKeys(self.namespace, self.name, self.server_id)
         self.args = [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint,
-                     "--namespace", self.namespace, "--name", self.name, *extra]
+                     "--namespace", self.namespace, "--name", self.name, *own_id, *extra]
         self._env = {**os.environ, **(env or {})}
         self._log: str | None = None
         self.proc: subprocess.Popen[str] | None = None
-        self.keys: ServerKeys | None = None
         self.meta: Meta | None = None
 
     # ---------------------------------------------------------------- lifecycle
-    def start(self, *, wait: bool = True, timeout_s: float = 60.0) -> ServerProcess:
+    def start(self, *, wait: bool = True, timeout_s: float = 60.0) -> Self:
         """Spawn the process; with ``wait``, return only once it is ready (see :meth:`wait_ready`)."""
         if self.proc is not None:
             raise RuntimeError("this ServerProcess was already started")
@@ -86,8 +92,8 @@ class ServerProcess:
         return self
 
     def wait_ready(self, timeout_s: float = 60.0) -> Meta:
-        """Block until the server's token is visible and its meta answers, or raise: ``RuntimeError`` (with the
-        server's output) if it exits first, ``TimeoutError`` past ``timeout_s``. Returns its meta."""
+        """Block until the server's token is visible and its meta answers, or raise: ``RuntimeError`` (with
+        the server's output) if it exits first, ``TimeoutError`` past ``timeout_s``. Returns its meta."""
         deadline = time.monotonic() + timeout_s
         opts = ZenohOptions(mode="client", connect=(self.endpoint,), config_file=self.client_config)
         session: Any = None
@@ -113,14 +119,10 @@ class ServerProcess:
 
     def _probe(self, session: Any, timeout_s: float) -> Meta | None:
         with map_zenoh_errors(f"readiness check of {self.endpoint}", closed=session.is_closed):
-            keys = []
-            for r in session.liveliness().get(policy_selector(self.namespace, self.name), timeout=timeout_s):
-                if r.ok is not None:
-                    keys.append(ServerKeys.from_token(str(r.ok.key_expr)))
-            if not keys:
+            tokens = session.liveliness().get(self.keys.token, timeout=timeout_s)
+            if not any(r.ok is not None for r in tokens):
                 return None
-            raw = zenoh_reply_payload(session.get(keys[0].endpoint("meta"), timeout=timeout_s))
-        self.keys = keys[0]
+            raw = zenoh_reply_payload(session.get(self.keys.endpoint("meta"), timeout=timeout_s))
         self.meta = decode_message(raw, Meta, DEFAULT_LIMITS)
         return self.meta
 
@@ -139,7 +141,7 @@ class ServerProcess:
             self.proc.send_signal(sig)
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int | None:
-        """Send ``sig`` (SIGTERM: drain and exit), wait up to ``timeout_s``, then SIGKILL. Returns the exit code."""
+        """Send ``sig`` (SIGTERM: drain and exit), wait up to ``timeout_s``, then SIGKILL; the exit code."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:
@@ -164,7 +166,7 @@ class ServerProcess:
         with open(self._log, errors="replace") as f:
             return f.read()
 
-    def __enter__(self) -> ServerProcess:
+    def __enter__(self) -> Self:
         return self if self.proc is not None else self.start()
 
     def __exit__(self, *exc: object) -> None:

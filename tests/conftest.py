@@ -9,7 +9,7 @@ import pytest
 
 pytest.register_assert_rewrite("serverprocs")
 
-from serverprocs import free_port, make_client, start_server  # noqa: E402 (after the rewrite hook)
+from serverprocs import free_port, make_client, start_server
 
 pytest_plugins = ["serverprocs"]
 

@@ -20,7 +20,6 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-
 from dynamem.server.launch import ServerProcess, free_port
 
 __all__ = ["ServerProcess", "free_port", "make_client", "start_server"]

@@ -1,9 +1,8 @@
 import numpy as np
 import pytest
-
-from serverprocs import make_client
 from dynamem.client import ActionChunkBroker
 from dynamem.protocol import ActionChunk, BasePolicy, PolicySpec
+from serverprocs import make_client
 
 
 class Counting(BasePolicy):

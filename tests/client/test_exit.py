@@ -14,5 +14,5 @@ def test_process_exits_without_close(builtin_server):
         c.act({{"observation/state": np.zeros(8, np.float32)}})
         print("done")
     """)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False, timeout=30)
     assert r.returncode == 0 and "done" in r.stdout, r.stderr

@@ -9,11 +9,10 @@ import time
 
 import numpy as np
 import pytest
-
-from serverprocs import free_port, start_server
 from dynamem.client import PolicyClient
-from dynamem.protocol import NoServerFound
+from dynamem.protocol import TransportUnavailable
 from dynamem.protocol.transport import ZenohOptions
+from dynamem.server.launch import free_port
 
 OBS = {"observation/state": np.zeros(8, np.float32)}
 
@@ -26,11 +25,13 @@ def test_clients_reach_servers_through_a_router(server_factory):
         assert "zenoh router" in router.stdout.readline()
         ns = "routed"
         # two servers that know only the router; the client knows only the router
-        s1 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns, wait=False)
-        s2 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns, wait=False)
+        s1 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns)
+        s2 = server_factory("builtin", "--connect", f"tcp/127.0.0.1:{rport}", namespace=ns)
         seen = set()
         deadline = time.monotonic() + 30
-        while len(seen) < 2 and time.monotonic() < deadline:
+        for _ in range(200):  # each client picks one server at random; bounded in count and time
+            if len(seen) == 2 or time.monotonic() > deadline:
+                break
             c = PolicyClient("builtin", namespace=ns, zenoh=ZenohOptions(mode="client",
                              connect=(f"tcp/127.0.0.1:{rport}",)), discover_timeout_s=10)
             try:
@@ -57,16 +58,17 @@ def test_user_password_auth_via_zenoh_config(server_factory, tmp_path):
         path.write_text(json.dumps({"transport": {"auth": {"usrpwd": usrpwd}}}))
         return str(path)
 
-    sp = server_factory("builtin", "--zenoh-config", conf("srv", "server", "srvpass", True), wait=False)
-    time.sleep(2.0)
+    good_conf = conf("good", "robot", "s3cret")
+    # ready = the token is visible to a client holding good credentials and meta answers it
+    sp = server_factory("builtin", "--zenoh-config", conf("srv", "server", "srvpass", True),
+                        client_config=good_conf)
     good = PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=15, zenoh=ZenohOptions(
-        mode="client", connect=(sp.endpoint,), config_file=conf("good", "robot", "s3cret")))
+        mode="client", connect=(sp.endpoint,), config_file=good_conf))
     try:
         good.begin()
         assert good.act(OBS).actions.shape == (10, 7)
     finally:
         good.close()
-    with pytest.raises((RuntimeError, NoServerFound)):
-        bad = PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=2, zenoh=ZenohOptions(
+    with pytest.raises(TransportUnavailable, match="client session on"):  # the server refuses the handshake
+        PolicyClient(sp.name, namespace=sp.namespace, discover_timeout_s=2, zenoh=ZenohOptions(
             mode="client", connect=(sp.endpoint,), config_file=conf("bad", "robot", "wrong")))
-        bad.connect()

@@ -1,5 +1,4 @@
 import numpy as np
-
 from dynamem.server.adapters import make_backbone
 
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import pytest
 import zenoh
-
 from dynamem.client import ZenohTransport
 from dynamem.protocol import (
     BadReply,
