@@ -25,7 +25,7 @@ import time
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 from dynamem.protocol import (
     DEFAULT_LIMITS,
@@ -160,19 +160,20 @@ class PolicyClient(BasePolicy):
         return self._meta
 
     def _check_spec(self, spec: PolicySpec) -> None:
-        e = self._expect
+        e, keys = self._expect, self._keys
+        assert e is not None and keys is not None  # called by connect() with both set
         if (spec.action_dim, spec.chunk_len) != (e.action_dim, e.chunk_len):
-            raise SpecMismatch(f"server {self._keys.server_id} gives ({spec.chunk_len}, {spec.action_dim}) chunks; "
+            raise SpecMismatch(f"server {keys.server_id} gives ({spec.chunk_len}, {spec.action_dim}) chunks; "
                                f"this client expects ({e.chunk_len}, {e.action_dim})")
         missing = [k for k, s in spec.observation.items() if s.required and k not in e.observation]
         if missing:
-            raise SpecMismatch(f"server {self._keys.server_id} requires observation keys {missing} that this "
+            raise SpecMismatch(f"server {keys.server_id} requires observation keys {missing} that this "
                                "client does not send")
 
     @property
     def meta(self) -> Meta:
         if self._meta is None:
-            self.connect()
+            return self.connect()
         return self._meta
 
     @property
@@ -218,7 +219,7 @@ class PolicyClient(BasePolicy):
         self.episode_id, self.step, self._lost, self._ended = eid, 0, False, None
         return eid
 
-    def end(self) -> dict:
+    def end(self) -> dict[str, Any]:
         """End the current episode (frees the server-side session). Returns the server's episode summary."""
         if self.episode_id is None:
             return {}
@@ -253,12 +254,12 @@ class PolicyClient(BasePolicy):
                                          "batch_size": rep.batch_size, "server_id": self.server_id, **rep.info})
 
     # ---------------------------------------------------------------- openpi-client face
-    def infer(self, obs: Mapping[str, Any]) -> dict:
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         chunk = self.act(obs)
         return {"actions": chunk.actions, "server_timing": chunk.info.get("timing", {}),
                 "memory": chunk.info.get("memory", {})}
 
-    def reset(self, ctx: EpisodeContext | None = None, **begin_kwargs) -> None:
+    def reset(self, ctx: EpisodeContext | None = None, **begin_kwargs: Any) -> None:
         """openpi semantics: end the current episode (if any) and begin a new one."""
         if self.episode_id is not None:
             try:
@@ -267,12 +268,13 @@ class PolicyClient(BasePolicy):
                 pass
         self.begin(**begin_kwargs)
 
-    def get_server_metadata(self) -> dict:
-        return self.meta.to_wire()
+    def get_server_metadata(self) -> dict[str, Any]:
+        wire: dict[str, Any] = self.meta.to_wire()
+        return wire
 
     # ---------------------------------------------------------------- lifecycle
     def close(self, end_episode: bool = True) -> None:
-        """End the current episode (if any), undeclare the liveliness subscriber, close our Zenoh session."""
+        """End the current episode (if any); close the transport unless the caller gave it (``transport=``)."""
         if self._closed:
             return
         try:
@@ -284,11 +286,11 @@ class PolicyClient(BasePolicy):
         if self._own_transport:
             self._t.close()
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         return {"backbone": "remote", "server_id": self.server_id, "policy": self.config.policy}

@@ -181,7 +181,7 @@ class ZenohTransport:
                 sub.undeclare()
         self._subs.clear()
         if self._own:
-            self.session.close()
+            self.session.close()  # type: ignore[no-untyped-call]  # zenoh's stub leaves close() unannotated
 
 
 class InProcessServer(Protocol):

@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 from dynamem.client import ActionChunkBroker
 from dynamem.protocol import ActionChunk, BasePolicy, PolicySpec
-from serverprocs import make_client
 
 
 class Counting(BasePolicy):
@@ -48,22 +47,19 @@ def test_broker_respects_short_chunks_and_reset():
         ActionChunkBroker(inner, replan=0)
 
 
-def test_openpi_face_over_zenoh(builtin_server):
+def test_openpi_face_over_zenoh(builtin_server, client_factory):
     """An openpi-style loop: infer() without begin, reset() between episodes (end + begin)."""
-    c = make_client(builtin_server)
-    try:
-        obs = {"observation/state": np.ones(8, np.float32)}
-        out = c.infer(obs)
-        assert out["actions"].shape == (10, 7) and "total_ms" in out["server_timing"]
-        first = c.episode_id
-        c.reset()
-        assert c.episode_id != first
-        broker = ActionChunkBroker(c, replan=5)
-        broker.begin(task="t", seed=3)
-        for _ in range(6):
-            assert broker.infer(obs)["actions"].shape == (7,)
-        assert broker.queries == 2
-        assert broker.end()["steps"] == 2
-        assert c.get_server_metadata()["policy"] == builtin_server.name
-    finally:
-        c.close()
+    c = client_factory(builtin_server)
+    obs = {"observation/state": np.ones(8, np.float32)}
+    out = c.infer(obs)
+    assert out["actions"].shape == (10, 7) and "total_ms" in out["server_timing"]
+    first = c.episode_id
+    c.reset()
+    assert c.episode_id != first
+    broker = ActionChunkBroker(c, replan=5)
+    broker.begin(task="t", seed=3)
+    for _ in range(6):
+        assert broker.infer(obs)["actions"].shape == (7,)
+    assert broker.queries == 2
+    assert broker.end()["steps"] == 2
+    assert c.get_server_metadata()["policy"] == builtin_server.name
