@@ -32,7 +32,7 @@ from dynamem.server.launch import free_port
 
 KEYS = ServerKeys("zerr", "pol", "srv")
 KEY = KEYS.endpoint("act")
-TIMEOUT = 1.0  # the request's own timeout; rows that need Zenoh's timeout wait this long, no row is timed
+TIMEOUT = 0.5  # the request's own timeout; rows that need Zenoh's timeout wait this long, no row is timed
 
 
 @dataclass
@@ -69,7 +69,7 @@ def pair():
     ep = f"tcp/127.0.0.1:{free_port()}"
     server = open_session(ZenohOptions(mode="peer", listen=(ep,)))
     client = open_session(ZenohOptions(mode="client", connect=(ep,)))
-    t = ZenohTransport(client)
+    t = ZenohTransport(client, gone_grace_s=0.5)
     p = Pair(server, client, t, threading.Event(), [])
     yield p
     t.close()
