@@ -9,6 +9,7 @@ queue length, the session count, a liveliness sample), each with a deadline.
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -215,7 +216,7 @@ def test_one_episode_is_never_twice_in_a_batch(inproc_factory):
 
         def send(step):
             payload = packb(ActRequest("B", step, obs_for(10 + step)).to_wire())
-            replies[step] = unpackb(transport.request(b._keys, "act", payload, DEADLINE_S))
+            replies[step] = unpackb(transport.request(server.keys, "act", payload, DEADLINE_S))
 
         ts = [threading.Thread(target=send, args=(s,), daemon=True) for s in (0, 1)]
         for t in ts:
@@ -428,30 +429,29 @@ def test_sigterm_withdraws_the_token_and_answers_what_it_received(server_factory
             seen.append(str(s.kind).rsplit(".", 1)[-1])
         return bool(seen)
 
-    out: dict[str, tuple] = {}
+    out: dict[int, tuple] = {}
+    clients = [client_factory(sp, timeout_s=DEADLINE_S) for _ in range(2)]
 
-    def act(name: str, sleep_ms: float) -> None:
-        with client_factory(sp, timeout_s=DEADLINE_S) as c:
-            c.begin()
-            out[name] = c.act({**obs_for(3), "debug/sleep_ms": np.array(sleep_ms)}).actions.shape
+    def act(i: int) -> None:  # both requests are slow: whichever arrives second waits in the queue
+        out[i] = clients[i].act({**obs_for(3), "debug/sleep_ms": np.array(2000.0)}).actions.shape
 
     try:
         until(drain_watch, "the observer sees the server's token")
         assert seen == ["PUT"]
+        for c in clients:
+            c.begin()
+        threads = [threading.Thread(target=act, args=(i,), daemon=True) for i in range(2)]
+        for t in threads:
+            t.start()
         monitor = client_factory(sp)
-        slow = threading.Thread(target=act, args=("slow", 1500.0), daemon=True)
-        slow.start()
-        until(lambda: monitor.health().episodes == 1, "the slow client's episode exists")
-        queued = threading.Thread(target=act, args=("queued", 0.0), daemon=True)
-        queued.start()
         # workers=1, max_batch=1: one queued request means the other one is in the backbone
         until(lambda: monitor.health().queue_depth == 1, "one request in flight and one queued")
-        sp.send_signal(__import__("signal").SIGTERM)
+        sp.send_signal(signal.SIGTERM)
         until(lambda: drain_watch() and seen[-1] == "DELETE", "the token withdrawn")
-        slow.join(DEADLINE_S)
-        queued.join(DEADLINE_S)
+        for t in threads:
+            t.join(DEADLINE_S)
         assert sp.proc.wait(DEADLINE_S) == 0, sp.output()
-        assert out == {"slow": (10, 7), "queued": (10, 7)}
+        assert out == {0: (10, 7), 1: (10, 7)}
     finally:
         watch.undeclare()
         observer.close()
