@@ -21,13 +21,19 @@ def register(sub: Any) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from dynamem.protocol import DEFAULT_LIMITS, DynamemError, Meta, decode_message
+    import sys
+
+    from dynamem.protocol import DEFAULT_LIMITS, DynamemError, Meta, TransportUnavailable, decode_message
 
     from .transport import ZenohTransport
 
     opts = ZenohOptions(mode="client", connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
                         config_file=args.zenoh_config)
-    transport = ZenohTransport.open(opts, limits=DEFAULT_LIMITS)
+    try:
+        transport = ZenohTransport.open(opts, limits=DEFAULT_LIMITS)
+    except TransportUnavailable as exc:
+        print(f"dynamem info: {exc}; is `dynamem serve` (or a router) running there?", file=sys.stderr)
+        return 1
     try:
         servers = transport.discover(args.namespace, args.policy, args.timeout)
         if not servers:

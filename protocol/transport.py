@@ -36,6 +36,7 @@ watches the token for a short grace period before it answers "still there".)
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -191,6 +192,12 @@ def map_zenoh_errors(what: str, *, closed: Callable[[], bool] | None = None,
                              "re-discovers a live server") from None
         raise RequestTimeout(f"{what}: no reply ({exc}) while the server is still live") from None
     except zenoh.ZError as exc:
+        reason = _zenoh_reason(exc)
         if closed is not None and closed():
-            raise TransportClosed(f"{what}: the Zenoh session is closed ({exc})") from None
-        raise failure(f"{what}: {exc}") from None
+            raise TransportClosed(f"{what}: the Zenoh session is closed ({reason})") from None
+        raise failure(f"{what}: {reason}") from None
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's message without the Rust source locations it appends (`` at /root/.cargo/...rs:447.``)."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip().rstrip("!").strip() or type(exc).__name__

@@ -465,6 +465,17 @@ def test_info_lists_servers(builtin_server):
     assert '"backbone": "builtin"' in r.stdout
 
 
+def test_info_with_nothing_listening_says_so_in_one_line():
+    from dynamem.server.launch import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = subprocess.run([sys.executable, "-m", "dynamem.cli", "info", "--connect", ep],
+                       capture_output=True, text=True, check=False, timeout=60)
+    assert r.returncode == 1
+    assert r.stderr.count("\n") == 1 and ep in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert ".rs:" not in r.stderr
+
+
 def test_unknown_backbone_is_a_clear_error():
     r = subprocess.run([sys.executable, "-m", "dynamem.cli", "serve", "bulitin", "--listen",
                         "tcp/127.0.0.1:1"], capture_output=True, text=True, check=False, timeout=60)
