@@ -36,14 +36,9 @@ import time
 import uuid
 
 import numpy as np
+from dynamem.server.launch import free_port
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def make_obs(kb: int) -> dict:

@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import queue
-import socket
 import statistics
 import subprocess
 import sys
@@ -38,15 +37,10 @@ import time
 import uuid
 
 import numpy as np
+from dynamem.server.launch import free_port
 
 TARGETS = {"rss_growth_mb_per_100_client_procs": 10.0, "rss_growth_mb_per_10k_requests": 2.0,
            "rss_growth_mb_per_1k_episodes": 5.0}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def proc_status(pid: int) -> dict:

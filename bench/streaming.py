@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -38,11 +37,7 @@ import time
 import uuid
 from dataclasses import replace
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from dynamem.server.launch import free_port
 
 
 def run_subscriber(endpoint: str) -> None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dynamem.protocol import Limits
+from dynamem.protocol import Limits, TransportUnavailable
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
 
 from dynamem.config import ConfigError, check_keys, field_defaults, given, load_toml, merge_into
@@ -206,7 +206,10 @@ def run_serve(args) -> int:
         server = build_server(cfg)
     except ValueError as exc:
         raise SystemExit(f"dynamem serve: {exc}") from None
-    server.start()
+    try:
+        server.start()
+    except TransportUnavailable as exc:  # e.g. the port is taken, or the config file is refused by Zenoh
+        raise SystemExit(f"dynamem serve: {exc}") from None
     print(f"serving {server.meta.backbone!r} as policy {server.config.policy_name!r} on "
           f"{', '.join(server.config.zenoh.listen)} (key {server.keys.token})", flush=True)
     server.serve_forever()
@@ -232,7 +235,10 @@ def run_router(args) -> int:
     setup_logging("text")
     opts = ZenohOptions(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
                         connect=tuple(args.connect or ()), config_file=args.zenoh_config)
-    session = open_session(opts)
+    try:
+        session = open_session(opts)
+    except TransportUnavailable as exc:
+        raise SystemExit(f"dynamem router: {exc}") from None
     print(f"zenoh router on {', '.join(opts.listen)} (id {session.info.zid()})", flush=True)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

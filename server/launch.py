@@ -23,6 +23,8 @@ import tempfile
 import time
 import uuid
 import weakref
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Self
 
 from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message
@@ -52,11 +54,14 @@ class ServerProcess:
     ``port``/``namespace``/``name`` default to a free port, a fresh random namespace and the backbone name.
     ``client_config``: a Zenoh JSON5 file the readiness check's session loads (e.g. user/password when the
     server demands authentication). ``env``: extra environment variables for the server process.
+    ``log_path``: append the server's output to this file (kept) instead of a temporary one.
+    ``preexec_fn``: run in the child before exec (e.g. ask the kernel to stop it when its parent dies).
     """
 
     def __init__(self, backbone: str = "builtin", *extra: str, port: int | None = None,
                  namespace: str | None = None, name: str | None = None, env: dict[str, str] | None = None,
-                 client_config: str | None = None):
+                 client_config: str | None = None, log_path: str | Path | None = None,
+                 preexec_fn: Callable[[], None] | None = None):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
@@ -72,7 +77,8 @@ class ServerProcess:
         self.args = [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint,
                      "--namespace", self.namespace, "--name", self.name, *own_id, *extra]
         self._env = {**os.environ, **(env or {})}
-        self._log: str | None = None
+        self._log: str | None = str(log_path) if log_path is not None else None
+        self._preexec_fn = preexec_fn
         self.proc: subprocess.Popen[str] | None = None
         self.meta: Meta | None = None
 
@@ -81,12 +87,15 @@ class ServerProcess:
         """Spawn the process; with ``wait``, return only once it is ready (see :meth:`wait_ready`)."""
         if self.proc is not None:
             raise RuntimeError("this ServerProcess was already started")
-        fd, self._log = tempfile.mkstemp(prefix="dynamem-serve-", suffix=".log")
-        os.close(fd)
-        weakref.finalize(self, _unlink, self._log)
+        if self._log is None:
+            fd, self._log = tempfile.mkstemp(prefix="dynamem-serve-", suffix=".log")
+            os.close(fd)
+            weakref.finalize(self, _unlink, self._log)
+        else:
+            Path(self._log).parent.mkdir(parents=True, exist_ok=True)
         with open(self._log, "a") as out:  # O_APPEND: our reads never move the server's write position
             self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, text=True,
-                                         env=self._env)
+                                         env=self._env, preexec_fn=self._preexec_fn)  # noqa: PLW1509
         if wait:
             self.wait_ready(timeout_s)
         return self

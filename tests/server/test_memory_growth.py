@@ -9,13 +9,13 @@ and read its /proc/PID/status. bench/soak.py measures the same at scale.
 from __future__ import annotations
 
 import queue
-import socket
 import subprocess
 import sys
 import threading
 import uuid
 
 import pytest
+from dynamem.server.launch import free_port
 
 N_PROCS = 8
 # Locked memory and RSS growth allowed for N_PROCS client processes: the fixed server grows ~0.05 MB per client
@@ -44,15 +44,9 @@ print("ok")
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _serve(*extra: str) -> tuple[subprocess.Popen, str, str]:
     """A `dynamem serve builtin` process on a free loopback port, returned once it printed its start-up line."""
-    endpoint, namespace = f"tcp/127.0.0.1:{_free_port()}", f"g{uuid.uuid4().hex[:8]}"
+    endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", f"g{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen([sys.executable, "-m", "dynamem.cli", "serve", "builtin", "--listen", endpoint,
                              "--namespace", namespace, *extra], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)

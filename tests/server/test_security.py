@@ -20,7 +20,6 @@ import os
 import pickle
 import queue
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -40,17 +39,12 @@ from dynamem.protocol import (
     unpackb,
 )
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
+from dynamem.server.launch import free_port
 
 DEFAULT_PORT = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
 
 
 # ------------------------------------------------------------------ helpers: servers, sockets
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _netns_ok() -> bool:
     if not (shutil.which("unshare") and shutil.which("nsenter") and shutil.which("ip")):
         return False
@@ -246,7 +240,7 @@ def test_default_server_listens_on_loopback_only_and_announces_nothing():
 def test_host_addresses_are_not_listened_on():
     """A server on this machine's own network: none of its sockets is a wildcard or one of the host's
     addresses (so it cannot be reached from outside this host)."""
-    port = _free_port()
+    port = free_port()
     sp = Served("--listen", f"tcp/127.0.0.1:{port}")
     try:
         socks = sockets_of(sp.proc.pid)
@@ -260,7 +254,7 @@ def test_host_addresses_are_not_listened_on():
 # ------------------------------------------------------------------ --allow-remote and the warnings
 @pytest.mark.parametrize("host", ["0.0.0.0", "[::]"])
 def test_all_interfaces_listen_needs_allow_remote(host):
-    sp = Served("--listen", f"tcp/{host}:{_free_port()}", netns=NETNS, expect_start=False)
+    sp = Served("--listen", f"tcp/{host}:{free_port()}", netns=NETNS, expect_start=False)
     try:
         rc = sp.wait_exit(60)
     finally:
@@ -321,7 +315,7 @@ def _client(endpoint: str, namespace: str):
 
 
 def test_max_sessions_refuses_with_a_typed_error():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     sp = Served("--listen", endpoint, "--max-sessions", "2")
     obs = {"observation/state": np.zeros(8, np.float32)}
     clients = []
@@ -346,7 +340,7 @@ def test_max_sessions_refuses_with_a_typed_error():
 def test_decoding_limits_hold_through_a_live_server():
     from dynamem.client import discover_servers
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     sp = Served("--listen", endpoint)
     z = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
     try:
