@@ -17,6 +17,7 @@ _VERBS = (
     ("dynamem.memory.cli", False),
     ("dynamem.sim_eval.cli", False),
     ("dynamem.sim_eval.eval_cli", False),
+    ("dynamem.memvla.cli", False),
 )
 
 

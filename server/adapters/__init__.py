@@ -23,6 +23,7 @@ _LAZY: dict[str, str] = {
     "builtin": "dynamem.server.adapters.builtin",
     "noop": "dynamem.server.adapters.builtin",
     "mlp": "dynamem.server.adapters.torch_mlp",
+    "memvla": "dynamem.server.adapters.memvla",
     "scripted": "dynamem.sim_eval.backbones:make_scripted",
     "scripted-memoryless": "dynamem.sim_eval.backbones:make_scripted_memoryless",
     "replay": "dynamem.sim_eval.backbones:make_replay",

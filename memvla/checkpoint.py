@@ -1,0 +1,90 @@
+"""memvla checkpoints: one ``.safetensors`` file (no pickle), the network config as JSON in its metadata.
+
+    metadata: format = "memvla/1", config = MemVLAConfig JSON, plus free-form string entries (training run info)
+    tensors:  the network's state dict (weights and the data-normalisation buffers), float32
+
+:func:`load_checkpoint` builds the network from the config and refuses a file whose tensors do not match it,
+naming the tensor and both shapes (or the missing and unexpected names). Writes are atomic (temp file + rename).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from .model import MemVLAConfig, MemVLANet
+
+__all__ = ["CHECKPOINT_FORMAT", "CheckpointError", "load_checkpoint", "save_checkpoint"]
+
+CHECKPOINT_FORMAT = "memvla/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be loaded; the message says which tensor or entry is wrong."""
+
+
+def _need_safetensors():
+    try:
+        import safetensors.torch as st
+    except ImportError as exc:
+        raise ImportError("memvla checkpoints need safetensors: pip install 'dynamem[torch]'") from exc
+    return st
+
+
+def save_checkpoint(path: str | Path, net: MemVLANet, meta: dict[str, str] | None = None) -> None:
+    st = _need_safetensors()
+    path = Path(path)
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in net.state_dict().items()}
+    md = {str(k): str(v) for k, v in (meta or {}).items()}
+    md.update({"format": CHECKPOINT_FORMAT, "config": net.cfg.to_json()})
+    tmp = path.with_name(path.name + ".tmp")
+    st.save_file(tensors, str(tmp), metadata=md)
+    os.replace(tmp, path)
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    from safetensors import safe_open
+
+    _need_safetensors()
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the library raises its own error types for a bad header
+        raise CheckpointError(f"{path} is not a safetensors file ({exc})") from None
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> MemVLANet:
+    """-> the network in eval mode. Raises :class:`CheckpointError` for a file that does not fit its config."""
+    st = _need_safetensors()
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"memvla checkpoint {path} does not exist (train one with `dynamem train`)")
+    md = read_metadata(path)
+    if md.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a memvla checkpoint (metadata format {md.get('format')!r}, "
+                              f"expected {CHECKPOINT_FORMAT!r})")
+    try:
+        cfg = MemVLAConfig.from_json(md["config"])
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad or missing network config in the metadata ({exc})") from None
+    net = MemVLANet(cfg)
+    tensors = st.load_file(str(path))
+    want = net.state_dict()
+    missing = sorted(set(want) - set(tensors))
+    unexpected = sorted(set(tensors) - set(want))
+    if missing or unexpected:
+        raise CheckpointError(f"{path} does not match its memvla config: missing tensors {missing[:5]}"
+                              f"{' ...' if len(missing) > 5 else ''}, unexpected tensors {unexpected[:5]}"
+                              f"{' ...' if len(unexpected) > 5 else ''}")
+    for k, v in want.items():
+        if tuple(tensors[k].shape) != tuple(v.shape):
+            raise CheckpointError(f"{path}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the config "
+                                  f"needs {tuple(v.shape)}")
+        if tensors[k].dtype != torch.float32:
+            raise CheckpointError(f"{path}: tensor {k!r} is {tensors[k].dtype}, expected float32")
+    net.load_state_dict(tensors, strict=True)
+    return net.to(device).eval()

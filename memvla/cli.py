@@ -1,0 +1,65 @@
+"""``dynamem train``: train the memvla policy from demos and their offline memory caches.
+
+    dynamem collect PutBackBlock --episodes 50 -o pbb.h5
+    dynamem memory cache pbb.h5 -o pbb.cache.h5
+    dynamem train --demos pbb.h5 --cache pbb.cache.h5 --out runs/memvla-mem --arm memory --steps 2000
+    dynamem serve memvla --arg checkpoint=runs/memvla-mem/model.safetensors --memory dynamem
+
+Several tasks: repeat ``--demos``/``--cache`` in the same order (one multi-task model). Running the same command
+again resumes from the last checkpoint in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train the memvla memory policy (demos + offline memory cache)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--demos", action="append", required=True, help="demo file from `dynamem collect` (repeat)")
+    p.add_argument("--cache", action="append", required=True,
+                   help="its cache from `dynamem memory cache` (repeat, same order as --demos)")
+    p.add_argument("--out", required=True, help="run folder: model.safetensors, train_state, loss.jsonl/png")
+    p.add_argument("--arm", choices=("memory", "control"), default="memory",
+                   help="memory: read the bank; control: the same run with memory zeroed throughout")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dim", type=int, default=128, help="network width")
+    p.add_argument("--chunk-len", type=int, default=10, help="actions per chunk H")
+    p.add_argument("--history-dropout", type=float, default=0.0, help="P(a sample's memory is zeroed)")
+    p.add_argument("--slot-dropout", type=float, default=0.0, help="P(each valid memory slot is masked)")
+    p.add_argument("--upweight", type=float, default=1.0, help="loss weight of steps marked by --upweight-key")
+    p.add_argument("--upweight-key", default="memory_critical",
+                   help="per-demo (T,) bool dataset marking memory-critical steps")
+    p.add_argument("--aux-progress", type=float, default=0.0, help="weight of the progress-bin loss")
+    p.add_argument("--aux-past", type=float, default=0.0, help="weight of the past-action (PTP) loss")
+    p.add_argument("--progress-bins", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from .train import TrainConfig, train
+
+    try:
+        cfg = TrainConfig(demos=tuple(args.demos), caches=tuple(args.cache), out=args.out, arm=args.arm,
+                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=args.warmup,
+                          seed=args.seed, dim=args.dim, chunk_len=args.chunk_len,
+                          history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
+                          upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
+                          aux_past=args.aux_past, progress_bins=args.progress_bins,
+                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
+                          progress=not args.no_progress)
+        train(cfg)
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f"dynamem train: {exc}", file=sys.stderr)
+        return 2
+    return 0

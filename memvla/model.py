@@ -1,0 +1,272 @@
+"""The memvla policy network: a small multi-task torch policy that reads its DynaMem bank.
+
+Per control step it sees the agent-view image (uint8 HWC), the proprio ``observation/state`` and the ``prompt``,
+and the bank as the middleware hands a ``latents`` backbone: ``memory/latents`` (S, 16, H/8, W/8),
+``memory/mask`` (S,) and, for the multi-bank, ``memory/times`` (S,). It returns an (H, 7) action chunk.
+
+Architecture::
+
+    image   -> 4 strided convs -> 4x4 avg pool -> linear ─┐
+    state   -> normalise -> linear                         ├─ sum -> LayerNorm -> 2 residual MLP blocks -> h
+    prompt  -> vocabulary id -> embedding ─────────────────┘
+    bank    -> per-slot conv encoder + slot-position (+ time) embedding -> 1 masked self-attention block -> M
+    r       =  masked cross-attention(query = W h, keys/values = M)            (memory readout)
+    h'      =  h + tanh(gate) * W_o r   where some slot is valid,   h' = h   where none is
+    actions =  MLP(h') -> (H, 7), de-normalised with the training set's statistics
+
+The memory path is exactly inert until trained: ``gate`` starts at zero, so ``tanh(gate) * x == 0`` and
+``h' == h`` bit for bit (``W_o`` is a normal init so that the gate receives gradient). Masked slots are excluded
+from both attentions with -inf scores, and a bank with no valid slot (empty, or zeroed by the middleware) skips
+the memory path through ``torch.where``: an all-masked bank gives the memory-free output exactly, with no NaN.
+
+Output: chunked regression (L1 on normalised actions, one forward pass) rather than flow matching: one pass is
+the cheapest on a 2-core CPU, it is deterministic without a noise seed (served == in-process bit for bit by
+construction), and the scripted-expert demonstrations are unimodal given the history that memory supplies.
+
+Auxiliary heads on the readout ``r`` (the memory path only, so they train the memory encoder even while the gate
+is near zero): ``progress`` (task-progress bins, stage-completion ratio, cross-entropy) and ``past`` (the H
+actions before the current step, Past-Token Prediction, L1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["MemVLAConfig", "MemVLANet", "prepare_batch"]
+
+IMAGE_KEY = "observation/image"
+STATE_KEY = "observation/state"
+PROMPT_KEY = "prompt"
+
+
+@dataclass(frozen=True)
+class MemVLAConfig:
+    """Everything that fixes the network's tensors (stored in the checkpoint's metadata as JSON).
+
+    ``prompts``: the prompt vocabulary (one learned embedding each; an unknown prompt is refused);
+    ``state_dim``/``action_dim``/``chunk_len``; ``dim``: width; ``max_slots``: most memory slots read;
+    ``entry_channels``: latent channels per slot (16 for the DynaMem encoders); ``heads``: attention heads;
+    ``progress_bins``: classes of the progress head; ``use_times``: add a time embedding when the read has
+    ``memory/times`` (the multi-bank)."""
+
+    prompts: tuple[str, ...] = ()
+    state_dim: int = 8
+    action_dim: int = 7
+    chunk_len: int = 10
+    dim: int = 128
+    max_slots: int = 96
+    entry_channels: int = 16
+    heads: int = 4
+    progress_bins: int = 10
+    use_times: bool = True
+
+    def __post_init__(self):
+        if self.dim % self.heads:
+            raise ValueError(f"dim {self.dim} must be a multiple of heads {self.heads}")
+        if len(set(self.prompts)) != len(self.prompts):
+            raise ValueError("prompts must be distinct")
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["prompts"] = list(self.prompts)
+        return json.dumps(d, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> MemVLAConfig:
+        d = json.loads(text)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"memvla config: unknown key(s) {unknown}; known: {sorted(known)}")
+        d["prompts"] = tuple(d.get("prompts", ()))
+        return cls(**d)
+
+
+def _conv(cin: int, cout: int, k: int = 3, s: int = 2) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, s, k // 2), nn.GroupNorm(8, cout), nn.GELU())
+
+
+class _Block(nn.Module):
+    def __init__(self, d: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(d)
+        self.fc1, self.fc2 = nn.Linear(d, 4 * d), nn.Linear(4 * d, d)
+
+    def forward(self, x):
+        return x + self.fc2(F.gelu(self.fc1(self.norm(x))))
+
+
+class _Attention(nn.Module):
+    """Plain multi-head attention with a key mask (explicit ops: the same kernels in training and serving)."""
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.h = heads
+        self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
+
+    def forward(self, xq, xkv, key_mask):
+        B, Lq, D = xq.shape
+        Lk, hd = xkv.shape[1], D // self.h
+        q = self.q(xq).view(B, Lq, self.h, hd).transpose(1, 2)
+        k = self.k(xkv).view(B, Lk, self.h, hd).transpose(1, 2)
+        v = self.v(xkv).view(B, Lk, self.h, hd).transpose(1, 2)
+        s = (q @ k.transpose(-1, -2)) / math.sqrt(hd)
+        s = s.masked_fill(~key_mask[:, None, None, :], float("-inf"))
+        y = torch.softmax(s, dim=-1) @ v
+        return self.o(y.transpose(1, 2).reshape(B, Lq, D))
+
+
+class MemVLANet(nn.Module):
+    def __init__(self, cfg: MemVLAConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.img = nn.Sequential(_conv(3, 32, 5), _conv(32, 64), _conv(64, 64), _conv(64, 64),
+                                 nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(64 * 16, d))
+        self.state_in = nn.Linear(cfg.state_dim, d)
+        self.prompt_emb = nn.Embedding(max(1, len(cfg.prompts)), d)
+        self.trunk_norm = nn.LayerNorm(d)
+        self.trunk = nn.Sequential(_Block(d), _Block(d))
+        # memory path
+        self.mem_enc = nn.Sequential(_conv(cfg.entry_channels, 64, 3, 1), _conv(64, 64), nn.AdaptiveAvgPool2d(2),
+                                     nn.Flatten(), nn.Linear(64 * 4, d))
+        self.slot_pos = nn.Parameter(torch.randn(cfg.max_slots, d) * 0.02)
+        self.time_in = nn.Linear(16, d)
+        self.mem_norm1, self.mem_norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.mem_self = _Attention(d, cfg.heads)
+        self.mem_mlp = _Block(d)
+        self.read_norm = nn.LayerNorm(d)
+        self.read_attn = _Attention(d, cfg.heads)
+        self.read_out = nn.Linear(d, d)
+        self.gate = nn.Parameter(torch.zeros(d))
+        # heads
+        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(),
+                                  nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
+        self.progress_head = nn.Linear(d, cfg.progress_bins)
+        self.past_head = nn.Linear(d, cfg.chunk_len * cfg.action_dim)
+        # data statistics (set by training, saved with the weights)
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+
+    # ------------------------------------------------------------------ parts
+    def trunk_features(self, image: torch.Tensor, state: torch.Tensor, prompt: torch.Tensor) -> torch.Tensor:
+        """image (B, H, W, 3) uint8, state (B, Ds) float32, prompt (B,) int64 -> h (B, D)."""
+        x = image.permute(0, 3, 1, 2).float() / 255.0
+        s = (state - self.state_mean) / self.state_std
+        h = self.img(x) + self.state_in(s) + self.prompt_emb(prompt)
+        return self.trunk(self.trunk_norm(h))
+
+    def memory_readout(self, h: torch.Tensor, latents: torch.Tensor, mask: torch.Tensor,
+                       times: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (readout r (B, D), any_valid (B,) bool). Rows without a valid slot give r computed over slot 0
+        (finite, never used for actions: the caller selects h for them)."""
+        B, S = mask.shape
+        if S > self.cfg.max_slots:
+            raise ValueError(f"the bank has {S} slots; this model reads at most {self.cfg.max_slots}")
+        any_valid = mask.any(dim=1)
+        safe = mask.clone()
+        safe[:, 0] |= ~any_valid
+        m = self.mem_enc(latents.reshape(B * S, *latents.shape[2:]).float()).view(B, S, -1)
+        m = m + self.slot_pos[:S][None]
+        if times is not None and self.cfg.use_times:
+            m = m + self.time_in(_time_features(times))
+        m = m + self.mem_self(self.mem_norm1(m), self.mem_norm1(m), safe)
+        m = self.mem_mlp(m)
+        r = self.read_attn(self.read_norm(h)[:, None, :], self.mem_norm2(m), safe)[:, 0]
+        return r, any_valid
+
+    def forward(self, image, state, prompt, latents=None, mask=None, times=None) -> dict[str, torch.Tensor]:
+        """-> {"actions" (B, H, A) de-normalised, "actions_norm", and with memory "progress_logits", "past"}.
+
+        ``latents=None``: the model with its memory path removed."""
+        cfg = self.cfg
+        h = self.trunk_features(image, state, prompt)
+        out: dict[str, torch.Tensor] = {}
+        if latents is not None:
+            r, any_valid = self.memory_readout(h, latents, mask, times)
+            delta = torch.tanh(self.gate) * self.read_out(r)
+            h = torch.where(any_valid[:, None], h + delta, h)
+            out["progress_logits"] = self.progress_head(r)
+            out["past"] = self.past_head(r).view(-1, cfg.chunk_len, cfg.action_dim)
+            out["memory_valid"] = any_valid
+        a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+        out["actions_norm"] = a
+        out["actions"] = a * self.action_std + self.action_mean
+        return out
+
+    def reset_memory_gate(self) -> None:
+        """Make the memory path inert again (the untrained state): gate = 0."""
+        with torch.no_grad():
+            self.gate.zero_()
+
+
+def _time_features(times: torch.Tensor) -> torch.Tensor:
+    """(B, S) control steps -> (B, S, 16) sinusoids over periods 2..~2000 steps."""
+    freqs = torch.exp(-torch.arange(8, dtype=torch.float32, device=times.device) * math.log(1000.0) / 7) * math.pi
+    ang = times.float()[..., None] * freqs
+    return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
+
+
+@dataclass
+class Batch:
+    image: torch.Tensor
+    state: torch.Tensor
+    prompt: torch.Tensor
+    latents: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
+    times: torch.Tensor | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def prepare_batch(obs: list[dict], cfg: MemVLAConfig, use_memory: bool = True) -> Batch:
+    """Observation dicts (as served; as built for training) -> tensors. The one place both paths share.
+
+    Raises ``ValueError`` with what to fix for a missing key, an unknown prompt or mismatched shapes."""
+    vocab = {p: i for i, p in enumerate(cfg.prompts)}
+    imgs, states, prompts = [], [], []
+    for o in obs:
+        for k in (IMAGE_KEY, STATE_KEY, PROMPT_KEY):
+            if k not in o:
+                raise ValueError(f"memvla needs observation key {k!r}; got {sorted(o)}")
+        p = o[PROMPT_KEY]
+        if p not in vocab:
+            raise ValueError(f"memvla was trained on prompts {list(cfg.prompts)}; got {p!r}")
+        img, st = o[IMAGE_KEY], np.asarray(o[STATE_KEY], np.float32)
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"{IMAGE_KEY!r} must be (H, W, 3) uint8")
+        if st.shape != (cfg.state_dim,):
+            raise ValueError(f"{STATE_KEY!r} must be ({cfg.state_dim},), got {st.shape}")
+        imgs.append(img)
+        states.append(st)
+        prompts.append(vocab[p])
+    if len({i.shape for i in imgs}) > 1:
+        raise ValueError(f"images in one batch differ in size: {sorted({i.shape for i in imgs})}")
+    b = Batch(torch.from_numpy(np.stack(imgs)), torch.from_numpy(np.stack(states)),
+              torch.tensor(prompts, dtype=torch.int64))
+    if not use_memory:
+        return b
+    if not all("memory/latents" in o and "memory/mask" in o for o in obs):
+        raise ValueError("memvla reads memory: serve it with --memory (e.g. --memory dynamem); the observation "
+                         "has no memory/latents and memory/mask")
+    lat = [np.asarray(o["memory/latents"], np.float32) for o in obs]
+    if len({a.shape for a in lat}) > 1:
+        raise ValueError(f"memory/latents in one batch differ in shape: {sorted({a.shape for a in lat})}")
+    if lat[0].ndim != 4 or lat[0].shape[1] != cfg.entry_channels:
+        raise ValueError(f"memory/latents must be (S, {cfg.entry_channels}, h, w), got {lat[0].shape}")
+    b.latents = torch.from_numpy(np.stack(lat))
+    b.mask = torch.from_numpy(np.stack([np.asarray(o["memory/mask"], bool) for o in obs]))
+    if b.mask.shape != b.latents.shape[:2]:
+        raise ValueError(f"memory/mask {tuple(b.mask.shape[1:])} does not match memory/latents slots "
+                         f"{tuple(b.latents.shape[1:2])}")
+    if all("memory/times" in o for o in obs):
+        b.times = torch.from_numpy(np.stack([np.asarray(o["memory/times"], np.float32) for o in obs]))
+    return b

@@ -1,0 +1,379 @@
+"""Training memvla from scripted-expert demonstrations and the offline DynaMem cache (``dynamem train``).
+
+Inputs: demo files as ``dynamem collect`` writes them, and for each the cache ``dynamem memory cache`` built from
+it. Every training sample at step t pairs the observation of step t (image, state, prompt) with exactly the memory
+the policy reads online at step t: the cached writes replayed through the bank's own read
+(:func:`dynamem.memory.reads.episode_reads`, which checks the replay against the cached state byte for byte) and
+turned into observation keys by the same function the served path's keys follow
+(:func:`dynamem.memory.reads.latents_obs`). Targets: the next H actions (the last one repeated past the end).
+
+Arms: ``memory`` (the bank as read online) and ``control`` (the same network, data and steps with memory zeroed
+at every step: all-zero latents, all-False mask, as the middleware's zeroing switch gives).
+Options that make memory necessary in the loss: ``history_dropout`` (probability a sample's memory is zeroed),
+``slot_dropout`` (probability each valid slot is masked), ``upweight``/``upweight_key`` (loss weight for steps a
+demo marks in a (T,) bool dataset of that name, e.g. where a memoryless expert would act differently),
+``aux_progress`` (progress-bin cross-entropy from the memory readout), ``aux_past`` (Past-Token Prediction: the
+H previous actions from the memory readout).
+
+Outputs in ``out``: ``model.safetensors`` (the checkpoint the server loads), ``train_state.safetensors``
+(optimizer, sampler RNG, step: resumable, written every ``checkpoint_every`` steps and at the end, atomically),
+``loss.jsonl`` (one JSON object per logged step), ``loss.png`` (loss curves), ``run.json`` (the config).
+Resuming with the same config continues bit for bit where the last checkpoint left off.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TrainConfig", "TrainData", "load_training_data", "train"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    demos: tuple[str, ...]
+    caches: tuple[str, ...]
+    out: str
+    arm: str = "memory"
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    seed: int = 0
+    dim: int = 128
+    chunk_len: int = 10
+    history_dropout: float = 0.0
+    slot_dropout: float = 0.0
+    upweight: float = 1.0
+    upweight_key: str = "memory_critical"
+    aux_progress: float = 0.0
+    aux_past: float = 0.0
+    progress_bins: int = 10
+    checkpoint_every: int = 500
+    log_every: int = 10
+    threads: int = 0
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.arm not in ("memory", "control"):
+            raise ValueError(f"arm must be 'memory' or 'control', got {self.arm!r}")
+        if len(self.demos) != len(self.caches) or not self.demos:
+            raise ValueError(f"give one cache per demo file: {len(self.demos)} demo file(s), "
+                             f"{len(self.caches)} cache(s)")
+        for name in ("history_dropout", "slot_dropout"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
+            raise ValueError("steps, batch_size, checkpoint_every and log_every must be >= 1")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["demos"], d["caches"] = list(self.demos), list(self.caches)
+        return d
+
+    def resume_key(self) -> dict:
+        """What must match for a resume (everything but the run length, logging and display)."""
+        d = self.to_dict()
+        for k in ("steps", "progress", "log_every", "checkpoint_every", "threads"):
+            d.pop(k)
+        return d
+
+
+@dataclass
+class Episode:
+    name: str
+    prompt: str
+    frames: np.ndarray        # (T, H, W, 3) uint8
+    states: np.ndarray        # (T, Ds) float32
+    actions: np.ndarray       # (T, A) float32
+    stage_before: np.ndarray  # (T,) stages completed before the action of step t
+    n_stages: int
+    weight: np.ndarray        # (T,) float32
+    reads: object             # dynamem.memory.reads.EpisodeReads
+
+
+@dataclass
+class TrainData:
+    episodes: list[Episode]
+    prompts: tuple[str, ...]
+    slots: int
+    multi: bool
+    index: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (N, 2) (episode, step)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_critical", upweight: float = 1.0
+                       ) -> TrainData:
+    """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos."""
+    import h5py
+    from dynamem.memory.cache import config_from_cache, read_cache
+    from dynamem.memory.reads import episode_reads
+    from dynamem.sim_eval.demos import DemoReader
+
+    episodes: list[Episode] = []
+    slots, multi = None, None
+    for dpath, cpath in zip(demo_paths, cache_paths):
+        attrs, caches = read_cache(str(cpath))
+        mem_cfg = config_from_cache(attrs)
+        by_name = {c.name: c for c in caches}
+        with DemoReader(dpath) as reader, h5py.File(dpath, "r") as raw:
+            if not len(reader):
+                raise ValueError(f"{dpath} has no complete demos")
+            for demo in reader:
+                cache = by_name.get(demo.name)
+                if cache is None:
+                    raise ValueError(f"{cpath} has no episode {demo.name!r} of {dpath}; build the cache from that "
+                                     f"file: dynamem memory cache {dpath} -o {cpath}")
+                states = np.asarray(demo.obs["observation/state"], np.float32)
+                if len(cache.anchor) != len(demo) or not np.array_equal(cache.proprio, states):
+                    raise ValueError(f"{cpath}:{demo.name} was built from another recording than {dpath}:"
+                                     f"{demo.name} (lengths {len(cache.anchor)} vs {len(demo)} or different "
+                                     "proprio); rebuild the cache")
+                reads = episode_reads(cache, mem_cfg)
+                if slots is None:
+                    slots, multi = reads.slots, reads.multi
+                elif (reads.slots, reads.multi) != (slots, multi):
+                    raise ValueError(f"{cpath}: bank with {reads.slots} slots (multi={reads.multi}); earlier caches "
+                                     f"have {slots} (multi={multi}); train on caches of one memory config")
+                stage = np.asarray(demo.stage, np.int64)
+                before = np.concatenate([[0], stage[:-1]]) if len(stage) else stage
+                w = np.ones(len(demo), np.float32)
+                g = raw["data"][demo.name]
+                if upweight != 1.0 and upweight_key in g:
+                    crit = np.asarray(g[upweight_key][()], bool).reshape(-1)
+                    if crit.shape != (len(demo),):
+                        raise ValueError(f"{dpath}:{demo.name}/{upweight_key} is {crit.shape}, need ({len(demo)},)")
+                    w[crit] = float(upweight)
+                episodes.append(Episode(
+                    name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
+                    frames=np.asarray(demo.obs["observation/image"]), states=states,
+                    actions=np.asarray(demo.actions, np.float32), stage_before=before,
+                    n_stages=max(1, len(demo.stage_names)), weight=w, reads=reads))
+    prompts = tuple(sorted({e.prompt for e in episodes}))
+    index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)
+    return TrainData(episodes, prompts, int(slots), bool(multi), index)
+
+
+def _targets(ep: Episode, t: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    T = len(ep.actions)
+    fut = ep.actions[np.minimum(np.arange(t, t + H), T - 1)]
+    past = np.zeros((H, ep.actions.shape[1]), np.float32)
+    lo = max(0, t - H)
+    if t > 0:
+        past[H - (t - lo):] = ep.actions[lo:t]
+    return fut, past
+
+
+def sample_obs(ep: Episode, t: int, zeroed: bool) -> dict:
+    """The observation of step t as the served policy sees it behind DynaMem (memory keys included)."""
+    o = {"observation/image": ep.frames[t], "observation/state": ep.states[t], "prompt": ep.prompt}
+    o.update(ep.reads.obs_at(t, zeroed=zeroed))
+    return o
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def _save_state(path: Path, opt, gen, step: int, cfg: TrainConfig) -> None:
+    import safetensors.torch as st
+    import torch
+
+    sd = opt.state_dict()
+    tensors = {"rng/torch": gen.get_state().clone()}
+    scalars = {}
+    for idx, s in sd["state"].items():
+        for k, v in s.items():
+            if torch.is_tensor(v):
+                tensors[f"opt/{idx}/{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{idx}/{k}"] = v
+    md = {"step": str(step), "param_groups": json.dumps(sd["param_groups"]), "scalars": json.dumps(scalars),
+          "train_config": json.dumps(cfg.resume_key(), sort_keys=True)}
+    tmp = path.with_name(path.name + ".tmp")
+    st.save_file(tensors, str(tmp), metadata=md)
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path, opt, gen, cfg: TrainConfig) -> int:
+    import safetensors.torch as st
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        md = dict(f.metadata() or {})
+    if json.loads(md["train_config"]) != cfg.resume_key():
+        raise ValueError(f"{path} was written by a run with another config; resume with the same options or "
+                         "train into a new --out")
+    tensors = st.load_file(str(path))
+    gen.set_state(tensors.pop("rng/torch"))
+    state: dict = {}
+    for k, v in tensors.items():
+        _, idx, name = k.split("/", 2)
+        state.setdefault(int(idx), {})[name] = v
+    for k, v in json.loads(md["scalars"]).items():
+        idx, name = k.split("/", 1)
+        state.setdefault(int(idx), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(md["param_groups"])})
+    return int(md["step"])
+
+
+def _write_jsonl(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    os.replace(tmp, path)
+
+
+def plot_losses(jsonl: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in ("loss", "action", "progress", "past"):
+        pts = [(r["step"], r[key]) for r in rows if r.get(key) is not None]
+        if pts:
+            ax.plot(*zip(*pts), label=key)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(f"memvla training ({jsonl.parent.name})")
+    fig.tight_layout()
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
+    """Run (or resume) one training run; -> summary dict (steps, final loss, wall time, paths)."""
+    import torch
+    from torch.nn import functional as F
+    from tqdm import tqdm
+
+    from .checkpoint import save_checkpoint
+    from .model import MemVLAConfig, MemVLANet, prepare_batch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if data is None:
+        data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight)
+    ep0 = data.episodes[0]
+    mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
+                        chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
+                        entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins)
+    torch.manual_seed(cfg.seed)
+    net = MemVLANet(mcfg)
+    all_states = np.concatenate([e.states for e in data.episodes])
+    all_actions = np.concatenate([e.actions for e in data.episodes])
+    with torch.no_grad():
+        net.state_mean.copy_(torch.from_numpy(all_states.mean(0)))
+        net.state_std.copy_(torch.from_numpy(np.maximum(all_states.std(0), 1e-3)))
+        net.action_mean.copy_(torch.from_numpy(all_actions.mean(0)))
+        net.action_std.copy_(torch.from_numpy(np.maximum(all_actions.std(0), 1e-3)))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    weights = torch.from_numpy(np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64))
+    model_path, state_path, log_path = out / "model.safetensors", out / "train_state.safetensors", out / "loss.jsonl"
+    start = 0
+    rows: list[dict] = []
+    if state_path.exists() and model_path.exists():
+        from .checkpoint import load_checkpoint
+
+        net.load_state_dict(load_checkpoint(model_path).state_dict())
+        start = _load_state(state_path, opt, gen, cfg)
+        if log_path.exists():
+            rows = [r for r in (json.loads(x) for x in log_path.read_text().splitlines() if x.strip()) if r["step"] < start]
+        log(f"resuming {out} at step {start}")
+    (out / "run.json").write_text(json.dumps({"train": cfg.to_dict(), "model": json.loads(mcfg.to_json()),
+                                              "samples": len(data), "episodes": len(data.episodes)}, indent=1))
+    meta = {"arm": cfg.arm, "train_config": json.dumps(cfg.to_dict(), sort_keys=True)}
+    H = cfg.chunk_len
+    net.train()
+    last: dict = {}
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not cfg.progress,
+               desc=f"memvla[{cfg.arm}]", unit="step")
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = _lr(cfg, step)
+        pick = torch.multinomial(weights, cfg.batch_size, replacement=True, generator=gen).numpy()
+        drop_all = (torch.rand(cfg.batch_size, generator=gen) < cfg.history_dropout).numpy()
+        obs, fut, past, prog, w = [], [], [], [], []
+        for b, j in enumerate(pick):
+            i, t = (int(x) for x in data.index[j])
+            ep = data.episodes[i]
+            obs.append(sample_obs(ep, t, zeroed=cfg.arm == "control" or bool(drop_all[b])))
+            f_, p_ = _targets(ep, t, H)
+            fut.append(f_)
+            past.append(p_)
+            r = ep.stage_before[t] / ep.n_stages
+            prog.append(min(int(r * cfg.progress_bins), cfg.progress_bins - 1))
+            w.append(ep.weight[t])
+        batch = prepare_batch(obs, mcfg)
+        if cfg.slot_dropout > 0:
+            keep = torch.rand(batch.mask.shape, generator=gen) >= cfg.slot_dropout
+            batch.mask = batch.mask & keep
+        o = net(batch.image, batch.state, batch.prompt, batch.latents, batch.mask, batch.times)
+        a_mean, a_std = net.action_mean, net.action_std
+        fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std
+        wt = torch.tensor(w, dtype=torch.float32)
+        l_act = ((o["actions_norm"] - fut_n).abs().mean(dim=(1, 2)) * wt).sum() / wt.sum()
+        loss = l_act
+        valid = o["memory_valid"]
+        l_prog = l_past = None
+        if cfg.aux_progress > 0 and bool(valid.any()):
+            l_prog = F.cross_entropy(o["progress_logits"][valid], torch.tensor(prog)[valid])
+            loss = loss + cfg.aux_progress * l_prog
+        if cfg.aux_past > 0 and bool(valid.any()):
+            past_n = (torch.from_numpy(np.stack(past)) - a_mean) / a_std
+            l_past = (o["past"][valid] - past_n[valid]).abs().mean()
+            loss = loss + cfg.aux_past * l_past
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        last = {"step": step, "loss": loss.item(), "action": l_act.item(),
+                "progress": None if l_prog is None else l_prog.item(),
+                "past": None if l_past is None else l_past.item(), "lr": opt.param_groups[0]["lr"],
+                "gate": torch.tanh(net.gate.detach()).abs().mean().item(), "wall_s": time.perf_counter() - t0}
+        if step % cfg.log_every == 0 or step == cfg.steps - 1:
+            rows.append(last)
+            bar.set_postfix(loss=f"{last['loss']:.4f}")
+        if (step + 1) % cfg.checkpoint_every == 0 or step == cfg.steps - 1:
+            net.eval()
+            save_checkpoint(model_path, net, {**meta, "step": str(step + 1)})
+            _save_state(state_path, opt, gen, step + 1, cfg)
+            _write_jsonl(log_path, rows)
+            net.train()
+    bar.close()
+    if not log_path.exists():
+        _write_jsonl(log_path, rows)
+    if rows:
+        plot_losses(log_path, out / "loss.png")
+    summary = {"out": str(out), "model": str(model_path), "steps": cfg.steps, "resumed_from": start,
+               "samples": len(data), "episodes": len(data.episodes), "prompts": list(data.prompts),
+               "final": last, "wall_s": round(time.perf_counter() - t0, 3)}
+    log(json.dumps(summary))
+    return summary
+
+
+def config_fields() -> list[str]:
+    return [f.name for f in fields(TrainConfig)]
