@@ -301,7 +301,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         net.load_state_dict(load_checkpoint(model_path).state_dict())
         start = _load_state(state_path, opt, gen, cfg)
         if log_path.exists():
-            rows = [r for r in (json.loads(x) for x in log_path.read_text().splitlines() if x.strip()) if r["step"] < start]
+            rows = [r for r in (json.loads(x) for x in log_path.read_text().splitlines() if x.strip())
+                    if r["step"] < start and r["step"] % cfg.log_every == 0]     # drop a shorter run's last row
         log(f"resuming {out} at step {start}")
     (out / "run.json").write_text(json.dumps({"train": cfg.to_dict(), "model": json.loads(mcfg.to_json()),
                                               "samples": len(data), "episodes": len(data.episodes)}, indent=1))

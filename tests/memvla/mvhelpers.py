@@ -83,3 +83,17 @@ def episode_obs(demos: str, i: int) -> list[dict]:
         d = r[i]
     keys = ("observation/image", "observation/state", "observation/prev_action")
     return [{**{k: d.obs[k][t] for k in keys}, "prompt": d.instruction} for t in range(len(d))]
+
+
+def train_cli(demos: str, cache: str, out, *extra: str, timeout: float = 300) -> dict:
+    """Run the real `dynamem train` verb in a subprocess; -> its summary (the last stdout line, JSON)."""
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "dynamem.cli", "train", "--demos", demos, "--cache", cache, "--out", str(out),
+           "--no-progress", "--threads", "1", *extra]
+    r = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])

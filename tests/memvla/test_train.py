@@ -1,0 +1,137 @@
+"""`dynamem train`: a smoke run through the real verb, bit-for-bit resume, the control arm, and the checkpoint
+loader's refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+st = pytest.importorskip("safetensors.torch")
+pytest.importorskip("h5py")
+
+from mvhelpers import make_dataset, train_cli
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("mv"), "dynamem")
+
+
+def _tensors(path):
+    return st.load_file(str(path))
+
+
+def test_train_verb_writes_checkpoint_log_and_curve(dataset, tmp_path):
+    from dynamem.memvla.checkpoint import load_checkpoint
+
+    demos, cache, _, _ = dataset
+    out = tmp_path / "run"
+    s = train_cli(demos, cache, out, "--steps", "4", "--batch-size", "4", "--dim", "32", "--log-every", "1",
+                  "--checkpoint-every", "2", "--aux-progress", "0.5", "--aux-past", "0.5", "--warmup", "1",
+                  "--upweight", "3")
+    assert s["steps"] == 4 and s["episodes"] == 2 and s["samples"] == 360 and len(s["prompts"]) == 2
+    rows = [json.loads(x) for x in (out / "loss.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 1, 2, 3]
+    assert all(np.isfinite(r["loss"]) and r["progress"] is not None and r["past"] is not None for r in rows)
+    assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    net = load_checkpoint(out / "model.safetensors")
+    assert net.cfg.prompts == tuple(s["prompts"]) and net.cfg.max_slots == 8 and net.cfg.dim == 32
+    assert float(net.gate.detach().abs().max()) > 0                  # the memory gate moved off zero
+    assert float(net.action_std.min()) > 0 and not torch.equal(net.state_mean, torch.zeros(8))
+
+
+def test_resume_continues_bit_for_bit(dataset, tmp_path):
+    from dynamem.memvla.train import TrainConfig, load_training_data, train
+
+    demos, cache, _, _ = dataset
+    data = load_training_data([demos], [cache])
+    kw = {"demos": (demos,), "caches": (cache,), "batch_size": 3, "dim": 32, "warmup": 2, "checkpoint_every": 3,
+              "history_dropout": 0.3, "slot_dropout": 0.2, "aux_progress": 0.2, "progress": False}
+    train(TrainConfig(out=str(tmp_path / "a"), steps=6, **kw), data, log=lambda *_: None)
+    train(TrainConfig(out=str(tmp_path / "b"), steps=3, **kw), data, log=lambda *_: None)
+    s = train(TrainConfig(out=str(tmp_path / "b"), steps=6, **kw), data, log=lambda *_: None)
+    assert s["resumed_from"] == 3
+    a, b = _tensors(tmp_path / "a" / "model.safetensors"), _tensors(tmp_path / "b" / "model.safetensors")
+    assert sorted(a) == sorted(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    la = (tmp_path / "a" / "loss.jsonl").read_text().splitlines()
+    lb = (tmp_path / "b" / "loss.jsonl").read_text().splitlines()
+    assert [json.loads(x)["loss"] for x in la] == [json.loads(x)["loss"] for x in lb]
+    with pytest.raises(ValueError, match="another config"):
+        train(TrainConfig(out=str(tmp_path / "b"), steps=7, **{**kw, "batch_size": 4}), data, log=lambda *_: None)
+
+
+def test_control_arm_never_sees_memory(dataset, tmp_path, monkeypatch):
+    from dynamem.memvla import train as tr
+
+    demos, cache, _, _ = dataset
+    seen = []
+    orig = tr.sample_obs
+
+    def spy(ep, t, zeroed):
+        o = orig(ep, t, zeroed)
+        seen.append((bool(o["memory/mask"].any()), bool(o["memory/latents"].any())))
+        return o
+
+    monkeypatch.setattr(tr, "sample_obs", spy)
+    data = tr.load_training_data([demos], [cache])
+    s = tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "c"), arm="control", steps=3,
+                                batch_size=8, dim=32, aux_progress=1.0, progress=False), data, log=lambda *_: None)
+    assert len(seen) == 24 and not any(m or x for m, x in seen)
+    assert s["final"]["progress"] is None                   # no memory: the memory heads get no loss
+    seen.clear()
+    tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "m"), steps=3, batch_size=8,
+                            dim=32, progress=False), data, log=lambda *_: None)
+    assert any(m for m, _ in seen)
+
+
+def test_loader_refuses_wrong_files(dataset, tmp_path):
+    from dynamem.memvla.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from dynamem.memvla.model import MemVLAConfig, MemVLANet
+
+    net = MemVLANet(MemVLAConfig(prompts=("a",), dim=32, max_slots=8))
+    good = tmp_path / "good.safetensors"
+    save_checkpoint(good, net)
+    assert load_checkpoint(good).cfg == net.cfg
+    t = _tensors(good)
+    md = {"format": "memvla/1", "config": net.cfg.to_json()}
+
+    bad = dict(t)
+    bad["slot_pos"] = torch.zeros(4, 32)
+    st.save_file(bad, str(tmp_path / "shape.safetensors"), metadata=md)
+    with pytest.raises(CheckpointError, match=r"'slot_pos' has shape \(4, 32\), the config needs \(8, 32\)"):
+        load_checkpoint(tmp_path / "shape.safetensors")
+
+    bad = {k: v for k, v in t.items() if k != "gate"}
+    bad["extra.weight"] = torch.zeros(2)
+    st.save_file(bad, str(tmp_path / "keys.safetensors"), metadata=md)
+    with pytest.raises(CheckpointError, match=r"missing tensors \['gate'\].*unexpected tensors \['extra.weight'\]"):
+        load_checkpoint(tmp_path / "keys.safetensors")
+
+    st.save_file(t, str(tmp_path / "fmt.safetensors"), metadata={"config": net.cfg.to_json()})
+    with pytest.raises(CheckpointError, match="not a memvla checkpoint"):
+        load_checkpoint(tmp_path / "fmt.safetensors")
+
+    (tmp_path / "junk.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        load_checkpoint(tmp_path / "junk.safetensors")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "absent.safetensors")
+
+
+def test_train_verb_reports_a_mismatched_cache(dataset, tmp_path):
+    import subprocess
+    import sys
+
+    from mvhelpers import write_demo_file
+
+    _, cache, _, _ = dataset
+    other = tmp_path / "other.h5"
+    write_demo_file(str(other), 2, seed0=7)
+    r = subprocess.run([sys.executable, "-m", "dynamem.cli", "train", "--demos", str(other), "--cache", cache,
+                        "--out", str(tmp_path / "x"), "--steps", "1", "--no-progress"],
+                       check=False, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "built from another recording" in r.stderr and "Traceback" not in r.stderr
