@@ -135,3 +135,15 @@ def test_train_verb_reports_a_mismatched_cache(dataset, tmp_path):
                         "--out", str(tmp_path / "x"), "--steps", "1", "--no-progress"],
                        check=False, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "built from another recording" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_train_verb_is_registered():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "dynamem.cli", "--help"], check=False, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "train" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "dynamem.cli", "train", "--help"], check=False, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--history-dropout" in r.stdout and "--arm" in r.stdout
