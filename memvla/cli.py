@@ -33,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--chunk-len", type=int, default=10, help="actions per chunk H")
     p.add_argument("--history-dropout", type=float, default=0.0, help="P(a sample's memory is zeroed)")
     p.add_argument("--slot-dropout", type=float, default=0.0, help="P(each valid memory slot is masked)")
-    p.add_argument("--upweight", type=float, default=1.0, help="loss weight of steps marked by --upweight-key")
+    p.add_argument("--upweight", type=float, default=1.0, help="sampling weight of steps marked by --upweight-key")
     p.add_argument("--upweight-key", default="memory_critical",
                    help="per-demo (T,) bool dataset marking memory-critical steps")
     p.add_argument("--aux-progress", type=float, default=0.0, help="weight of the progress-bin loss")

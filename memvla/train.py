@@ -10,7 +10,7 @@ turned into observation keys by the same function the served path's keys follow
 Arms: ``memory`` (the bank as read online) and ``control`` (the same network, data and steps with memory zeroed
 at every step: all-zero latents, all-False mask, as the middleware's zeroing switch gives).
 Options that make memory necessary in the loss: ``history_dropout`` (probability a sample's memory is zeroed),
-``slot_dropout`` (probability each valid slot is masked), ``upweight``/``upweight_key`` (loss weight for steps a
+``slot_dropout`` (probability each valid slot is masked), ``upweight``/``upweight_key`` (sampling weight of steps a
 demo marks in a (T,) bool dataset of that name, e.g. where a memoryless expert would act differently),
 ``aux_progress`` (progress-bin cross-entropy from the memory readout), ``aux_past`` (Past-Token Prediction: the
 H previous actions from the memory readout).
@@ -121,6 +121,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
 
     episodes: list[Episode] = []
     slots, multi = None, None
+    marked = 0
     for dpath, cpath in zip(demo_paths, cache_paths):
         attrs, caches = read_cache(str(cpath))
         mem_cfg = config_from_cache(attrs)
@@ -153,11 +154,15 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     if crit.shape != (len(demo),):
                         raise ValueError(f"{dpath}:{demo.name}/{upweight_key} is {crit.shape}, need ({len(demo)},)")
                     w[crit] = float(upweight)
+                    marked += 1
                 episodes.append(Episode(
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=before,
                     n_stages=max(1, len(demo.stage_names)), weight=w, reads=reads))
+    if upweight != 1.0 and not marked:
+        raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
+                         f"{list(demo_paths)} has one")
     prompts = tuple(sorted({e.prompt for e in episodes}))
     index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)
     return TrainData(episodes, prompts, int(slots), bool(multi), index)
@@ -317,7 +322,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             g["lr"] = _lr(cfg, step)
         pick = torch.multinomial(weights, cfg.batch_size, replacement=True, generator=gen).numpy()
         drop_all = (torch.rand(cfg.batch_size, generator=gen) < cfg.history_dropout).numpy()
-        obs, fut, past, prog, w = [], [], [], [], []
+        obs, fut, past, prog = [], [], [], []
         for b, j in enumerate(pick):
             i, t = (int(x) for x in data.index[j])
             ep = data.episodes[i]
@@ -327,7 +332,6 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             past.append(p_)
             r = ep.stage_before[t] / ep.n_stages
             prog.append(min(int(r * cfg.progress_bins), cfg.progress_bins - 1))
-            w.append(ep.weight[t])
         batch = prepare_batch(obs, mcfg)
         if cfg.slot_dropout > 0:
             keep = torch.rand(batch.mask.shape, generator=gen) >= cfg.slot_dropout
@@ -335,8 +339,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         o = net(batch.image, batch.state, batch.prompt, batch.latents, batch.mask, batch.times)
         a_mean, a_std = net.action_mean, net.action_std
         fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std
-        wt = torch.tensor(w, dtype=torch.float32)
-        l_act = ((o["actions_norm"] - fut_n).abs().mean(dim=(1, 2)) * wt).sum() / wt.sum()
+        l_act = (o["actions_norm"] - fut_n).abs().mean()      # up-weighting acts through the sampler
         loss = l_act
         valid = o["memory_valid"]
         l_prog = l_past = None

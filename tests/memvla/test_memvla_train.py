@@ -147,3 +147,43 @@ def test_train_verb_is_registered():
     r = subprocess.run([sys.executable, "-m", "dynamem.cli", "train", "--help"], check=False, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "--history-dropout" in r.stdout and "--arm" in r.stdout
+
+
+def test_upweight_samples_marked_steps_more(dataset, tmp_path, monkeypatch):
+    from dynamem.memvla import train as tr
+
+    demos, cache, _, _ = dataset
+    picked = []
+    orig = tr.sample_obs
+
+    def spy(ep, t, zeroed):
+        picked.append((ep.name.endswith("demo_1"), t))
+        return orig(ep, t, zeroed)
+
+    monkeypatch.setattr(tr, "sample_obs", spy)
+    counts = {}
+    for w in (1.0, 20.0):
+        picked.clear()
+        data = tr.load_training_data([demos], [cache], upweight=w)
+        tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / f"w{w}"), steps=2,
+                                batch_size=64, dim=32, upweight=w, progress=False), data, log=lambda *_: None)
+        counts[w] = sum(1 for d1, t in picked if d1 and 100 <= t < 140) / len(picked)
+    assert counts[1.0] < 0.25 < counts[20.0]         # 40 of 360 steps marked: ~11% vs ~73% of samples
+    with pytest.raises(ValueError, match="none of"):
+        tr.load_training_data([demos], [cache], upweight=2.0, upweight_key="absent")
+
+
+def test_multibank_cache_trains_with_times(tmp_path):
+    from dynamem.memvla.model import MemVLAConfig, prepare_batch
+    from dynamem.memvla.train import TrainConfig, load_training_data, sample_obs, train
+
+    demos, cache, _, _ = make_dataset(tmp_path, "multibank")
+    data = load_training_data([demos], [cache])
+    assert data.multi and data.slots == 8
+    ep = data.episodes[0]
+    t = len(ep.actions) - 1
+    b = prepare_batch([sample_obs(ep, t, False)], MemVLAConfig(prompts=data.prompts))
+    assert b.times is not None and float(b.times.max()) > 0
+    s = train(TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "mb"), steps=2, batch_size=4, dim=32,
+                          progress=False), data, log=lambda *_: None)
+    assert np.isfinite(s["final"]["loss"])
