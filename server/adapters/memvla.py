@@ -97,4 +97,7 @@ def _flag(v) -> bool:
 def make_memvla(checkpoint: str = "", device: str = "cpu", threads: int = 1, memory=True):
     if not checkpoint:
         raise ValueError("backbone 'memvla' needs --arg checkpoint=PATH (a .safetensors file from `dynamem train`)")
-    return MemVLAPolicy(str(checkpoint), str(device), int(threads), _flag(memory))
+    try:
+        return MemVLAPolicy(str(checkpoint), str(device), int(threads), _flag(memory))
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None

@@ -153,3 +153,5 @@ def test_server_refuses_bad_requests_with_typed_errors(trained):
 
     with pytest.raises(ValueError, match="needs --arg checkpoint=PATH"):
         make_backbone("memvla")
+    with pytest.raises(ValueError, match="does not exist"):
+        make_backbone("memvla", checkpoint=trained["ckpt"] + ".absent")
