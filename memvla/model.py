@@ -175,8 +175,13 @@ class MemVLANet(nn.Module):
         any_valid = mask.any(dim=1)
         safe = mask.clone()
         safe[:, 0] |= ~any_valid
-        m = self.mem_enc(latents.reshape(B * S, *latents.shape[2:]).float()).view(B, S, -1)
-        m = m + self.slot_pos[:S][None]
+        # only slots that can be attended to are encoded (masked ones never reach the output): the encoder's
+        # cost follows the bank's fill, not its capacity
+        flat = latents.reshape(B * S, *latents.shape[2:])
+        live = torch.nonzero(safe.reshape(-1), as_tuple=True)[0]
+        enc = self.mem_enc(flat[live].float())
+        m = torch.zeros(B * S, enc.shape[1], dtype=enc.dtype, device=enc.device).index_copy(0, live, enc)
+        m = m.view(B, S, -1) + self.slot_pos[:S][None]
         if times is not None and self.cfg.use_times:
             m = m + self.time_in(_time_features(times))
         m = m + self.mem_self(self.mem_norm1(m), self.mem_norm1(m), safe)
