@@ -51,21 +51,24 @@ def _unlink(path: str) -> None:
 class ServerProcess:
     """``dynamem serve BACKBONE EXTRA...`` listening on ``tcp/127.0.0.1:<port>`` in namespace ``namespace``.
 
-    ``port``/``namespace``/``name`` default to a free port, a fresh random namespace and the backbone name.
+    ``port``/``namespace``/``name`` default to a free port, a fresh random namespace and the backbone name;
+    ``backbone=None`` leaves it to a ``--config`` file among ``extra`` (then ``name`` is needed).
     ``client_config``: a Zenoh JSON5 file the readiness check's session loads (e.g. user/password when the
     server demands authentication). ``env``: extra environment variables for the server process.
     ``log_path``: append the server's output to this file (kept) instead of a temporary one.
     ``preexec_fn``: run in the child before exec (e.g. ask the kernel to stop it when its parent dies).
     """
 
-    def __init__(self, backbone: str = "builtin", *extra: str, port: int | None = None,
+    def __init__(self, backbone: str | None = "builtin", *extra: str, port: int | None = None,
                  namespace: str | None = None, name: str | None = None, env: dict[str, str] | None = None,
                  client_config: str | None = None, log_path: str | Path | None = None,
                  preexec_fn: Callable[[], None] | None = None):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
-        self.name = name or backbone
+        if not (name or backbone):
+            raise ValueError("ServerProcess needs a backbone or, when a --config file names it, name=")
+        self.name = name or backbone or ""
         self.client_config = client_config
         if "--server-id" in extra:
             self.server_id = extra[list(extra).index("--server-id") + 1]
@@ -74,7 +77,8 @@ class ServerProcess:
             self.server_id = f"{self.name}-{uuid.uuid4().hex[:10]}"
             own_id = ("--server-id", self.server_id)
         self.keys = ServerKeys(self.namespace, self.name, self.server_id)
-        self.args = [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint,
+        self.args = [sys.executable, "-m", "dynamem.cli", "serve", *([backbone] if backbone else []),
+                     "--listen", self.endpoint,
                      "--namespace", self.namespace, "--name", self.name, *own_id, *extra]
         self._env = {**os.environ, **(env or {})}
         self._log: str | None = str(log_path) if log_path is not None else None

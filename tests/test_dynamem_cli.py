@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from dynamem.server.cli import ServeConfig, serve_config
 from dynamem.server.daemon import BatchingConfig, ServerConfig
-from serverprocs import ServerProc, free_port, wait_discoverable
+from dynamem.server.launch import ServerProcess, free_port
 
 from dynamem.cli import build_parser
 from dynamem.config import ConfigError
@@ -218,14 +218,9 @@ def test_serve_with_the_example_config_for_real(tmp_path):
     """`dynamem serve --config configs/server_example.toml` (listen/namespace overridden by flags) serves."""
     from serverprocs import make_client
 
-    port = free_port()
-    ns = f"cfg{os.getpid()}"
-    args = [sys.executable, "-m", "dynamem.cli", "serve", "--config", str(ROOT / "configs" / "server_example.toml"),
-            "--listen", f"tcp/127.0.0.1:{port}", "--namespace", ns]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    sp = ServerProc(proc, f"tcp/127.0.0.1:{port}", ns, "scripted", args)
+    sp = ServerProcess(None, "--config", str(ROOT / "configs" / "server_example.toml"), name="scripted")
     try:
-        wait_discoverable(sp, timeout=60)
+        sp.start(timeout_s=60)
         c = make_client(sp, timeout_s=20.0)
         try:
             c.connect()

@@ -41,7 +41,6 @@ def test_cached_reads_equal_online_observation(bank, tmp_path):
         reads = episode_reads(cache, config_from_cache(attrs))
         rec = Recorder()
         mem = DynaMem(rec, cfg)
-        mem.setup_episode()
         obs = episode_obs(demos, i)
         for o in obs:
             mem.act(o)
