@@ -48,7 +48,7 @@ def _run(shards: int, out: Path, args) -> tuple[list[dict], float]:
         cmd += ["--serve-flags", f"--memory {args.memory}"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"eval with {shards} shard(s) failed:\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}")

@@ -50,6 +50,7 @@ from dynamem.protocol import (
     decode_message,
     packb,
 )
+from dynamem.protocol.messages import FromWire
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
 
 from .transport import Transport, ZenohTransport
@@ -185,7 +186,7 @@ class PolicyClient(BasePolicy):
         return self._keys.server_id if self._keys else None
 
     # ---------------------------------------------------------------- requests
-    def _request(self, endpoint: str, payload: bytes, cls: type[_M], timeout_s: float | None = None) -> _M:
+    def _request(self, endpoint: str, payload: bytes, cls: FromWire[_M], timeout_s: float | None = None) -> _M:
         if self._closed:
             raise RuntimeError("this PolicyClient is closed")
         if self._keys is None:
@@ -242,6 +243,7 @@ class PolicyClient(BasePolicy):
             if self._ended is None:
                 self.begin()  # openpi-style loops never call begin
         eid = self.episode_id or self._ended  # after end(): the server answers unknown_episode
+        assert eid is not None  # begin() above set episode_id, or an ended episode's id is kept
         opts = dict(self.config.request_options)
         if options:
             opts.update(options)

@@ -36,7 +36,7 @@ _LAZY = {
     "read_episodes": "cache", "diff_states": "cache",
 }
 
-__all__ = sorted(_LAZY)
+__all__ = sorted(_LAZY)  # noqa: PLE0605 - the lazy table is the one list of public names
 
 
 def __getattr__(name: str):

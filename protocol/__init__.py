@@ -2,7 +2,7 @@
 the error tree, limits, the protocol version, and the ``BasePolicy`` contract."""
 
 from .codec import DEFAULT_LIMITS, Limits, packb, unpackb
-from .errors import *  # noqa: F401,F403  (the tree is the public surface)
+from .errors import *
 from .errors import __all__ as _errors_all
 from .keys import ROOT, ServerKeys, check_name, policy_selector
 from .messages import (
@@ -18,7 +18,7 @@ from .messages import (
 )
 from .policy import ActionChunk, ArraySpec, BasePolicy, EpisodeContext, Observation, PolicySpec
 
-__all__ = [
+__all__ = [  # noqa: PLE0604 - the error tree's names come from protocol/errors.py
     *_errors_all,
     "DEFAULT_LIMITS", "Limits", "packb", "unpackb",
     "ROOT", "ServerKeys", "check_name", "policy_selector",

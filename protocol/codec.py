@@ -20,7 +20,6 @@ array headers raise :class:`~dynamem.protocol.errors.BadRequest`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,7 +28,7 @@ import numpy as np
 
 from .errors import BadRequest, TooLarge
 
-__all__ = ["Limits", "DEFAULT_LIMITS", "packb", "unpackb"]
+__all__ = ["DEFAULT_LIMITS", "Limits", "packb", "unpackb"]
 
 _REFUSED_KINDS = frozenset("OVc")
 _ND = b"__ndarray__"
@@ -80,7 +79,8 @@ def _default(obj: Any) -> Any:
 
 def packb(obj: Any) -> bytes:
     """Encode ``obj`` (maps, lists, str, bytes, numbers, numpy arrays and scalars) to msgpack bytes."""
-    return msgpack.packb(obj, default=_default, use_bin_type=True)
+    out: bytes = msgpack.packb(obj, default=_default, use_bin_type=True)
+    return out
 
 
 class _Decoder:
@@ -89,7 +89,7 @@ class _Decoder:
     def __init__(self, limits: Limits):
         self.limits = limits
 
-    def hook(self, m: dict) -> Any:
+    def hook(self, m: dict[Any, Any]) -> Any:
         if _ND in m or "__ndarray__" in m:
             return self.array(_bytes_keys(m))
         if _NG in m or "__npgeneric__" in m:
@@ -99,7 +99,7 @@ class _Decoder:
                 return _str_keys(m)
         return m
 
-    def array(self, m: dict) -> np.ndarray:
+    def array(self, m: dict[Any, Any]) -> np.ndarray[Any, np.dtype[Any]]:
         try:
             dtype = np.dtype(m[b"dtype"])
             shape, data = m[b"shape"], m[b"data"]
@@ -110,7 +110,7 @@ class _Decoder:
         if not isinstance(data, bytes) or not isinstance(shape, list):
             raise BadRequest("array 'data' must be bytes and 'shape' a list of ints")
         try:  # a view over the received bytes; numpy checks the buffer is large enough
-            arr = np.ndarray(shape, dtype, buffer=data)
+            arr: np.ndarray[Any, np.dtype[Any]] = np.ndarray(shape, dtype, buffer=data)
         except (TypeError, ValueError) as exc:
             raise BadRequest(f"array shape {shape} / dtype {dtype} do not fit its {len(data)} data bytes "
                              f"({exc})") from None
@@ -122,7 +122,7 @@ class _Decoder:
                            f"{self.limits.max_array_elements}")
         return arr
 
-    def generic(self, m: dict) -> np.generic:
+    def generic(self, m: dict[Any, Any]) -> np.generic:
         try:
             dtype = np.dtype(m[b"dtype"] if not isinstance(m[b"dtype"], bytes) else m[b"dtype"].decode())
         except (KeyError, TypeError, ValueError) as exc:
@@ -130,16 +130,17 @@ class _Decoder:
         if dtype.kind in _REFUSED_KINDS:
             raise BadRequest(f"numpy scalar dtype {dtype} is refused (object/void/complex)")
         try:
-            return dtype.type(m[b"data"])
+            value: np.generic = dtype.type(m[b"data"])
+            return value
         except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise BadRequest(f"malformed numpy scalar ({exc})") from None
 
 
-def _bytes_keys(m: dict) -> dict:
+def _bytes_keys(m: dict[Any, Any]) -> dict[Any, Any]:
     return {(k.encode() if isinstance(k, str) else k): v for k, v in m.items()}
 
 
-def _str_keys(m: dict) -> dict:
+def _str_keys(m: dict[Any, Any]) -> dict[str, Any]:
     out = {}
     for k, v in m.items():
         if isinstance(k, bytes):

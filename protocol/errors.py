@@ -27,6 +27,8 @@ Messages say what to fix. Tracebacks are logged on the server and never put on t
 
 from __future__ import annotations
 
+from typing import Any
+
 __all__ = [
     "ERROR_CODES",
     "BadReply",
@@ -59,7 +61,7 @@ class RemoteError(DynamemError):
 
     code: str = "internal"
 
-    def __init__(self, message: str, *, details: dict | None = None):
+    def __init__(self, message: str, *, details: dict[str, Any] | None = None):
         super().__init__(message)
         self.message = message
         self.details = dict(details or {})
@@ -133,7 +135,7 @@ ERROR_CODES: dict[str, type[RemoteError]] = {
 }
 
 
-def error_from_code(code: str, message: str, details: dict | None = None) -> RemoteError:
+def error_from_code(code: str, message: str, details: dict[str, Any] | None = None) -> RemoteError:
     """The exception instance for an error reply; unknown codes become ``InternalError`` naming the code."""
     cls = ERROR_CODES.get(code)
     if cls is None:

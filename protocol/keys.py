@@ -33,7 +33,7 @@ class ServerKeys:
     policy: str
     server_id: str
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         check_name("namespace", self.ns)
         check_name("policy name", self.policy)
         check_name("server id", self.server_id)
@@ -48,7 +48,7 @@ class ServerKeys:
         return f"{self.token}/{name}"
 
     @classmethod
-    def from_token(cls, key: str) -> "ServerKeys":
+    def from_token(cls, key: str) -> ServerKeys:
         parts = str(key).split("/")
         if len(parts) != 4 or parts[0] != ROOT:
             raise ValueError(f"not a dynamem liveliness token: {key!r}")

@@ -32,6 +32,7 @@ __all__ = [
     "ActReply",
     "ActRequest",
     "ErrorReply",
+    "FromWire",
     "Health",
     "Meta",
     "ResetReply",
@@ -321,12 +322,12 @@ _T = TypeVar("_T")
 _T_co = TypeVar("_T_co", covariant=True)
 
 
-class _FromWire(Protocol[_T_co]):
+class FromWire(Protocol[_T_co]):
     """A message class: ``from_wire(map) -> message``."""
 
     def from_wire(self, m: Any, /) -> _T_co: ...
 
 
-def decode_message(data: bytes | bytearray | memoryview, cls: _FromWire[_T], limits: Limits = DEFAULT_LIMITS) -> _T:
+def decode_message(data: bytes | bytearray | memoryview, cls: FromWire[_T], limits: Limits = DEFAULT_LIMITS) -> _T:
     """bytes -> message dataclass, raising typed errors (BadRequest / TooLarge / VersionMismatch)."""
     return cls.from_wire(unpackb(data, limits))

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# mypy --strict on the typed surface: dynamem.client (not yet broker.py) and dynamem.protocol.transport. The source folders map into
+# mypy --strict on the typed surface: every module of dynamem.protocol and dynamem.client. The source folders map into
 # the dynamem namespace through pyproject's package-dir, which mypy cannot read, so the check runs on a view of
 # the tree laid out as the installed package (symlinks in a temporary folder).
 set -euo pipefail
@@ -12,5 +12,4 @@ cp dynamem/__init__.py "$view/dynamem/"
 for pkg in protocol client server memory sim_eval; do ln -s "$root/$pkg" "$view/dynamem/$pkg"; done
 cd "$view"
 "$root/.venv/bin/python" -m mypy --config-file "$root/pyproject.toml" --strict \
-  -m dynamem.client -m dynamem.client.policy_client -m dynamem.client.transport -m dynamem.client.cli \
-  -m dynamem.protocol.transport "$@"
+  -p dynamem.protocol -p dynamem.client "$@"

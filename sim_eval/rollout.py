@@ -152,8 +152,8 @@ class EpisodeRunner:
         for env in self._envs.values():
             try:
                 env.close()
-            except Exception:  # noqa: BLE001 - closing anyway
-                pass
+            except Exception as exc:  # noqa: BLE001 - closing anyway
+                log.debug("env close failed: %s", exc)
         self._envs.clear()
 
     def run(self, client, arm: ArmSpec, task: str, seed: int, *, episode_id: str | None = None,

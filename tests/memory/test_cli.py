@@ -13,7 +13,6 @@ from dynamem.memory.banks import MultiBankConfig
 from dynamem.memory.cache import read_cache
 from dynamem.memory.middleware import DynaMem
 from membackbones import RecordingBackbone
-from memhelpers import episode_file, episodes  # noqa: F401 (fixtures)
 
 
 def run_cli(*args):

@@ -7,7 +7,7 @@ import pytest
 import torch
 from dynamem.memory.encoders import BuiltinCausalEncoder, CosmosTokenizerEncoder
 from dynamem.memory.window import RollingFrameBuffer, SlidingWindowEncoder, episode_window, window_indices
-from memhelpers import random_frames, small_encoder  # noqa: F401 (fixtures)
+from memhelpers import random_frames
 
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 

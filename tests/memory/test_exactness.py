@@ -11,7 +11,6 @@ from dynamem.memory.config import EncoderConfig, MemoryConfig
 from dynamem.memory.middleware import DynaMem
 from dynamem.protocol import EpisodeContext
 from membackbones import RecordingBackbone
-from memhelpers import episode_file, episodes  # noqa: F401 (fixtures)
 
 BANKS = {
     "dynamem": AppendOnlyConfig(capacity=6),          # small capacities so truncation/merging happen in 180 steps

@@ -12,7 +12,6 @@ from dynamem.memory.middleware import DynaMem
 from dynamem.memory.window import SlidingWindowEncoder
 from dynamem.protocol import BadRequest, EpisodeContext, PolicySpec
 from membackbones import RecordingBackbone
-from memhelpers import episodes, small_encoder  # noqa: F401 (fixtures)
 
 
 class CountingEncoder:

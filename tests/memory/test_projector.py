@@ -12,7 +12,6 @@ from dynamem.memory.middleware import DynaMem
 from dynamem.memory.projector import MemoryProjector
 from dynamem.protocol import EpisodeContext
 from membackbones import TorchTokensBackbone
-from memhelpers import episodes, small_encoder  # noqa: F401 (fixtures)
 
 
 def run(policy, ep, ctx=None, options=None):

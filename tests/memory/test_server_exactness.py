@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from dynamem.memory.cache import build_cache_file, diff_states, read_cache, read_episodes
-from memhelpers import Served, episode_file, episodes  # noqa: F401 (fixtures)
+from memhelpers import Served
 
 BANKS = {
     "dynamem": {"type": "dynamem", "capacity": 6},

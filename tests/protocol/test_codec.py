@@ -3,11 +3,10 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from dynamem.protocol import BadRequest, Limits, TooLarge, packb, unpackb
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
-from dynamem.protocol import BadRequest, Limits, TooLarge, packb, unpackb
 
 ROUND_TRIP = {
     "nan_inf": np.array([np.nan, np.inf, -np.inf, 0.0, -0.0], np.float32),
