@@ -36,7 +36,7 @@ import time
 import uuid
 
 import numpy as np
-from dynamem.server.launch import free_port
+from dynamem.client.launch import free_port
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -37,7 +37,7 @@ import time
 import uuid
 
 import numpy as np
-from dynamem.server.launch import free_port
+from dynamem.client.launch import free_port
 
 TARGETS = {"rss_growth_mb_per_100_client_procs": 10.0, "rss_growth_mb_per_10k_requests": 2.0,
            "rss_growth_mb_per_1k_episodes": 5.0}

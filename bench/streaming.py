@@ -37,7 +37,7 @@ import time
 import uuid
 from dataclasses import replace
 
-from dynamem.server.launch import free_port
+from dynamem.client.launch import free_port
 
 
 def run_subscriber(endpoint: str) -> None:

@@ -20,10 +20,10 @@ import time
 
 import numpy as np
 from dynamem.client import InProcessTransport, PolicyClient
+from dynamem.client.launch import ServerProcess
 from dynamem.protocol.transport import ZenohOptions
 from dynamem.server.adapters.builtin import BuiltinPolicy
 from dynamem.server.daemon import PolicyServer, ServerConfig
-from dynamem.server.launch import ServerProcess
 
 
 def _obs(i: int) -> dict:

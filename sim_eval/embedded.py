@@ -1,7 +1,7 @@
 """Embedded policy servers: ``dynamem serve ...`` subprocesses that live as long as one run.
 
 ``dynamem eval --serve BACKBONE`` and ``dynamem replay --serve BACKBONE`` start them the way a user starts a
-server (peer-mode Zenoh on a free loopback port, :class:`dynamem.server.launch.ServerProcess`) and stop them when
+server (peer-mode Zenoh on a free loopback port, :class:`dynamem.client.launch.ServerProcess`) and stop them when
 the run ends; the kernel also stops them if the parent dies (see
 :func:`~dynamem.sim_eval.supervise.die_with_parent`). Their output is kept in the run's log folder.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from dynamem.server.launch import ServerProcess, free_port
+from dynamem.client.launch import ServerProcess, free_port
 
 from .plan import ServeSpec
 from .supervise import die_with_parent

@@ -2,7 +2,7 @@
 
 Fixtures:
 
-- ``server_factory(backbone, *extra, wait=True, **kw)``: a started :class:`~dynamem.server.launch.ServerProcess`
+- ``server_factory(backbone, *extra, wait=True, **kw)``: a started :class:`~dynamem.client.launch.ServerProcess`
   (ready: token visible and meta answering), stopped at teardown;
 - ``builtin_server``: one shared builtin server per module (sleep allowed, 4 workers);
 - ``client_factory(sp, **kw)``: a :class:`~dynamem.client.PolicyClient` for a server process, closed at
@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from dynamem.server.launch import ServerProcess, free_port
+from dynamem.client.launch import ServerProcess, free_port
 
 __all__ = ["ServerProcess", "free_port", "make_client", "start_server"]
 

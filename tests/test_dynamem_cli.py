@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from dynamem.client.launch import ServerProcess, free_port
 from dynamem.server.cli import ServeConfig, serve_config
 from dynamem.server.daemon import BatchingConfig, ServerConfig
-from dynamem.server.launch import ServerProcess, free_port
 
 from dynamem.cli import build_parser
 from dynamem.config import ConfigError

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from dynamem.client import PolicyClient, ZenohTransport, discover_servers
+from dynamem.client.launch import ServerProcess
 from dynamem.protocol import TransportClosed
 from dynamem.protocol.transport import ZenohOptions, open_session
-from dynamem.server.launch import ServerProcess
 
 OBS = {"observation/state": np.zeros(8, np.float32)}
 

@@ -11,10 +11,10 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
+from dynamem.client.launch import ServerProcess
 from dynamem.memory.encoders import BuiltinCausalEncoder
 from dynamem.memory.synthetic import synthetic_episode, write_episode_file
 from dynamem.memory.window import SlidingWindowEncoder
-from dynamem.server.launch import ServerProcess
 
 SIZE = 64
 
@@ -25,7 +25,7 @@ def random_frames(n, size=64, seed=0):
 
 
 class Served:
-    """`dynamem serve BACKBONE ARGS...` in a subprocess on a free loopback port (dynamem.server.launch), ready
+    """`dynamem serve BACKBONE ARGS...` in a subprocess on a free loopback port (dynamem.client.launch), ready
     (token visible, meta answering) when the constructor returns."""
 
     def __init__(self, backbone: str, *args: str):

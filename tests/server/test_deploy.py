@@ -12,9 +12,9 @@ import time
 import numpy as np
 import pytest
 from dynamem.client import PolicyClient
+from dynamem.client.launch import free_port
 from dynamem.protocol import TransportUnavailable
 from dynamem.protocol.transport import ZenohOptions
-from dynamem.server.launch import free_port
 
 OBS = {"observation/state": np.zeros(8, np.float32)}
 

@@ -15,7 +15,7 @@ import threading
 import uuid
 
 import pytest
-from dynamem.server.launch import free_port
+from dynamem.client.launch import free_port
 
 N_PROCS = 8
 # Locked memory and RSS growth allowed for N_PROCS client processes: the fixed server grows ~0.05 MB per client

@@ -29,6 +29,7 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
+from dynamem.client.launch import free_port
 from dynamem.protocol import (
     PROTOCOL_VERSION,
     ActRequest,
@@ -39,7 +40,6 @@ from dynamem.protocol import (
     unpackb,
 )
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
-from dynamem.server.launch import free_port
 
 DEFAULT_PORT = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
 

@@ -466,7 +466,7 @@ def test_info_lists_servers(builtin_server):
 
 
 def test_info_with_nothing_listening_says_so_in_one_line():
-    from dynamem.server.launch import free_port
+    from dynamem.client.launch import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     r = subprocess.run([sys.executable, "-m", "dynamem.cli", "info", "--connect", ep],

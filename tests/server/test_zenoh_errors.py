@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 from dynamem.client import ZenohTransport
+from dynamem.client.launch import free_port
 from dynamem.protocol import (
     BadReply,
     DynamemError,
@@ -28,7 +29,6 @@ from dynamem.protocol import (
     UnknownEpisode,
 )
 from dynamem.protocol.transport import ZenohOptions, open_session
-from dynamem.server.launch import free_port
 
 KEYS = ServerKeys("zerr", "pol", "srv")
 KEY = KEYS.endpoint("act")
