@@ -161,8 +161,10 @@ def episode_run(client, ep, mode: str, size: int, replan: int, put_session=None)
     return spent, nbytes, requests, writes
 
 
-def put_delivery(put_session, payload: bytes, n: int) -> float:
-    """ms per put until a subscriber in another process has received all ``n``."""
+def put_delivery(put_session, payload: bytes, n: int) -> tuple[float, float]:
+    """(ms per put until a subscriber in another process has received all ``n``, fraction delivered). Zenoh
+    puts use the drop congestion policy by default: under load some never arrive, one more reason the memory
+    feed rides on the act request instead."""
 
     def count() -> int:
         for r in put_session.get("bench/count", timeout=10.0):
@@ -174,11 +176,12 @@ def put_delivery(put_session, payload: bytes, n: int) -> float:
     t0 = time.perf_counter()
     for _ in range(n):
         put_session.put("bench/observe", payload)
-    deadline = time.monotonic() + 60
-    while count() < base + n:
-        if time.monotonic() > deadline:
-            raise RuntimeError("puts were not all delivered within 60 s")
-    return (time.perf_counter() - t0) * 1e3 / n
+    deadline = time.monotonic() + 20
+    got = count() - base
+    while got < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+        got = count() - base
+    return (time.perf_counter() - t0) * 1e3 / n, got / n
 
 
 def main() -> None:
@@ -217,7 +220,7 @@ def main() -> None:
                 runs[m].append(episode_run(client, ep, m, a.size, a.replan, put_session))
         keys = tuple(client.meta.memory["step_keys"])
         step_payload = packb(ActRequest("e" * 32, 1, {k: full_obs(ep, 1, a.size)[k] for k in keys}, {}).to_wire())
-        delivered = put_delivery(put_session, step_payload, 200)
+        delivered, delivered_fraction = put_delivery(put_session, step_payload, 200)
         client.close()
         put_session.close()
     finally:
@@ -238,6 +241,7 @@ def main() -> None:
         out[f"{m}_requests_per_step"] = round(runs[m][0][2] / n, 3)
         out[f"{m}_bank_writes"] = runs[m][0][3]
     out["put_delivered_ms"] = round(delivered, 3)
+    out["put_delivered_fraction"] = round(delivered_fraction, 4)
     base = out["acts_only_ms_per_step"]
     for m in ("piggyback", "query", "put"):
         out[f"{m}_vs_acts_only"] = round(out[f"{m}_ms_per_step"] / base, 3) if base else None
