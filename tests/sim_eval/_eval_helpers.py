@@ -1,25 +1,15 @@
-"""Shared helpers of the eval/replay tests: the root conftest's real-server launcher, loaded by path (two
-conftest.py files in one session share the module name ``conftest``, so importing it by name is ambiguous)."""
+"""Shared helpers of the eval/replay tests: the suite's real-server launcher (tests/serverprocs.py) and readers of a
+child's output that wait with a deadline."""
 
-import importlib.util
 import json
 import queue
-import sys
 import threading
 import time
-from pathlib import Path
 
-_spec = importlib.util.spec_from_file_location("_dynamem_root_conftest", Path(__file__).parents[1] / "conftest.py")
-_root = sys.modules.get(_spec.name)
-if _root is None:
-    _root = importlib.util.module_from_spec(_spec)
-    sys.modules[_spec.name] = _root  # dataclasses look their module up while the file executes
-    _spec.loader.exec_module(_root)
+from dynamem.client.launch import free_port
+from serverprocs import make_client, start_server
 
-start_server = _root.start_server
-make_client = _root.make_client
-free_port = _root.free_port
-
+__all__ = ["JsonLines", "StdoutLines", "free_port", "make_client", "start_server"]
 
 
 class StdoutLines:
