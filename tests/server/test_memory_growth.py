@@ -8,14 +8,10 @@ and read its /proc/PID/status. bench/soak.py measures the same at scale.
 
 from __future__ import annotations
 
-import queue
 import subprocess
 import sys
-import threading
-import uuid
 
-import pytest
-from dynamem.client.launch import free_port
+from dynamem.client.launch import ServerProcess
 
 N_PROCS = 8
 # Locked memory and RSS growth allowed for N_PROCS client processes: the fixed server grows ~0.05 MB per client
@@ -44,24 +40,6 @@ print("ok")
 """
 
 
-def _serve(*extra: str) -> tuple[subprocess.Popen, str, str]:
-    """A `dynamem serve builtin` process on a free loopback port, returned once it printed its start-up line."""
-    endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", f"g{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen([sys.executable, "-m", "dynamem.cli", "serve", "builtin", "--listen", endpoint,
-                             "--namespace", namespace, *extra], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    lines: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
-    try:  # start-up logs go to stderr; stdout has the one "serving" line
-        line = lines.get(timeout=60)
-    except queue.Empty:
-        line = ""
-    if not line.startswith("serving "):
-        proc.kill()
-        pytest.fail(f"dynamem serve {' '.join(extra)} did not start (exit {proc.wait(10)})")
-    return proc, endpoint, namespace
-
-
 def _status_mb(pid: int) -> dict:
     out = {}
     with open(f"/proc/{pid}/status") as f:
@@ -80,21 +58,14 @@ def _run_clients(endpoint: str, namespace: str, n: int) -> None:
 
 
 def _growth(*extra: str) -> tuple[dict, dict]:
-    proc, endpoint, namespace = _serve(*extra)
-    try:
-        _run_clients(endpoint, namespace, 1)  # warm-up: first-request allocations are not growth
-        before = _status_mb(proc.pid)
-        _run_clients(endpoint, namespace, N_PROCS)
-        after = _status_mb(proc.pid)
-        assert proc.poll() is None, "server died"
+    with ServerProcess("builtin", *extra) as sp:
+        assert sp.proc is not None
+        _run_clients(sp.endpoint, sp.namespace, 1)  # warm-up: first-request allocations are not growth
+        before = _status_mb(sp.proc.pid)
+        _run_clients(sp.endpoint, sp.namespace, N_PROCS)
+        after = _status_mb(sp.proc.pid)
+        assert sp.running(), "server died"
         return before, after
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 def test_short_lived_clients_leave_nothing_locked_and_rss_flat():

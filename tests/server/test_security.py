@@ -57,7 +57,8 @@ NETNS = _netns_ok()
 
 class Served:
     """A `dynamem serve` process (optionally alone in a fresh network namespace with only loopback up); its
-    stdout and stderr are collected line by line."""
+    stdout and stderr are collected line by line. Not the suite's ServerProcess: a server inside its own network
+    namespace cannot be probed from this one, so readiness is its "serving" line, and refusals are expected."""
 
     def __init__(self, *args: str, netns: bool = False, expect_start: bool = True, timeout: float = 60.0):
         self.namespace = f"s{uuid.uuid4().hex[:8]}"
