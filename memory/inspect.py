@@ -8,7 +8,7 @@ import numpy as np
 from .anchors import CHANNELS
 from .cache import EpisodeCache
 
-__all__ = ["plot_episode"]
+__all__ = ["draw_frame_strip", "draw_writes", "plot_anchor_strip", "plot_episode"]
 
 _COLORS = {"gripper": "tab:red", "motion": "tab:blue", "wrist": "tab:green"}
 
@@ -21,13 +21,83 @@ def _rot_speed(aa: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], 2 * np.arccos(d)])
 
 
-def plot_episode(cache: EpisodeCache, out: str, max_frames: int = 12, title: str = "") -> None:
+def draw_writes(ax, write_steps, num_steps: int, stage_steps=None, events=(), fail_step: int | None = None,
+                label: bool = True) -> None:
+    """The anchor lane: a black line at each memory write, triangles at the detector's events (per channel),
+    dashed orange stage boundaries, a red cross at a fail step. Shared by ``memory inspect`` and report.html."""
+    for e, ch in events:
+        ax.plot([e], [2 - ch], "v", color=_COLORS[CHANNELS[ch]])
+    for w in write_steps:
+        ax.axvline(w, color="k", lw=1.5)
+    if stage_steps is not None:
+        for s in np.asarray(stage_steps).ravel():
+            if s >= 0:
+                ax.axvline(s, color="orange", ls="--", lw=1)
+    if fail_step is not None and fail_step >= 0:
+        ax.axvline(fail_step, color="tab:red", lw=2)
+    ax.set_yticks([0, 1, 2], ["wrist", "motion", "gripper"] if len(events) else ["", "", ""])
+    ax.set_ylim(-0.5, 2.5)
+    ax.set_xlim(0, max(1, num_steps - 1))
+    if label:
+        ax.set_xlabel("step  (triangles: events; black: memory writes; dashed orange: stage boundaries)")
+
+
+def draw_frame_strip(fig, spec, write_steps, stored_frames, max_frames: int = 12) -> int:
+    """The frames stored at the memory writes, evenly sampled down to ``max_frames``, each titled with its
+    step, in the subplot spec ``spec``. Returns how many were drawn."""
+    n_img = min(max_frames, len(write_steps))
+    if not n_img:
+        return 0
+    sub = spec.subgridspec(1, n_img)
+    idx = np.linspace(0, len(write_steps) - 1, n_img).round().astype(int)
+    for j, i in enumerate(idx):
+        a = fig.add_subplot(sub[j])
+        a.imshow(stored_frames[i])
+        a.set_title(f"t={int(write_steps[i])}", fontsize=7)
+        a.axis("off")
+    return n_img
+
+
+def _plt():
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:
         raise ImportError("inspect needs matplotlib: pip install 'dynamem[sim]'") from exc
+    return plt
+
+
+def plot_anchor_strip(out, write_steps, stored_frames, num_steps: int, stage_steps=None,
+                      fail_step: int | None = None, title: str = "", masked: bool = False, max_frames: int = 8,
+                      dpi: int = 80) -> None:
+    """What the memory held in one rollout: the anchor lane over ``num_steps`` and the frames stored at the
+    writes. ``masked``: the policy saw an all-zero memory (the zeroed arm); the bank is drawn greyed and
+    labelled so. Used by report.html."""
+    plt = _plt()
+    n_img = min(max_frames, len(write_steps))
+    fig = plt.figure(figsize=(6.4, 2.3 if n_img else 0.9))
+    gs = fig.add_gridspec(2 if n_img else 1, 1, height_ratios=[0.5, 1.5] if n_img else [1])
+    ax = fig.add_subplot(gs[0])
+    draw_writes(ax, write_steps, num_steps, stage_steps, fail_step=fail_step, label=False)
+    ax.set_yticks([])
+    ax.tick_params(labelsize=7)
+    if n_img:
+        frames = np.asarray(stored_frames)
+        if masked:
+            frames = (0.35 * frames + 0.65 * 200).astype(np.uint8)
+        draw_frame_strip(fig, gs[1], write_steps, frames, max_frames)
+    head = title or f"{len(write_steps)} memory writes"
+    fig.suptitle(head + ("  —  MASKED: the policy saw zeroed memory" if masked else ""), fontsize=8,
+                 color="tab:red" if masked else "black")
+    fig.tight_layout(pad=0.3)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+
+
+def plot_episode(cache: EpisodeCache, out: str, max_frames: int = 12, title: str = "") -> None:
+    """``dynamem memory inspect``: the proprio signals, the anchor lane and the stored frames of one episode."""
+    plt = _plt()
     p = cache.proprio
     T = len(p)
     t = np.arange(T)
@@ -55,29 +125,16 @@ def plot_episode(cache: EpisodeCache, out: str, max_frames: int = 12, title: str
     for e, ch in cache.events:
         for a in axes[:3]:
             a.axvline(e, color=_COLORS[CHANNELS[ch]], alpha=0.35, lw=1)
-    ax = axes[3]
-    for e, ch in cache.events:
-        ax.plot([e], [2 - ch], "v", color=_COLORS[CHANNELS[ch]])
-    for w in cache.write_steps:
-        ax.axvline(w, color="k", lw=1.5)
     if cache.stage_steps is not None:
         for s in np.asarray(cache.stage_steps).ravel():
             if s >= 0:
-                for a in axes:
+                for a in axes[:3]:
                     a.axvline(s, color="orange", ls="--", lw=1)
-    ax.set_yticks([0, 1, 2], ["wrist", "motion", "gripper"])
-    ax.set_ylim(-0.5, 2.5)
-    ax.set_xlabel("step  (triangles: events; black: memory writes; dashed orange: stage boundaries)")
+    draw_writes(axes[3], cache.write_steps, T, cache.stage_steps, events=cache.events)
     for a in axes:
         a.set_xlim(0, max(1, T - 1))
     if n_img:
-        sub = gs[4].subgridspec(1, n_img)
-        idx = np.linspace(0, len(cache.write_steps) - 1, n_img).round().astype(int)
-        for j, i in enumerate(idx):
-            a = fig.add_subplot(sub[j])
-            a.imshow(cache.stored_frames[i])
-            a.set_title(f"t={int(cache.write_steps[i])}", fontsize=7)
-            a.axis("off")
+        draw_frame_strip(fig, gs[4], cache.write_steps, cache.stored_frames, max_frames)
     fig.suptitle(title or f"{cache.name}: {len(cache.write_steps)} writes, {len(cache.events)} events, {T} steps")
     fig.tight_layout()
     fig.savefig(out, dpi=90)

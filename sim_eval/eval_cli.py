@@ -365,8 +365,9 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--horizon", help="step budget: N for every task, or TASK=N,TASK=N (default: per task)")
     p.add_argument("--task-option", action="append", metavar="TASK.KEY=VALUE",
                    help="task option, e.g. PressButtonN.n_presses=1 (repeatable)")
-    p.add_argument("--video", choices=("none", "first", "all"), help=f"record MP4s (default {d.video}: the first "
-                   "success and first failure per task and arm)")
+    p.add_argument("--video", choices=("none", "first", "paired", "all"), help=f"record MP4s (default {d.video}; "
+                   "first: the first success and first failure per task and arm; paired: every arm of each "
+                   "task's first 3 seeds, the ones report.html shows side by side)")
     p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)

@@ -1,7 +1,12 @@
-"""``dynamem report runs/X [runs/Y ...]``: merge shards, tables with 95% intervals, plots, chosen videos.
+"""``dynamem report runs/X [runs/Y ...]``: merge shards, tables with 95% intervals, plots, chosen videos, and
+the page people look at (report.html).
 
 Output (``RUN/report/`` by default)::
 
+    report.html      the page: every arm in one plot per metric, per task a seed picker with that seed's
+                     rollouts of every arm side by side (synchronised, the stage timeline under each), what the
+                     memory held (anchor lane and stored frames; "masked" on the zeroed arm), the run's facts,
+                     the tables below (sim_eval.report_html; rollouts/, memory/, plots/arms-*.png)
     report.md        a table per task (every arm: episodes, CSR and TSR with 95% intervals, steps, rtt);
                      with arms memory / zeroed / control the thesis's three-arm table (Table 5.1 layout:
                      control, memory, zeroed, Δ memory − control, Δ memory − zeroed), for CSR and TSR
@@ -389,8 +394,10 @@ def _choose_videos(records: Sequence[Mapping], origin: Mapping, out_dir: Path, c
     return chosen
 
 
-def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: bool = True) -> Path:
-    """Write report.md, summary.json, plots/ and videos/; returns the path of report.md."""
+def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: bool = True,
+                 html: bool = True) -> Path:
+    """Write report.md, summary.json, plots/ and videos/, and (``html``) report.html with its rollouts/ and
+    memory/ (:mod:`~dynamem.sim_eval.report_html`); returns the path of report.md."""
     run_dirs = [Path(d) for d in run_dirs]
     records, dups, origin = load_records(run_dirs)
     if not records:
@@ -406,6 +413,10 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: 
     chosen = _choose_videos(records, origin, out_dir, copy=videos)
     md = render_markdown(summary, run_dirs, dups, chosen, plots)
     (out_dir / "report.md").write_text(md)
+    if html:
+        from .report_html import write_html
+
+        write_html(out_dir, summary, records, origin, run_dirs, dups, md)
     js = {k: v for k, v in summary.items()}
     js["videos"] = {f"{a}/{t}/{k}": v for (a, t, k), v in chosen.items()}
     js["duplicates_merged"] = dups

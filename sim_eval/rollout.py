@@ -25,12 +25,17 @@ from typing import Any
 import numpy as np
 from dynamem.protocol.observation import IMAGE_KEYS
 
-__all__ = ["ARM_OPTIONS", "ArmSpec", "EpisodeRunner", "RolloutConfig", "write_video"]
+__all__ = ["ARM_OPTIONS", "PAIRED_SEEDS", "VIDEO_MODES", "ArmSpec", "EpisodeRunner", "RolloutConfig", "paired_seeds",
+           "write_video"]
 
 log = logging.getLogger("dynamem.sim_eval")
 
 # Built-in arm names -> act request options (the thesis's diagnostics; ``control`` is a different policy).
 ARM_OPTIONS: dict[str, dict] = {"memory": {}, "zeroed": {"zero_memory": True}}
+VIDEO_MODES = ("none", "first", "paired", "all")
+# ``video = "paired"`` records every arm of each task's first PAIRED_SEEDS seeds: the seeds report.html shows
+# side by side.
+PAIRED_SEEDS = 3
 
 
 @dataclass(frozen=True)
@@ -59,7 +64,8 @@ class RolloutConfig:
       ``horizons``: per-task overrides (win over ``horizon``).
     - ``task_options``: per-task options of ``make_task`` (e.g. ``{"PressButtonN": {"n_presses": 1}}``).
     - ``video``: ``none``, ``first`` (frames of an episode are kept until the run has both a success and a
-      failure video for its (arm, task)), or ``all``.
+      failure video for its (arm, task)), ``paired`` (every arm of each task's first :data:`PAIRED_SEEDS`
+      seeds, so report.html's side-by-side view has all its partners), or ``all``.
     """
 
     image_size: int = 128
@@ -71,8 +77,8 @@ class RolloutConfig:
     video: str = "first"
 
     def __post_init__(self):
-        if self.video not in ("none", "first", "all"):
-            raise ValueError(f"video must be none, first or all; got {self.video!r}")
+        if self.video not in VIDEO_MODES:
+            raise ValueError(f"video must be one of {', '.join(VIDEO_MODES)}; got {self.video!r}")
         if self.replan < 1:
             raise ValueError(f"replan must be >= 1, got {self.replan}")
 
@@ -90,6 +96,11 @@ class RolloutConfig:
                    horizon=m.get("horizon"), horizons=dict(m.get("horizons", {})),
                    task_options={k: dict(v) for k, v in m.get("task_options", {}).items()},
                    video=str(m.get("video", "first")))
+
+
+def paired_seeds(seeds) -> frozenset[int]:
+    """The seeds whose every arm ``video = "paired"`` records: the lowest :data:`PAIRED_SEEDS` of the plan."""
+    return frozenset(sorted(int(s) for s in seeds)[:PAIRED_SEEDS])
 
 
 def video_dir(run_dir: Path, arm: str, task: str) -> Path:
@@ -196,6 +207,7 @@ class _Loop:
         self.batch = _Stat()
         self.env_s = self.policy_s = 0.0
         self.anchors = self.steps = 0
+        self.anchor_steps: list[int] = []
         self.memory_last: dict = {}
         self.terminated = self.truncated = False
 
@@ -209,9 +221,13 @@ class _Loop:
         if isinstance(mem, Mapping) and mem:
             self.memory_last = _scalar_items(mem)
             if "anchor_steps" in mem:        # anchors at this step and at the observed ones
-                self.anchors += len(mem["anchor_steps"])
+                fired = [int(s) for s in mem["anchor_steps"]]
+                self.anchors += len(fired)
+                self.anchor_steps += fired
             elif mem.get("anchor") or mem.get("anchor_fired") or mem.get("wrote"):
                 self.anchors += 1
+                if "step" in mem:
+                    self.anchor_steps.append(int(mem["step"]))
 
     def run(self, obs, info):
         """Step until the episode ends; returns the last (obs, info)."""
@@ -232,11 +248,27 @@ class _Loop:
                 return obs, info
 
 
+def _server_meta(client) -> dict:
+    """The serving backbone's name and fingerprint, and the memory encoder's, from the server's meta."""
+    try:
+        meta = client.meta
+    except Exception:  # noqa: BLE001 - a client without meta (a local policy) has none to give
+        return {}
+    out = {"backbone": getattr(meta, "backbone", None), "fingerprint": getattr(meta, "fingerprint", None)}
+    mem = getattr(meta, "memory", None) or {}
+    if isinstance(mem, Mapping) and mem.get("encoder_fingerprint"):
+        out["memory_encoder"] = str(mem["encoder_fingerprint"])
+    return {k: v for k, v in out.items() if v}
+
+
 def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Mapping, loop: _Loop, queries: int,
             wall: float) -> dict:
     """The JSON-able record of one finished episode (sim_eval.results)."""
     score = env.score()
     st, steps = loop.stats, loop.steps
+    memory = {"anchors": loop.anchors, **loop.memory_last} if loop.memory_last else {}
+    if memory:
+        memory["anchor_steps"] = sorted(set(loop.anchor_steps))
     return {
         "arm": arm.name, "policy": arm.policy, "task": task, "seed": int(seed), "episode_id": eid,
         "instruction": info.get("instruction"), "stage_names": list(info.get("stage_names", ())),
@@ -251,8 +283,8 @@ def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Map
         "server": {"server_id": client.server_id, "rtt_ms": st["rtt_ms"].mean(), "rtt_ms_p95": st["rtt_ms"].p95(),
                    "queue_ms": st["queue_ms"].mean(), "infer_ms": st["infer_ms"].mean(),
                    "memory_ms": st["memory_ms"].mean(), "total_ms": st["total_ms"].mean(),
-                   "mean_batch": loop.batch.mean(), "serving_s": st["rtt_ms"].s / 1e3},
-        "memory": {"anchors": loop.anchors, **loop.memory_last} if loop.memory_last else {},
+                   "mean_batch": loop.batch.mean(), "serving_s": st["rtt_ms"].s / 1e3, **_server_meta(client)},
+        "memory": memory,
         "options": dict(arm.options),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

@@ -21,7 +21,7 @@ from typing import Any
 
 from .plan import EvalPlan, shard_file, shard_items, work_items
 from .results import ResultsWriter, episode_key, read_run
-from .rollout import ArmSpec, EpisodeRunner, video_dir, write_video
+from .rollout import ArmSpec, EpisodeRunner, paired_seeds, video_dir, write_video
 
 __all__ = ["ServerUnreachable", "run_shard"]
 
@@ -158,14 +158,15 @@ class _Episodes:
         """One episode, its video if the run still wants one, its record appended durably."""
         video = self.plan.rollout.video
         have = _existing_videos(self.run_dir, arm_name, task) if video == "first" else set()
-        record = video == "all" or (video == "first" and not {"success", "failure"} <= have)
+        every = video == "all" or (video == "paired" and seed in paired_seeds(self.plan.seeds))
+        record = every or (video == "first" and not {"success", "failure"} <= have)
         eid = f"{arm_name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
         rec, frames = self.runner.run(self.clients[arm_name], self.arms[arm_name], task, seed, episode_id=eid,
                                       record_frames=record, privileged=self.privileged[arm_name])
         rec["shard"] = f"{self.shard}/{self.num_shards}"
         outcome = "success" if rec["success"] else "failure"
         rec["video"] = None
-        if frames and (video == "all" or outcome not in have):
+        if frames and (every or outcome not in have):
             path = video_dir(self.run_dir, arm_name, task) / f"seed{seed:06d}-{outcome}.mp4"
             write_video(path, frames)
             rec["video"] = str(path.relative_to(self.run_dir))
@@ -204,6 +205,19 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
     return errors
 
 
+def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int, arm: str, error: str) -> None:
+    """Append an errored episode to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts retried and lost ones)."""
+    import time
+
+    path = run_dir / "logs" / f"errors-{shard}-of-{num_shards}.jsonl"
+    try:
+        with ResultsWriter(path) as w:
+            w.append({"arm": arm, "task": task, "seed": int(seed), "error": error[:500],
+                      "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    except OSError as exc:  # the episode stays unrecorded either way; only the report's tally is lost
+        log.warning("could not note the error: %s", exc)
+
+
 def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo: list, prog: _Progress,
                progress: str) -> tuple[int, int]:
     """(errored, recorded) over ``todo``; under a parent (jsonl) stop early if that parent is gone."""
@@ -219,6 +233,7 @@ def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo:
                 rec = eps.run(task, seed, arm_name)
             except Exception as exc:  # noqa: BLE001 - report, leave unrecorded, go on
                 errors += 1
+                _note_error(run_dir, shard, num_shards, task, seed, arm_name, f"{type(exc).__name__}: {exc}")
                 prog.event(event="error", shard=shard, task=task, seed=seed, arm=arm_name,
                            error=f"{type(exc).__name__}: {exc}")
                 if progress != "jsonl":
