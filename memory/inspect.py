@@ -77,7 +77,9 @@ def plot_anchor_strip(out, write_steps, stored_frames, num_steps: int, stage_ste
     plt = _plt()
     n_img = min(max_frames, len(write_steps))
     fig = plt.figure(figsize=(6.4, 2.3 if n_img else 0.9))
-    gs = fig.add_gridspec(2 if n_img else 1, 1, height_ratios=[0.5, 1.5] if n_img else [1])
+    # fixed margins rather than tight_layout: the report draws one per rollout, and this is a third faster
+    gs = fig.add_gridspec(2 if n_img else 1, 1, height_ratios=[0.5, 1.5] if n_img else [1], left=0.02,
+                          right=0.98, top=0.86 if n_img else 0.62, bottom=0.02 if n_img else 0.3, hspace=0.45)
     ax = fig.add_subplot(gs[0])
     draw_writes(ax, write_steps, num_steps, stage_steps, fail_step=fail_step, label=False)
     ax.set_yticks([])
@@ -90,7 +92,6 @@ def plot_anchor_strip(out, write_steps, stored_frames, num_steps: int, stage_ste
     head = title or f"{len(write_steps)} memory writes"
     fig.suptitle(head + ("  —  MASKED: the policy saw zeroed memory" if masked else ""), fontsize=8,
                  color="tab:red" if masked else "black")
-    fig.tight_layout(pad=0.3)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
 

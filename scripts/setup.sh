@@ -16,6 +16,17 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || ! ldconfig -p 2>/dev/nul
   fi
 fi
 
+# The report's browser test (tests/sim_eval/test_report_html.py) opens report.html in headless Chromium through
+# chromedriver; install Debian's packages if they are missing.
+if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing chromium and chromium-driver for the report's browser test"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    echo "[setup] warning: chromium/chromedriver not found; the report's browser test will be skipped" >&2
+  fi
+fi
+
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 stamp=.venv/.dynamem-installed
 want=$(sha256sum pyproject.toml | cut -c1-16)

@@ -383,7 +383,7 @@ def run_report_cmd(args) -> int:
 
     try:
         path = write_report([Path(d) for d in args.runs], Path(args.output) if args.output else None,
-                            videos=not args.no_videos)
+                            videos=not args.no_videos, html=not args.no_html)
     except MergeConflict as exc:
         print(f"dynamem report: {exc}", file=sys.stderr)
         return 2
@@ -392,6 +392,8 @@ def run_report_cmd(args) -> int:
         return 2
     print(path.read_text())
     print(f"report written to {path}")
+    if not args.no_html:
+        print(f"open {path.with_name('report.html')}")
     return 0
 
 
@@ -400,6 +402,7 @@ def add_report_parser(sub) -> None:
     p.add_argument("runs", nargs="+", help="run directories (their results/*.jsonl are merged)")
     p.add_argument("-o", "--output", help="report directory (default RUN/report of the first run)")
     p.add_argument("--no-videos", action="store_true", help="do not copy the chosen episodes' MP4s")
+    p.add_argument("--no-html", action="store_true", help="leave report.html (the page) out")
     p.set_defaults(func=run_report_cmd)
 
 

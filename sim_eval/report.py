@@ -416,7 +416,7 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: 
     if html:
         from .report_html import write_html
 
-        write_html(out_dir, summary, records, origin, run_dirs, dups, md)
+        write_html(out_dir, summary, records, origin, run_dirs, dups, md, copy_videos=videos)
     js = {k: v for k, v in summary.items()}
     js["videos"] = {f"{a}/{t}/{k}": v for (a, t, k), v in chosen.items()}
     js["duplicates_merged"] = dups

@@ -20,6 +20,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import os
 import re
 import shutil
 import time
@@ -201,7 +202,9 @@ def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Map
     servers: dict[str, dict] = {}
     for r in records:
         sv = r.get("server") or {}
-        s = servers.setdefault(r.get("policy") or "?", {"policy": r.get("policy") or "?", "arms": set()})
+        s = servers.setdefault(r.get("policy") or "?", {"policy": r.get("policy") or "?", "arms": set(),
+                                                        "backbone": None, "fingerprint": None,
+                                                        "memory_encoder": None, "bank": None})
         s["arms"].add(r["arm"])
         for k in ("backbone", "fingerprint", "memory_encoder"):
             if sv.get(k) and not s.get(k):
@@ -287,8 +290,10 @@ def markdown_tables(md: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ page
-def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, out_dir: Path) -> list[dict]:
-    """Per task: its seeds (every one in the picker) and, per seed, one panel with a column per arm."""
+def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, out_dir: Path,
+                copy: bool = True) -> list[dict]:
+    """Per task: its seeds (every one in the picker) and, per seed, one panel with a column per arm; ``copy``:
+    copy the rollouts into the report (else link the runs' own MP4s)."""
     arms = summary["arms"]
     by = {(r["task"], int(r["seed"]), r["arm"]): r for r in records}
     views = []
@@ -312,9 +317,12 @@ def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, o
                        "timeline": timeline_svg(r, scale)}
                 src = Path(origin[(arm, task, s)]) / r["video"] if r.get("video") else None
                 if s in with_video and src is not None and src.exists():
-                    rel = Path("rollouts") / task / f"seed{s}-{arm}.mp4"
-                    (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(src, out_dir / rel)
+                    if copy:
+                        rel = Path("rollouts") / task / f"seed{s}-{arm}.mp4"
+                        (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copyfile(src, out_dir / rel)
+                    else:  # link the run's own file (the folder is then not self-contained)
+                        rel = Path(os.path.relpath(src.resolve(), out_dir.resolve()))
                     col["video"] = rel.as_posix()
                     mrel = Path("memory") / task / f"seed{s}-{arm}.png"
                     if _memory_png(out_dir / mrel, r, src):
@@ -330,8 +338,9 @@ def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, o
 
 
 def write_html(out_dir: Path, summary: Mapping, records: Sequence[Mapping], origin: Mapping,
-               run_dirs: Sequence[Path], dups: int, markdown: str) -> Path:
-    """Render report.html (and its plots, rollouts and memory strips) into ``out_dir``; returns its path."""
+               run_dirs: Sequence[Path], dups: int, markdown: str, copy_videos: bool = True) -> Path:
+    """Render report.html (and its plots, rollouts and memory strips) into ``out_dir``; returns its path.
+    ``copy_videos=False`` links the runs' own MP4s instead of copying them into ``rollouts/``."""
     try:
         import jinja2
     except ImportError as exc:  # pragma: no cover - jinja2 is in the sim extra
@@ -346,7 +355,8 @@ def write_html(out_dir: Path, summary: Mapping, records: Sequence[Mapping], orig
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
                              autoescape=jinja2.select_autoescape(["html", "j2"]), undefined=jinja2.StrictUndefined)
     page = env.get_template("report.html.j2").render(
-        summary=summary, tasks=_task_views(records, origin, summary, out_dir), colors=colors, plots=plots,
+        summary=summary, tasks=_task_views(records, origin, summary, out_dir, copy_videos), colors=colors,
+        plots=plots,
         facts=run_facts(records, run_dirs, summary), tables=markdown_tables(markdown), dups=dups,
         runs=[str(d) for d in run_dirs], fps=VIDEO_FPS,
         generated=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))

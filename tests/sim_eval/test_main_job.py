@@ -1,7 +1,7 @@
 """The main job's own path: ``dynamem eval --config configs/main.toml``, shrunk by flags (1 seed, short
 horizons, its own output and namespace) and otherwise as shipped: two embedded servers from its ``[[serve]]``
 tables, the memory / zeroed / ``control=scripted-memoryless`` arms, 128 px, 2 shards over the five tasks
-(the three memory tasks besides PressButtonN included), first-failure videos, the report, and
+(the three memory tasks besides PressButtonN included), paired videos, the report and report.html, and
 ``resume = true``: running it again redoes nothing. About 40 s on two loaded cores, so it stays in the fast suite.
 """
 
@@ -48,6 +48,9 @@ def test_main_toml_shrunk_runs_end_to_end_and_resumes(tmp_path):
         assert r["policy"] == ARMS[r["arm"]] and r["seed"] == 100
         assert r["steps"] == HORIZON and r["truncated"] and not r["success"], r
         assert r["memory"]["bank"] and r["memory"]["zeroed"] is (r["arm"] == "zeroed")  # DynaMem on both
+        assert r["memory"]["anchor_steps"] == sorted(set(r["memory"]["anchor_steps"]))
+        assert len(r["memory"]["anchor_steps"]) == r["memory"]["anchors"]
+        assert r["server"]["backbone"] == ARMS[r["arm"]] and r["server"]["fingerprint"]
         # first-failure video: every (arm, task) has its one failure recorded, at 128 px
         assert r["video"] and r["video"].endswith(f"seed{100:06d}-failure.mp4"), r["video"]
         assert (run / r["video"]).stat().st_size > 1000
@@ -66,6 +69,12 @@ def test_main_toml_shrunk_runs_end_to_end_and_resumes(tmp_path):
     assert "| control |" in report
     fails = sorted(p.name for p in (run / "report" / "videos").rglob("*-first-failure.mp4"))
     assert len(fails) == len(ARMS) * len(TASKS)
+    # report.html: video = "paired" recorded every arm of the seed, and the page shows them side by side
+    page = (run / "report" / "report.html").read_text()
+    for task in TASKS:
+        for arm in ARMS:
+            assert f'src="rollouts/{task}/seed100-{arm}.mp4"' in page
+            assert (run / "report" / "rollouts" / task / f"seed100-{arm}.mp4").stat().st_size > 1000
 
     # resume = true: the same command again finds everything recorded and redoes nothing
     before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
