@@ -24,7 +24,7 @@ def _rot_speed(aa: np.ndarray) -> np.ndarray:
 def draw_writes(ax, write_steps, num_steps: int, stage_steps=None, events=(), fail_step: int | None = None,
                 label: bool = True) -> None:
     """The anchor lane: a black line at each memory write, triangles at the detector's events (per channel),
-    dashed orange stage boundaries, a red cross at a fail step. Shared by ``memory inspect`` and report.html."""
+    dashed orange stage boundaries, a red line at a fail step. ``memory inspect`` and report.html draw it."""
     for e, ch in events:
         ax.plot([e], [2 - ch], "v", color=_COLORS[CHANNELS[ch]])
     for w in write_steps:
@@ -69,8 +69,8 @@ def _plt():
 
 
 def plot_anchor_strip(out, write_steps, stored_frames, num_steps: int, stage_steps=None,
-                      fail_step: int | None = None, title: str = "", masked: bool = False, max_frames: int = 8,
-                      dpi: int = 80) -> None:
+                      fail_step: int | None = None, title: str = "", masked: bool = False,
+                      max_frames: int = 8, dpi: int = 80) -> None:
     """What the memory held in one rollout: the anchor lane over ``num_steps`` and the frames stored at the
     writes. ``masked``: the policy saw an all-zero memory (the zeroed arm); the bank is drawn greyed and
     labelled so. Used by report.html."""
@@ -97,7 +97,8 @@ def plot_anchor_strip(out, write_steps, stored_frames, num_steps: int, stage_ste
 
 
 def plot_episode(cache: EpisodeCache, out: str, max_frames: int = 12, title: str = "") -> None:
-    """``dynamem memory inspect``: the proprio signals, the anchor lane and the stored frames of one episode."""
+    """``dynamem memory inspect``: the proprio signals, the anchor lane and the stored frames of one cached
+    episode."""
     plt = _plt()
     p = cache.proprio
     T = len(p)

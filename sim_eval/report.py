@@ -4,9 +4,9 @@ the page people look at (report.html).
 Output (``RUN/report/`` by default)::
 
     report.html      the page: every arm in one plot per metric, per task a seed picker with that seed's
-                     rollouts of every arm side by side (synchronised, the stage timeline under each), what the
-                     memory held (anchor lane and stored frames; "masked" on the zeroed arm), the run's facts,
-                     the tables below (sim_eval.report_html; rollouts/, memory/, plots/arms-*.png)
+                     rollouts of every arm side by side (synchronised, the stage timeline under each),
+                     what the memory held (anchor lane and stored frames; "masked" on the zeroed arm), the
+                     run's facts, the tables below (sim_eval.report_html; rollouts/, memory/, plots/arms-*)
     report.md        a table per task (every arm: episodes, CSR and TSR with 95% intervals, steps, rtt);
                      with arms memory / zeroed / control the thesis's three-arm table (Table 5.1 layout:
                      control, memory, zeroed, Δ memory − control, Δ memory − zeroed), for CSR and TSR

@@ -1,9 +1,9 @@
-"""report.html: the page of ``dynamem report`` — the arms in one picture, the same seed's rollouts of every arm
-side by side, what the memory held, and the run's facts.
+"""report.html: the page of ``dynamem report`` — the arms in one picture, the same seed's rollouts of every
+arm side by side, what the memory held, and the run's facts.
 
-One self-contained folder (``RUN/report/``) that opens from disk: no server, no network, no framework. The page
-is rendered from ``templates/report.html.j2`` (Jinja2) with a little plain JavaScript (the seed picker and the
-synchronised playback); the plots are PNGs from matplotlib. Files it adds next to report.md::
+One self-contained folder (``RUN/report/``) that opens from disk: no server, no network, no framework. The
+page is rendered from ``templates/report.html.j2`` (Jinja2) with a little plain JavaScript (the seed picker
+and the synchronised playback); the plots are PNGs from matplotlib. Files it adds next to report.md::
 
     report.html
     plots/arms-csr.png, plots/arms-tsr.png      every arm side by side per task, 95% interval whiskers
@@ -175,6 +175,11 @@ def _parse_time(text: str | None) -> float | None:
         return None
 
 
+def _by_task(key: tuple) -> tuple:
+    """(arm, task, seed) keys in the page's order: task, seed, arm."""
+    return (key[1], key[2], key[0])
+
+
 def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Mapping) -> dict:
     """The plan, the backbones and fingerprints the servers reported, wall time, serving share, episodes
     retried (errored, then recorded) and lost (in the plan, not recorded)."""
@@ -198,7 +203,7 @@ def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Map
                     errors[(e["arm"], e["task"], int(e["seed"]))] = str(e.get("error", ""))
             except ValueError:
                 continue
-    lost = sorted(planned - done)
+    lost = sorted(planned - done, key=_by_task)
     servers: dict[str, dict] = {}
     for r in records:
         sv = r.get("server") or {}
@@ -221,14 +226,15 @@ def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Map
         "tasks": plan.get("tasks") or summary["tasks"],
         "seeds": _seed_text(plan.get("seeds") or sorted({int(r["seed"]) for r in records})),
         "arms": plan.get("arms") or [{"name": a, "policy": "", "options": {}} for a in summary["arms"]],
-        "rollout": {k: rollout[k] for k in ("image_size", "cameras", "replan", "horizon", "video") if k in rollout},
+        "rollout": {k: rollout[k] for k in ("image_size", "cameras", "replan", "horizon", "video")
+                    if k in rollout},
         "shards": sorted({str(r["shard"]).split("/")[1] for r in records if r.get("shard")}),
         "servers": list(servers.values()),
         "episodes": len(records),
         "episode_s": sum(float(r.get("wall_s") or 0) for r in records),
         "span_s": (max(ends) - min(starts)) if ends and starts else None,
         "serving": {a: o.get("serving_share_of_step") for a, o in summary["overall"].items()},
-        "retried": sorted(k for k in errors if k in done),
+        "retried": sorted((k for k in errors if k in done), key=_by_task),
         "lost": [(k, errors.get(k, "")) for k in lost],
     }
 
@@ -257,8 +263,8 @@ def _html_table(head: str, rule: str, rows: Sequence[str]) -> str:
 
 
 def markdown_tables(md: str) -> str:
-    """report.md's sections as HTML (headings, paragraphs, pipe tables, lists): the page shows the same tables
-    as the markdown, from the same text. Image lines and the top heading are left out (the page has its own)."""
+    """report.md's sections as HTML (headings, paragraphs, pipe tables, lists): the page shows the same
+    tables as the markdown, from the same text. Image lines and the top heading are left out."""
     out: list[str] = []
     lines = md.splitlines()
     i = 0
@@ -311,7 +317,8 @@ def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, o
                     continue
                 col = {"arm": arm, "missing": False, "policy": r.get("policy"), "masked": _masked(r),
                        "success": bool(r["success"]), "csr": float(r["csr"]), "steps": int(r["steps"]),
-                       "stages": f"{r['stages_completed']}/{r['num_stages']}", "video": None, "memory_png": None,
+                       "stages": f"{r['stages_completed']}/{r['num_stages']}", "video": None,
+                       "memory_png": None,
                        "anchors": (r.get("memory") or {}).get("anchor_steps"),
                        "writes": (r.get("memory") or {}).get("anchors"),
                        "timeline": timeline_svg(r, scale)}
@@ -331,7 +338,7 @@ def _task_views(records: Sequence[Mapping], origin: Mapping, summary: Mapping, o
             outcome = {a: (None if r is None else bool(r["success"])) for a, r in zip(arms, recs)}
             panels.append({"seed": s, "cols": cols, "outcome": outcome, "video": s in with_video})
         first = next((p["seed"] for p in panels if p["video"]), seeds[0] if seeds else None)
-        instr = next((r.get("instruction") for r in records if r["task"] == task and r.get("instruction")), "")
+        instr = next((r["instruction"] for r in records if r["task"] == task and r.get("instruction")), "")
         views.append({"name": task, "slug": re.sub(r"[^A-Za-z0-9_-]", "_", task), "panels": panels,
                       "first": first, "instruction": instr or ""})
     return views
@@ -353,7 +360,8 @@ def write_html(out_dir: Path, summary: Mapping, records: Sequence[Mapping], orig
         plot_arms(out_dir / rel, summary, metric, colors)
         plots[metric] = rel.as_posix()
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
-                             autoescape=jinja2.select_autoescape(["html", "j2"]), undefined=jinja2.StrictUndefined)
+                             autoescape=jinja2.select_autoescape(["html", "j2"]),
+                             undefined=jinja2.StrictUndefined)
     page = env.get_template("report.html.j2").render(
         summary=summary, tasks=_task_views(records, origin, summary, out_dir, copy_videos), colors=colors,
         plots=plots,

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from dynamem.protocol.observation import IMAGE_KEYS
 
-__all__ = ["ARM_OPTIONS", "PAIRED_SEEDS", "VIDEO_MODES", "ArmSpec", "EpisodeRunner", "RolloutConfig", "paired_seeds",
-           "write_video"]
+__all__ = ["ARM_OPTIONS", "PAIRED_SEEDS", "VIDEO_MODES", "ArmSpec", "EpisodeRunner", "RolloutConfig",
+           "paired_seeds", "write_video"]
 
 log = logging.getLogger("dynamem.sim_eval")
 
@@ -283,7 +283,8 @@ def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Map
         "server": {"server_id": client.server_id, "rtt_ms": st["rtt_ms"].mean(), "rtt_ms_p95": st["rtt_ms"].p95(),
                    "queue_ms": st["queue_ms"].mean(), "infer_ms": st["infer_ms"].mean(),
                    "memory_ms": st["memory_ms"].mean(), "total_ms": st["total_ms"].mean(),
-                   "mean_batch": loop.batch.mean(), "serving_s": st["rtt_ms"].s / 1e3, **_server_meta(client)},
+                   "mean_batch": loop.batch.mean(), "serving_s": st["rtt_ms"].s / 1e3,
+                   **_server_meta(client)},
         "memory": memory,
         "options": dict(arm.options),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -205,8 +205,10 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
     return errors
 
 
-def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int, arm: str, error: str) -> None:
-    """Append an errored episode to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts retried and lost ones)."""
+def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int, arm: str,
+                error: str) -> None:
+    """Append an errored episode to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts the retried and the
+    lost ones)."""
     import time
 
     path = run_dir / "logs" / f"errors-{shard}-of-{num_shards}.jsonl"

@@ -97,11 +97,12 @@ def test_dom_has_every_task_arm_seed_and_links_resolve(paired_page):
     for task in plan["tasks"]:
         buttons = [a["data-seed"] for t, a, anc in dom.elems
                    if t == "button" and "data-seed" in a and _within(anc, **{"data-task": task})]
-        panels = [a["data-seed"] for t, a, anc in dom.elems
-                  if t == "div" and "panel" in a.get("class", "").split() and _within(anc, **{"data-task": task})]
+        panels = [a["data-seed"] for t, a, anc in dom.elems if t == "div"
+                  and "panel" in a.get("class", "").split() and _within(anc, **{"data-task": task})]
         assert buttons == panels == [str(s) for s in plan["seeds"]]
         for seed in plan["seeds"]:
-            cols = [a["data-arm"] for t, a, anc in dom.elems if t == "div" and "col" in a.get("class", "").split()
+            cols = [a["data-arm"] for t, a, anc in dom.elems
+                    if t == "div" and "col" in a.get("class", "").split()
                     and _within(anc, **{"data-task": task}) and _within(anc, **{"data-seed": str(seed)})]
             assert cols == list(ARMS), (task, seed)
             vids = {a["data-arm"]: a["src"] for t, a, anc in dom.elems if t == "video"
@@ -214,11 +215,13 @@ def _browser():
     chrome = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
     driver = shutil.which("chromedriver")
     if not chrome or not driver:
-        return None, "no chromium/chromedriver on PATH (scripts/setup.sh installs them: apt chromium chromium-driver)"
+        return None, ("no chromium/chromedriver on PATH (scripts/setup.sh installs them: apt-get install "
+                      "chromium chromium-driver)")
     o = Options()
     o.binary_location = chrome
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars",
-              "--window-size=1360,1000", "--mute-audio", "--autoplay-policy=no-user-gesture-required"):
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+              "--hide-scrollbars", "--window-size=1360,1000", "--mute-audio",
+              "--autoplay-policy=no-user-gesture-required"):
         o.add_argument(a)
     o.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     return webdriver.Chrome(service=Service(driver), options=o), ""
@@ -238,8 +241,8 @@ def test_browser_seed_picker_sync_and_screenshot(paired_page):
         drv.get(paired_page.resolve().as_uri())
         task = "#task-PressButtonN"
         ready = ".map(v => v.readyState >= 1 && !v.error).every(x => x)"
-        WebDriverWait(drv, 30).until(lambda d: d.execute_script(_VIDEOS + ".length === 3 && " + _VIDEOS[7:] + ready,
-                                                                task))
+        WebDriverWait(drv, 30).until(
+            lambda d: d.execute_script(_VIDEOS + ".length === 3 && " + _VIDEOS[7:] + ready, task))
         srcs = drv.execute_script(_VIDEOS + ".map(v => v.getAttribute('src'))", task)
         assert srcs == [f"rollouts/PressButtonN/seed100-{a}.mp4" for a in ARMS]
 
@@ -257,8 +260,8 @@ def test_browser_seed_picker_sync_and_screenshot(paired_page):
                            "s.dispatchEvent(new Event('input'));")
         WebDriverWait(drv, 30).until(lambda d: d.execute_script(
             _VIDEOS + ".every(v => !v.seeking && Math.abs(v.currentTime - 2.0) < 0.06)", task))
-        heads = drv.execute_script(f"return Array.from(document.querySelectorAll('{task} .panel.on .playhead'))"
-                                   ".map(h => +h.getAttribute('x1'))")
+        heads = drv.execute_script(f"return Array.from(document.querySelectorAll('{task} .panel.on "
+                                   ".playhead')).map(h => +h.getAttribute('x1'))")
         assert len(heads) == 3 and len({round(h, 3) for h in heads}) == 1 and heads[0] > 1
         assert drv.find_element(By.CSS_SELECTOR, f"{task} .step").text == "step 40"
 
@@ -290,3 +293,20 @@ def test_browser_seed_picker_sync_and_screenshot(paired_page):
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     finally:
         drv.quit()
+
+
+def test_paired_video_mode_and_errors_log(tmp_path):
+    from dynamem.sim_eval.rollout import PAIRED_SEEDS, RolloutConfig, paired_seeds
+    from dynamem.sim_eval.shard import _note_error
+
+    assert RolloutConfig(video="paired").video == "paired"
+    with pytest.raises(ValueError, match="none, first, paired, all"):
+        RolloutConfig(video="some")
+    assert paired_seeds([9, 3, 5, 1, 7]) == frozenset(sorted([9, 3, 5, 1, 7])[:PAIRED_SEEDS])
+    # an errored episode noted by a shard shows as retried once it is recorded, as lost while it is not
+    run = tmp_path / "run"
+    shutil.copytree(PAIRED, run)
+    _note_error(run, 0, 2, "PressButtonN", 101, "memory", "RuntimeError: boom")
+    text = " ".join(" ".join(_dom(_render(run, tmp_path / "r")).text).split())
+    assert "retried 2: PressButtonN seed 100 zeroed, PressButtonN seed 101 memory" in text
+    assert "lost 1: PutBackBlock seed 101 control" in text
