@@ -124,6 +124,8 @@ def _frames_at(video: Path, steps: Sequence[int]) -> list[np.ndarray]:
     import imageio.v2 as imageio
 
     want = sorted({int(s) for s in steps if s >= 0})
+    if not want:
+        return []
     out: dict[int, np.ndarray] = {}
     reader = imageio.get_reader(video)
     try:
