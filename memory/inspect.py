@@ -43,18 +43,23 @@ def draw_writes(ax, write_steps, num_steps: int, stage_steps=None, events=(), fa
 
 
 def draw_frame_strip(fig, spec, write_steps, stored_frames, max_frames: int = 12) -> int:
-    """The frames stored at the memory writes, evenly sampled down to ``max_frames``, each titled with its
-    step, in the subplot spec ``spec``. Returns how many were drawn."""
+    """The frames stored at the memory writes, evenly sampled down to ``max_frames``, side by side in one image
+    (one axes: cheap enough to draw per rollout) in the subplot spec ``spec``, each titled with its step.
+    Returns how many were drawn."""
     n_img = min(max_frames, len(write_steps))
     if not n_img:
         return 0
-    sub = spec.subgridspec(1, n_img)
     idx = np.linspace(0, len(write_steps) - 1, n_img).round().astype(int)
-    for j, i in enumerate(idx):
-        a = fig.add_subplot(sub[j])
-        a.imshow(stored_frames[i])
-        a.set_title(f"t={int(write_steps[i])}", fontsize=7)
-        a.axis("off")
+    frames = [np.asarray(stored_frames[i])[..., :3] for i in idx]
+    h, w = frames[0].shape[:2]
+    gap = max(2, w // 12)
+    strip = np.full((h, n_img * (w + gap) - gap, 3), 255, np.uint8)
+    ax = fig.add_subplot(spec)
+    for j, (i, f) in enumerate(zip(idx, frames)):
+        strip[:, j * (w + gap): j * (w + gap) + w] = f[:h, :w]
+        ax.text(j * (w + gap) + w / 2, -1, f"t={int(write_steps[i])}", ha="center", va="bottom", fontsize=7)
+    ax.imshow(strip)
+    ax.axis("off")
     return n_img
 
 

@@ -42,7 +42,7 @@ from typing import Any
 from dynamem.config import ConfigError, check_keys, given, load_toml, suggest
 
 from .plan import DEFAULT_ENDPOINT, EvalPlan, ServeSpec, parse_seeds, parse_shard, split_flags
-from .rollout import RolloutConfig
+from .rollout import PAIRED_SEEDS, RolloutConfig
 
 __all__ = ["EvalConfig", "build_plan", "eval_config", "parse_arms", "register"]
 
@@ -367,7 +367,7 @@ def add_eval_parser(sub) -> None:
                    help="task option, e.g. PressButtonN.n_presses=1 (repeatable)")
     p.add_argument("--video", choices=("none", "first", "paired", "all"), help=f"record MP4s (default {d.video}; "
                    "first: the first success and first failure per task and arm; paired: every arm of each "
-                   "task's first 3 seeds, the ones report.html shows side by side)")
+                   f"task's first {PAIRED_SEEDS} seeds, the ones report.html shows side by side)")
     p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
