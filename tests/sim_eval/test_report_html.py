@@ -1,7 +1,7 @@
 """report.html from fixed runs: the DOM (every task, arm and seed; every link resolves to a file), the memory
 strips against the recorded videos, old records without videos or anchor steps, and a real headless Chromium
 (no console errors, the seed picker switches the videos, the scrubber moves every video together, a screenshot
-for docs/figures/report.png).
+for docs/figures/report.png when DYNAMEM_DOC_FIGURES=1).
 
 ``eval_paired`` is a real two-task run (``dynamem eval --config configs/main.toml --tasks PressButtonN
 PutBackBlock --seeds 100-101 --image-size 64 --video paired``) with one episode taken out and an errors log
@@ -230,7 +230,7 @@ def _browser():
 _VIDEOS = "return Array.from(document.querySelectorAll(arguments[0] + ' .panel.on video'))"
 
 
-def test_browser_seed_picker_sync_and_screenshot(paired_page):
+def test_browser_seed_picker_sync_and_screenshot(paired_page, tmp_path):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -285,7 +285,9 @@ def test_browser_seed_picker_sync_and_screenshot(paired_page):
                                     ".getBoundingClientRect().bottom + window.scrollY) + 12")
         drv.set_window_size(1360, int(bottom) + 140)  # the window's frame takes some of the height
         drv.execute_script("window.scrollTo(0, 0)")
-        shot = ROOT / "docs" / "figures" / "report.png"
+        # DYNAMEM_DOC_FIGURES=1 refreshes the committed docs figure; otherwise the shot stays in the test's folder
+        docs = os.environ.get("DYNAMEM_DOC_FIGURES") == "1"
+        shot = (ROOT / "docs" / "figures" if docs else tmp_path) / "report.png"
         shot.parent.mkdir(parents=True, exist_ok=True)
         tmp = shot.with_name(".report.part.png")
         assert drv.save_screenshot(str(tmp))
