@@ -26,6 +26,7 @@ _LAZY: dict[str, str] = {
     "builtin": "dynamem.server.adapters.builtin",
     "noop": "dynamem.server.adapters.builtin",
     "mlp": "dynamem.server.adapters.torch_mlp",
+    "memvla": "dynamem.server.adapters.memvla",
     "scripted": "dynamem.server.adapters.scripted",
     "scripted-memoryless": "dynamem.server.adapters.scripted",
     "replay": "dynamem.server.adapters.replay",
