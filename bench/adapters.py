@@ -17,7 +17,7 @@ two 224x224 RGB cameras, an 8-D state and a prompt.
 - with ``--served``: ``served_ms``, a ``PolicyClient`` act through a real ``dynamem serve <adapter>`` process
   (Zenoh hop + server), and ``served_added_ms`` = served_ms - direct_ms.
 
-The three paths alternate call by call; each ratio is the median over rounds of the round's adapter median over
+The three paths alternate call by call in a rotating order; each ratio is the median over rounds of the round's adapter median over
 the round's baseline median (``ratio_per_round`` lists them), so drift on a shared machine hits all alike.
 
 Usage: ``python bench/adapters.py [--calls 200] [--rounds 5] [--served] [--only openpi,cosmos]``
@@ -156,9 +156,10 @@ def bench_one(kind: str, calls: int, rounds: int, served: bool) -> dict:
         ratios: dict[str, list[float]] = {"direct": [], "bare": []}
         for _ in range(rounds):
             per = {k: [] for k in paths}
-            for _ in range(calls):  # the paths alternate call by call: drift hits all three alike
-                for k, fn in paths.items():
-                    per[k] += timed(fn, 1)
+            names = list(paths)
+            for i in range(calls):  # the paths alternate call by call, in a rotating order: drift and the
+                for k in names[i % 3:] + names[: i % 3]:  # position in the cycle hit all three alike
+                    per[k] += timed(paths[k], 1)
             med = {k: statistics.median(v) for k, v in per.items()}
             for k, rs in ratios.items():
                 rs.append(med["adapter"] / med[k])
