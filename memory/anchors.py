@@ -42,7 +42,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["CHANNELS", "AnchorConfig", "AnchorDetector", "anchors_for_episode", "rescan_anchors_numpy"]
+__all__ = ["CHANNELS", "AnchorConfig", "AnchorDetector", "anchors_for_episode", "is_write_step",
+           "rescan_anchors_numpy"]
 
 CHANNELS = ("gripper", "motion", "wrist")
 """Event channel names; ``AnchorDetector.events`` holds ``(event_frame, channel_index)``."""
@@ -241,6 +242,13 @@ class AnchorDetector:
 
     def nbytes(self) -> int:
         return 16 * len(self.events) + 8 * len(self._pending) + 256
+
+
+def is_write_step(t: int, anchor: bool, initial_write: bool) -> bool:
+    """THE rule of when a bank is written, online (middleware, per step) and offline (cache, per recorded step):
+    at every anchor, and at step 0 (the initial state, its causal window the first frame repeated) when the bank
+    asks for it (``bank.initial_write``). An anchor at step 0 and the initial write are one write."""
+    return bool(anchor) or (bool(initial_write) and int(t) == 0)
 
 
 def anchors_for_episode(states: np.ndarray, gripper: np.ndarray,

@@ -1,15 +1,21 @@
 """Memory banks behind one interface (numpy only; no torch).
 
-A bank receives one candidate latent per anchor (``write(latent, step)``) and is read once per control step
-(``read() -> BankRead``). Reads have a fixed number of slots (``bank.slots``) so a backbone always sees the same
+A bank receives one candidate latent per anchor (``write(latent, step)``; ``step`` is the control step of the
+write) and is read once per control step (``read() -> BankRead``). A bank whose config sets ``initial_write`` also
+gets the latent of the episode's first frame at step 0 (:func:`~dynamem.memory.anchors.is_write_step`, the one rule
+of the online and offline paths). Reads have a fixed number of slots (``bank.slots``) so a backbone always sees the same
 token count; empty slots are masked. ``state()`` returns the bank's exact contents as numpy arrays — what the
 offline cache stores and what ``debug_memory`` replies carry, compared byte for byte.
 
 - :class:`AppendOnlyBank` — DynaMem (thesis §4.4): K=32 slots, append-only, the earliest entry dropped past
   K, no merging. The default, and the only bank whose training-time contents are trivially the inference-time ones.
 - :class:`MultiBank` — DIM-WAM (§III.C-D): K banks x N slots (8 x 12), Algorithm 1 update per bank,
-  Algorithm 2 read (chronological flatten across banks; the bank-identity embedding and RoPE on time are token-space
-  operations applied by :class:`~dynamem.memory.projector.MemoryProjector`).
+  Algorithm 2 read (chronological flatten across banks; the bank-identity embedding is a token-space operation
+  applied by :class:`~dynamem.memory.projector.MemoryProjector`). Slot 1 of every bank is the initial state: the
+  multi-bank writes frame 0 by default (``initial_write``).
+
+Time unit: every ``BankRead.times`` is in control steps, for every bank (the multi-bank's merge rule runs on event
+ordinals internally, as its paper specifies, but what it exposes is the mass-weighted control step).
 - :class:`TokenMergeBank` — MemoryVLA's consolidation rule: past capacity L, merge the most cosine-similar
   adjacent pair by their mean, keeping the earlier timestep.
 - :class:`SlotMemory` — the RoboMME BinFill study, §3.2: ``M <- LayerNorm(M + alpha * x)`` with K=8 slots
@@ -50,7 +56,8 @@ class BankRead:
 
     - ``latents`` (S, *entry) float32 — zeros where masked;
     - ``mask`` (S,) bool — True = a real memory entry;
-    - ``times`` (S,) float64 — the bank's time index per slot (ordering and RoPE position; 0 where masked);
+    - ``times`` (S,) float64 — the control step each slot was written at (for a merged slot the mass-weighted mean
+      of its entries' steps; for the slot memory the last write's step); 0 where masked;
     - ``bank_ids`` (S,) int16 — which bank a slot came from (0 for single banks).
     """
 
@@ -71,6 +78,7 @@ class MemoryBank(abc.ABC):
 
     def __init__(self, entry_shape: tuple[int, ...]):
         self.entry_shape = tuple(int(s) for s in entry_shape)
+        self.initial_write = False       # also written at step 0 (the initial state); set from the bank's config
         self.version = 0
         self._read: BankRead | None = None
         self._read_version = -1
@@ -187,8 +195,11 @@ class MultiBank(MemoryBank):
     """DIM-WAM multi-type historical event memory (its Algorithms 1 and 2), ``n_banks`` x ``n_slots``.
 
     Per bank, one-indexed as in the paper: slot 1 is the initial-state anchor, slot N the latest event, slots
-    2..N-1 compressed middle history. A candidate is the latent of one anchor; its time index is the anchor's
-    ordinal (``t_new = i``, the paper's segment index), so ``tau = N - 1`` is measured in events.
+    2..N-1 compressed middle history. With ``initial_write`` (the default) the first candidate is the latent of
+    the episode's first frame (step 0), so slot 1 holds the initial scene; later candidates are the anchors'.
+    Inside Algorithm 1 a candidate's time index is its ordinal (``t_new = i``, the paper's segment index), so
+    ``tau = N - 1`` and the redundancy decay are measured in events, and the read is sorted by it; the read exposes
+    control steps (each slot's mass-weighted write step), the time unit of every bank.
 
     The paper gives every bank the same candidate; banks differ through learned bank-specific subspaces. With a
     frozen encoder we stand in for those with fixed random views: bank k compares events by the cosine of
@@ -315,20 +326,20 @@ class MultiBank(MemoryBank):
         return True
 
     def _build_read(self):
-        """Algorithm 2 lines 1-7: every valid slot of every bank (init duplicates excluded), sorted by time
-        (ties: bank, then slot order)."""
+        """Algorithm 2 lines 1-7: every valid slot of every bank (init duplicates excluded), sorted by time — the
+        control step, the unit the read exposes (ties: event time, bank, slot order). Within a bank the two orders
+        agree (slots hold contiguous runs of events); across banks, merged slots sort by their mean step."""
         S = self.slots
         take = self._valid & ~self._dup
         ks, ns = np.nonzero(take)
-        times = self._t[ks, ns]
-        order = np.lexsort((ns, ks, times))
+        order = np.lexsort((ns, ks, self._t[ks, ns], self._step[ks, ns]))
         ks, ns = ks[order], ns[order]
         n = ks.size
         lat = np.zeros((S, *self.entry_shape), dtype=np.float32)
         lat[:n] = self._m[ks, ns]
         mask = np.arange(S) < n
         t = np.zeros(S, dtype=np.float64)
-        t[:n] = self._t[ks, ns]
+        t[:n] = self._step[ks, ns]
         b = np.zeros(S, dtype=np.int16)
         b[:n] = ks
         return BankRead(lat, mask, t, b)
@@ -463,13 +474,23 @@ class SlotMemory(MemoryBank):
 # -------------------------------------------------------------------------------------------------------------
 # Bank configs: one frozen dataclass per bank type (types, not a mode flag); ``name`` is the CLI spelling.
 
+# ``initial_write``: the bank also gets the latent of the first frame's causal window at step 0. On for the
+# multi-bank (DIM-WAM Algorithm 1 lines 2-5: the fixed initial-state anchor); off for the others, which write at
+# anchors only (DynaMem thesis §4.4).
+
+def _built(bank: MemoryBank, initial_write: bool) -> MemoryBank:
+    bank.initial_write = bool(initial_write)
+    return bank
+
+
 @dataclass(frozen=True)
 class AppendOnlyConfig:
     capacity: int = 32
+    initial_write: bool = False
     name: ClassVar[str] = "dynamem"
 
     def build(self, entry_shape) -> AppendOnlyBank:
-        return AppendOnlyBank(entry_shape, capacity=self.capacity)
+        return _built(AppendOnlyBank(entry_shape, capacity=self.capacity), self.initial_write)
 
     def to_dict(self):
         return {"type": self.name, **asdict(self)}
@@ -482,10 +503,12 @@ class MultiBankConfig:
     view_dim: int = 64
     fill_init: bool = True
     seed: int = 0
+    initial_write: bool = True
     name: ClassVar[str] = "multibank"
 
     def build(self, entry_shape) -> MultiBank:
-        return MultiBank(entry_shape, self.n_banks, self.n_slots, self.view_dim, self.fill_init, self.seed)
+        return _built(MultiBank(entry_shape, self.n_banks, self.n_slots, self.view_dim, self.fill_init, self.seed),
+                      self.initial_write)
 
     def to_dict(self):
         return {"type": self.name, **asdict(self)}
@@ -494,10 +517,11 @@ class MultiBankConfig:
 @dataclass(frozen=True)
 class TokenMergeConfig:
     capacity: int = 32
+    initial_write: bool = False
     name: ClassVar[str] = "tokenmerge"
 
     def build(self, entry_shape) -> TokenMergeBank:
-        return TokenMergeBank(entry_shape, capacity=self.capacity)
+        return _built(TokenMergeBank(entry_shape, capacity=self.capacity), self.initial_write)
 
     def to_dict(self):
         return {"type": self.name, **asdict(self)}
@@ -508,10 +532,11 @@ class SlotMemoryConfig:
     n_slots: int = 8
     dim: int = 512
     seed: int = 0
+    initial_write: bool = False
     name: ClassVar[str] = "slot"
 
     def build(self, entry_shape) -> SlotMemory:
-        return SlotMemory(entry_shape, self.n_slots, self.dim, self.seed)
+        return _built(SlotMemory(entry_shape, self.n_slots, self.dim, self.seed), self.initial_write)
 
     def to_dict(self):
         return {"type": self.name, **asdict(self)}

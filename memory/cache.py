@@ -1,7 +1,8 @@
 """The offline memory cache: anchors and bank contents at every step of every recorded episode.
 
 Same definition as the online middleware, computed from the episode file: the same :class:`AnchorDetector` over
-the recorded proprio stream, windows cut from the recorded frames by :func:`episode_window`, and the same
+the recorded proprio stream, the same write rule (:func:`~dynamem.memory.anchors.is_write_step`: anchors, plus step
+0 for a bank that asks for the initial state), windows cut from the recorded frames by :func:`episode_window`, and the same
 :func:`~dynamem.memory.middleware.write_anchor` (encoder at batch size 1, pinned threads) into the same bank
 class. The online path differs only in where the window's frames come from (a rolling buffer), which is what the
 exactness tests pin down: bank contents equal byte for byte at every step.
@@ -19,15 +20,19 @@ Episode files (robomimic-style, as ``dynamem collect`` writes them; keys nest on
 
 Cache file layout (HDF5; no pickle)::
 
-    attrs: format = "dynamem-memory-cache/1", config (MemoryConfig JSON), encoder (fingerprint), source
+    attrs: format = "dynamem-memory-cache/2", config (MemoryConfig JSON), encoder (fingerprint), source
     episodes/<demo name>/                      attrs: num_samples, stage_steps (if the demo has them)
-        anchor        (T,) bool        a write happened at step t
+        anchor        (T,) bool        the R5* detector fired at step t
+        write         (T,) bool        the bank was written at step t (anchors, and step 0 with initial_write)
         version       (T,) int32       index into state/* of the bank contents after step t (0 = empty bank)
         write_steps   (n,) int64       the steps that wrote
         latents       (n, 16, h, w)    the latent written at each of them
         events        (E, 2) int64     accepted detector events: (event frame, channel 0 gripper/1 motion/2 wrist)
         state/<key>   (n + 1, ...)     bank.state() before any write, then after each write
         proprio       (T, 8) float32, gripper (T,) float32, stored_frames (n, H, W, 3) uint8  (for inspection)
+
+Format 1 files (no ``write``; built before banks could write the initial state) are refused with a message to
+rebuild, rather than read with another write rule than the server's.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from .anchors import anchors_for_episode
+from .anchors import anchors_for_episode, is_write_step
 from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
 from .middleware import write_anchor
 from .window import SlidingWindowEncoder, episode_window, latent_shape
@@ -62,7 +67,7 @@ __all__ = [
     "write_cache",
 ]
 
-CACHE_FORMAT = "dynamem-memory-cache/1"
+CACHE_FORMAT = "dynamem-memory-cache/2"
 
 
 def _need_h5py():
@@ -213,7 +218,8 @@ def _recorded_episode(f: DemoFile, name: str, c: MemoryConfig) -> RecordedEpisod
 @dataclass
 class EpisodeCache:
     name: str
-    anchor: np.ndarray
+    anchor: np.ndarray          # (T,) bool: the detector fired
+    write: np.ndarray           # (T,) bool: the bank was written (anchors, plus step 0 with initial_write)
     version: np.ndarray
     write_steps: np.ndarray
     latents: np.ndarray
@@ -239,7 +245,8 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
         raise ValueError(f"{ep.name}: frames must be (T, H, W, 3) uint8, got {frames.dtype}{frames.shape}")
     bank = config.bank.build(latent_shape(frames.shape[1:3]))
     snaps = [bank.state()]
-    steps = np.flatnonzero(anchor).astype(np.int64)
+    write = np.array([is_write_step(t, a, bank.initial_write) for t, a in enumerate(anchor.tolist())], dtype=bool)
+    steps = np.flatnonzero(write).astype(np.int64)
     lat = []
     for g in steps:
         lat.append(write_anchor(encoder, bank, episode_window(frames, int(g), config.window), int(g)))
@@ -247,7 +254,7 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
     states = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     entry = latent_shape(frames.shape[1:3])
     return EpisodeCache(
-        name=ep.name, anchor=anchor, version=np.cumsum(anchor).astype(np.int32), write_steps=steps,
+        name=ep.name, anchor=anchor, write=write, version=np.cumsum(write).astype(np.int32), write_steps=steps,
         latents=np.stack(lat) if lat else np.zeros((0, *entry), np.float32),
         events=np.asarray(events, dtype=np.int64).reshape(-1, 2), states=states,
         proprio=ep.states.astype(np.float32), gripper=ep.gripper.astype(np.float32),
@@ -270,7 +277,7 @@ def write_cache(path: str, caches: list[EpisodeCache], config: MemoryConfig, enc
             g.attrs["num_samples"] = len(c.anchor)
             if c.stage_steps is not None:
                 g.attrs["stage_steps"] = np.asarray(c.stage_steps, dtype=np.int64)
-            for k in ("anchor", "version", "write_steps", "latents", "events", "proprio", "gripper"):
+            for k in ("anchor", "write", "version", "write_steps", "latents", "events", "proprio", "gripper"):
                 g.create_dataset(k, data=getattr(c, k))
             g.create_dataset("stored_frames", data=c.stored_frames, compression="gzip", compression_opts=1)
             s = g.create_group("state")
@@ -294,7 +301,13 @@ def read_cache(path: str | Path, names: list[str] | None = None) -> tuple[dict, 
     """-> (file attrs, episodes in demo order). ``names``: read only these episodes (KeyError if one is absent)."""
     h5py = _need_h5py()
     with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != CACHE_FORMAT:
+        fmt = f.attrs.get("format")
+        fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+        if isinstance(fmt, str) and fmt.startswith("dynamem-memory-cache/") and fmt != CACHE_FORMAT:
+            raise ValueError(f"{path} is a DynaMem memory cache of format {fmt!r}; this build reads {CACHE_FORMAT!r} "
+                             "(banks that ask for it are also written the initial state at step 0, which older "
+                             "caches lack): rebuild it with `dynamem memory cache EPISODES.h5 -o CACHE.h5`")
+        if fmt != CACHE_FORMAT:
             raise ValueError(f"{path} is not a DynaMem memory cache (format {f.attrs.get('format')!r}); build one "
                              "with `dynamem memory cache EPISODES.h5 -o CACHE.h5`")
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
@@ -307,8 +320,8 @@ def read_cache(path: str | Path, names: list[str] | None = None) -> tuple[dict, 
         for name in have if names is None else names:
             g = f["episodes"][name]
             out.append(EpisodeCache(
-                name=name, **{k: g[k][()] for k in ("anchor", "version", "write_steps", "latents", "events",
-                                                      "proprio", "gripper", "stored_frames")},
+                name=name, **{k: g[k][()] for k in ("anchor", "write", "version", "write_steps", "latents",
+                                                      "events", "proprio", "gripper", "stored_frames")},
                 states={k: g["state"][k][()] for k in g["state"]},
                 stage_steps=np.asarray(g.attrs["stage_steps"]) if "stage_steps" in g.attrs else None))
     return attrs, out
@@ -324,7 +337,7 @@ def build_cache_file(episodes_path: str, out_path: str, config: MemoryConfig,
         c = build_episode_cache(ep, config, encoder)
         caches.append(c)
         if log:
-            log(f"{ep.name}: {len(ep)} steps, {int(c.anchor.sum())} anchors")
+            log(f"{ep.name}: {len(ep)} steps, {int(c.anchor.sum())} anchors, {len(c.write_steps)} writes")
     write_cache(out_path, caches, config, encoder.fingerprint, source=str(episodes_path))
     return caches
 

@@ -64,7 +64,10 @@ class MemoryConfig:
     - ``zero_memory``: the server-wide zeroing switch (mask all memory, everything else unchanged); a request
       turns it on for itself with ``options={"zero_memory": True}``;
     - ``projector_path``: ``.npz`` weights of the memory projector (``weight`` (D, in), ``bias`` (D,), optional
-      ``bank_embed`` (n_banks, D)); empty = zero-initialised (memory is then exactly a no-op);
+      ``bank_embed`` (n_banks, D), optional ``gate``); empty = untrained, its gate closed: every slot is masked,
+      so memory is exactly a no-op for a backbone that honours the mask;
+    - ``rope``: rotate ``tokens`` backbones' memory tokens by their control step (off: the DynaMem thesis uses no
+      RoPE, and it has not been measured to help);
     - ``strict_steps``: refuse an act whose ``step`` is not the next one of the episode (replaying the same step
       returns the same memory without advancing it).
     """
@@ -75,7 +78,7 @@ class MemoryConfig:
     window: int = 17
     zero_memory: bool = False
     projector_path: str = ""
-    rope: bool = True
+    rope: bool = False
     strict_steps: bool = True
     image_key: str = IMAGE_KEY
     state_key: str = STATE_KEY

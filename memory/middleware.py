@@ -6,9 +6,10 @@ memory: the steps a chunk broker executed from its buffered chunk arrive with th
 (only the keys ``describe()["memory"]["step_keys"]`` names) and are consumed in order before the act's own step.
 Per ``act``: attach the bank to the observation in the form the inner backbone's spec asks for, delegate::
 
-    spec.memory == "tokens"   ->  memory/tokens (S, D) float32 + memory/mask (S,) bool   (zero-init projector)
+    spec.memory == "tokens"   ->  memory/tokens (S, D) float32 + memory/mask (S,) bool   (zero-gated projector)
     spec.memory == "latents"  ->  memory/latents (S, *entry) float32 + memory/mask (S,) bool
-                                  (+ memory/times (S,) float32 and memory/bank_ids (S,) int16 for the multi-bank)
+                                  + memory/times (S,) float32 (control steps) + memory/bank_ids (S,) int16
+                                  (every bank; built by dynamem.memory.reads.latents_obs, as training reads them)
     spec.memory is None       ->  nothing attached; the bank is still maintained (replay, inspection)
 
 (``*entry`` is (16, H/8, W/8) for the latent banks and (D,) = (512,) for the slot memory, whose slots are vectors.)
@@ -45,9 +46,10 @@ import numpy as np
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
 from dynamem.protocol.policy import ObservedStep
 
-from .anchors import AnchorDetector
+from .anchors import AnchorDetector, is_write_step
 from .banks import MemoryBank, MultiBank
 from .config import MemoryConfig
+from .reads import latents_obs
 from .window import RollingFrameBuffer, SlidingWindowEncoder, latent_shape
 
 __all__ = ["STATE_NAME", "DynaMem", "MemorySession", "write_anchor"]
@@ -240,7 +242,7 @@ class DynaMem(BasePolicy):
             raise BadRequest(f"{self.config.image_key!r}: {exc}") from None
         anchor = sess.detector.step(s[0], s[1], s[2], s[3], s[4], s[5], grip)
         sess.t += 1
-        if anchor:                              # the only place the encoder runs
+        if is_write_step(sess.t, anchor, sess.bank.initial_write):   # the only place the encoder runs
             t0 = time.perf_counter()
             write_anchor(self.encoder, sess.bank, sess.buffer.window_frames(), sess.t)
             sess.encode_ms = (time.perf_counter() - t0) * 1e3
@@ -291,31 +293,22 @@ class DynaMem(BasePolicy):
         obs2 = obs
         if self.mode == "tokens":
             obs2 = dict(obs)
-            if zeroed:
+            projector = None if zeroed else self._projector(sess.bank)
+            if projector is None or not projector.open:      # zeroed, or a closed (untrained) gate: no memory
                 obs2["memory/tokens"] = np.zeros((sess.bank.slots, self.inner.spec.memory_token_dim), np.float32)
                 obs2["memory/mask"] = np.zeros(sess.bank.slots, dtype=bool)
+                obs2["memory/tokens"].setflags(write=False)
+                obs2["memory/mask"].setflags(write=False)
             else:
                 if sess.tokens_version != sess.bank.version:
-                    sess.tokens = self._projector(sess.bank).project(read)
+                    sess.tokens = projector.project(read)
                     sess.tokens.setflags(write=False)
                     sess.tokens_version = sess.bank.version
                 obs2["memory/tokens"] = sess.tokens
                 obs2["memory/mask"] = read.mask
         elif self.mode == "latents":
             obs2 = dict(obs)
-            multi = isinstance(sess.bank, MultiBank)
-            if zeroed:
-                obs2["memory/latents"] = np.zeros_like(read.latents)
-                obs2["memory/mask"] = np.zeros_like(read.mask)
-                if multi:
-                    obs2["memory/times"] = np.zeros(read.times.shape, np.float32)
-                    obs2["memory/bank_ids"] = np.zeros_like(read.bank_ids)
-            else:
-                obs2["memory/latents"] = read.latents
-                obs2["memory/mask"] = read.mask
-                if multi:
-                    obs2["memory/times"] = read.times.astype(np.float32)
-                    obs2["memory/bank_ids"] = read.bank_ids
+            obs2.update(latents_obs(read, zeroed))
         info = {"bank": sess.bank.kind, "slots_used": int(read.used), "anchor": bool(anchor),
                 "anchor_steps": fired, "last_anchor_step": int(sess.detector.last_anchor_step),
                 "step": int(sess.t), "writes": int(sess.writes), "zeroed": zeroed, "observed": n_observed,

@@ -1,17 +1,27 @@
-"""The memory projector (thesis §4.4): flattened latent -> one memory token per slot, zero-initialised.
+"""The memory projector (thesis §4.4): flattened latent -> one memory token per slot, behind a zero-initialised gate.
 
-``tokens[s] = RoPE_t[s](W @ flatten(latent[s]) + b + bank_embed[bank[s]])`` for valid slots, exactly 0 for masked
-ones. ``W``, ``b`` and ``bank_embed`` start at zero, so an untrained projector emits all-zero tokens. Whether that
-makes the whole injection a no-op depends on how the backbone reads them: a backbone whose memory path adds
-(attention-weighted) linear functions of the tokens to its residual stream gets exactly ``x + 0 == x`` (tested in
-``tests/memory/test_projector.py`` with a small torch backbone, bit for bit); plain softmax attention over zero keys
-would still shift the attention weights, which is why empty and zeroed slots are also masked.
+``tokens[s] = gate * RoPE_t[s](W @ flatten(latent[s]) + b + bank_embed[bank[s]])`` for valid slots, exactly 0 for
+masked ones. ``gate`` is one scalar that starts at 0 (``W`` starts at a seeded small random draw, ``b`` and
+``bank_embed`` at 0, so the gate gets a gradient from the first step), and while it is 0 the gate is *closed*.
 
-The bank-identity embedding and RoPE on time are Algorithm 2's read-side operations (DIM-WAM);
-for single banks ``bank_ids`` are all 0 and RoPE positions are the entries' steps. Rotating zero is zero, so both
-keep the no-op property.
+The contract that makes the untrained memory path exactly inert, for any backbone:
 
-Weights load from ``.npz`` (``weight`` (D, in), ``bias`` (D,), optional ``bank_embed`` (n_banks, D)); never pickle.
+- a masked slot (``memory/mask`` False) is absent: the backbone must act exactly as if the slot were not there
+  (drop it, or give it no weight in a way that changes no other number); an all-False mask is "no memory", the
+  contract the zeroing switch also relies on;
+- a closed gate (an untrained projector, ``projector_path`` empty) masks every slot: the middleware then attaches
+  zero tokens and an all-False mask, exactly what ``zero_memory`` attaches.
+
+Zero tokens alone are not inert: appended unmasked to a softmax-attention prefix they take attention weight and
+shift every output (``tests/memory/test_projector.py`` measures it on a 2-layer pre-RMSNorm prefix-append backbone,
+and checks that the closed gate gives bit-identical actions to the backbone without memory).
+
+Positions: ``times`` are control steps for every bank. RoPE on them is off by default (``MemoryConfig.rope``; the
+DynaMem thesis uses none, and it has not been measured to help here); the option stays. The bank-identity
+embedding is Algorithm 2's read-side operation (DIM-WAM); for single banks ``bank_ids`` are all 0.
+
+Weights load from ``.npz`` (``weight`` (D, in), ``bias`` (D,), optional ``bank_embed`` (n_banks, D), optional
+``gate`` (scalar); a file without ``gate`` holds trained weights and loads with the gate open at 1); never pickle.
 """
 
 from __future__ import annotations
@@ -24,7 +34,8 @@ __all__ = ["MemoryProjector"]
 
 
 class MemoryProjector(nn.Module):
-    def __init__(self, in_dim: int, token_dim: int, n_banks: int = 1, rope: bool = True, rope_base: float = 10000.0):
+    def __init__(self, in_dim: int, token_dim: int, n_banks: int = 1, rope: bool = False,
+                 rope_base: float = 10000.0, seed: int = 0):
         super().__init__()
         if token_dim < 1:
             raise ValueError(f"a tokens backbone must declare memory_token_dim >= 1 in its spec, got {token_dim}")
@@ -32,21 +43,30 @@ class MemoryProjector(nn.Module):
         self.rope, self.rope_base = bool(rope), float(rope_base)
         self.linear = nn.Linear(self.in_dim, self.token_dim)
         self.bank_embed = nn.Parameter(torch.zeros(self.n_banks, self.token_dim))
+        self.gate = nn.Parameter(torch.zeros(()))
+        g = torch.Generator().manual_seed(int(seed))
         with torch.no_grad():
-            self.linear.weight.zero_()
+            self.linear.weight.copy_(torch.randn(self.token_dim, self.in_dim, generator=g) / self.in_dim ** 0.5)
             self.linear.bias.zero_()
         half = self.token_dim // 2
         self.register_buffer("inv_freq", self.rope_base ** (-torch.arange(half, dtype=torch.float64) * 2.0
                                                              / max(1, self.token_dim)), persistent=False)
 
+    @property
+    def open(self) -> bool:
+        """False while the gate is exactly 0 (untrained): the middleware then masks every slot."""
+        return bool(self.gate.detach() != 0)
+
     def forward(self, latents: torch.Tensor, mask: torch.Tensor, times: torch.Tensor | None = None,
                 bank_ids: torch.Tensor | None = None) -> torch.Tensor:
-        """latents (S, *entry) float32, mask (S,) bool -> tokens (S, D) float32, rows of masked slots exactly 0."""
+        """latents (S, *entry) float32, mask (S,) bool -> tokens (S, D) float32, rows of masked slots exactly 0
+        (all rows 0 while the gate is closed)."""
         x = self.linear(latents.reshape(latents.shape[0], -1))
         if bank_ids is not None:
             x = x + self.bank_embed[bank_ids.long()]
         if self.rope and times is not None:
             x = self._rope(x, times)
+        x = self.gate * x
         return torch.where(mask[:, None], x, torch.zeros((), dtype=x.dtype))
 
     def _rope(self, x: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
@@ -93,11 +113,15 @@ class MemoryProjector(nn.Module):
                         raise ValueError(f"bank_embed in {path} is {e.shape}, need ({self.n_banks}, "
                                          f"{self.token_dim})")
                     self.bank_embed.copy_(torch.from_numpy(e.astype(np.float32)))
+                gate = _read(z, "gate", path).reshape(-1) if "gate" in z.files else np.ones(1, np.float32)
+                if gate.shape != (1,):
+                    raise ValueError(f"gate in {path} has {gate.size} values; it is one scalar")
+                self.gate.copy_(torch.tensor(float(gate[0]), dtype=torch.float32))
         return self
 
     def save_npz(self, path: str) -> None:
         np.savez(path, weight=self.linear.weight.detach().numpy(), bias=self.linear.bias.detach().numpy(),
-                 bank_embed=self.bank_embed.detach().numpy())
+                 bank_embed=self.bank_embed.detach().numpy(), gate=self.gate.detach().numpy())
 
 
 def _refusal(path: str, exc: Exception) -> str:

@@ -5,7 +5,9 @@ it. Every training sample at step t pairs the observation of step t (image, stat
 the policy reads online at step t: the cached writes replayed through the bank's own read
 (:func:`dynamem.memory.reads.episode_reads`, which checks the replay against the cached state byte for byte) and
 turned into observation keys by the same function the served path's keys follow
-(:func:`dynamem.memory.reads.latents_obs`). Targets: the next H actions (the last one repeated past the end).
+(:func:`dynamem.memory.reads.latents_obs`). Targets: the next H actions (the last one repeated past the end);
+the auxiliary labels (progress classes, past actions) come from :func:`dynamem.memory.reads.step_labels` and
+:func:`dynamem.memory.reads.past_actions`.
 
 Arms: ``memory`` (the bank as read online) and ``control`` (the same network, data and steps with memory zeroed
 at every step: all-zero latents, all-False mask, as the middleware's zeroing switch gives).
@@ -93,8 +95,7 @@ class Episode:
     frames: np.ndarray        # (T, H, W, 3) uint8
     states: np.ndarray        # (T, Ds) float32
     actions: np.ndarray       # (T, A) float32
-    stage_before: np.ndarray  # (T,) stages completed before the action of step t
-    n_stages: int
+    labels: object            # dynamem.memory.reads.StepLabels
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
 
@@ -116,7 +117,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos."""
     import h5py
     from dynamem.memory.cache import config_from_cache, read_cache
-    from dynamem.memory.reads import episode_reads
+    from dynamem.memory.reads import episode_reads, step_labels
     from dynamem.sim_eval.demos import DemoReader
 
     episodes: list[Episode] = []
@@ -145,8 +146,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 elif (reads.slots, reads.multi) != (slots, multi):
                     raise ValueError(f"{cpath}: bank with {reads.slots} slots (multi={reads.multi}); earlier caches "
                                      f"have {slots} (multi={multi}); train on caches of one memory config")
-                stage = np.asarray(demo.stage, np.int64)
-                before = np.concatenate([[0], stage[:-1]]) if len(stage) else stage
+                labels = step_labels(demo.stage, demo.stage_flags, max(1, len(demo.stage_names)))
                 w = np.ones(len(demo), np.float32)
                 g = raw["data"][demo.name]
                 if upweight != 1.0 and upweight_key in g:
@@ -158,8 +158,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 episodes.append(Episode(
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
-                    actions=np.asarray(demo.actions, np.float32), stage_before=before,
-                    n_stages=max(1, len(demo.stage_names)), weight=w, reads=reads))
+                    actions=np.asarray(demo.actions, np.float32), labels=labels, weight=w, reads=reads))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
                          f"{list(demo_paths)} has one")
@@ -169,13 +168,11 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
 
 
 def _targets(ep: Episode, t: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    from dynamem.memory.reads import past_actions
+
     T = len(ep.actions)
     fut = ep.actions[np.minimum(np.arange(t, t + H), T - 1)]
-    past = np.zeros((H, ep.actions.shape[1]), np.float32)
-    lo = max(0, t - H)
-    if t > 0:
-        past[H - (t - lo):] = ep.actions[lo:t]
-    return fut, past
+    return fut, past_actions(ep.actions, t, H)
 
 
 def sample_obs(ep: Episode, t: int, zeroed: bool) -> dict:
@@ -268,6 +265,7 @@ def plot_losses(jsonl: Path, png: Path) -> None:
 def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     """Run (or resume) one training run; -> summary dict (steps, final loss, wall time, paths)."""
     import torch
+    from dynamem.memory.reads import progress_bin
     from torch.nn import functional as F
     from tqdm import tqdm
 
@@ -330,8 +328,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             f_, p_ = _targets(ep, t, H)
             fut.append(f_)
             past.append(p_)
-            r = ep.stage_before[t] / ep.n_stages
-            prog.append(min(int(r * cfg.progress_bins), cfg.progress_bins - 1))
+            prog.append(progress_bin(ep.labels, t, cfg.progress_bins))
         batch = prepare_batch(obs, mcfg)
         if cfg.slot_dropout > 0:
             keep = torch.rand(batch.mask.shape, generator=gen) >= cfg.slot_dropout
