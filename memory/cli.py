@@ -150,7 +150,7 @@ def _cmd_cache(args) -> int:
     eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
     caches = build_cache_file(args.episodes_file, args.output, cfg, episodes=eps,
                               log=(lambda m: print(m, file=sys.stderr)) if not args.quiet else None)
-    n = sum(int(c.anchor.sum()) for c in caches)
+    n = sum(len(c.write_steps) for c in caches)
     print(json.dumps({"episodes": len(caches), "steps": int(sum(len(c.anchor) for c in caches)), "writes": n,
                       "bank": cfg.bank.name, "output": args.output}))
     return 0

@@ -14,7 +14,8 @@ from membackbones import RecordingBackbone
 
 BANKS = {
     "dynamem": AppendOnlyConfig(capacity=6),          # small capacities so truncation/merging happen in 180 steps
-    "multibank": MultiBankConfig(n_banks=3, n_slots=4),
+    "dynamem-initial": AppendOnlyConfig(capacity=6, initial_write=True),
+    "multibank": MultiBankConfig(n_banks=3, n_slots=4),           # writes the initial state (its default)
     "tokenmerge": TokenMergeConfig(capacity=4),
     "slot": SlotMemoryConfig(),
 }
@@ -47,7 +48,8 @@ def test_online_equals_offline_cache_at_every_step(name, episode_file, tmp_path)
         mw.release(ctx)
         assert np.array_equal(np.asarray(anchors), cache.anchor)
         assert cache.anchor.sum() >= 5
-    if name in ("dynamem", "tokenmerge"):
+        assert bool(cache.write[0]) is (name in ("multibank", "dynamem-initial")) and not cache.anchor[0]
+    if name in ("dynamem", "dynamem-initial", "tokenmerge"):
         assert caches[0].states["mask"][-1].all()                    # the bank filled up (truncation/merges ran)
 
 

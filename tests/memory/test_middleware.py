@@ -202,15 +202,18 @@ def test_spec_and_describe(small_encoder):
     assert d["memory"]["bank"]["type"] == "dynamem" and d["memory"]["encoder_fingerprint"].startswith("builtin")
 
 
-def test_a_served_observation_never_changes_afterwards(episodes, small_encoder):
+def test_a_served_observation_never_changes_afterwards(episodes, small_encoder, tmp_path):
     """Whatever keeps an observation (a recorder, an async batcher) sees the memory as it was served: later writes
     never reach arrays already handed to the backbone."""
     ep, _ = episodes[0]
     for memory in ("latents", "tokens"):
         inner = RecordingBackbone(memory)
+        proj = ""
         if memory == "tokens":
             inner._spec = PolicySpec(chunk_len=2, memory="tokens", memory_token_dim=8)
-        mw = DynaMem(inner, MemoryConfig(projector_path=""), encoder=small_encoder)
+            proj = str(tmp_path / "proj.npz")                 # trained weights (gate open): real tokens
+            np.savez(proj, weight=np.ones((8, 16 * 8 * 8), np.float32), bias=np.zeros(8, np.float32))
+        mw = DynaMem(inner, MemoryConfig(projector_path=proj), encoder=small_encoder)
         ctx = EpisodeContext(f"alias-{memory}")
         mw.setup_episode(ctx)
         kept = []
@@ -224,7 +227,8 @@ def test_a_served_observation_never_changes_afterwards(episodes, small_encoder):
         changed = [(t, k) for t, d in enumerate(kept) for k, (served, snap) in d.items()
                    if served.tobytes() != snap.tobytes()]
         assert not changed, f"{memory}: {len(changed)} served arrays changed later, e.g. {changed[:3]}"
-        assert all(not v.flags.writeable for d in kept for k, (v, _) in d.items() if k != "memory/times")
+        assert all(not v.flags.writeable for d in kept for k, (v, _) in d.items())
+        assert kept[-1]["memory/mask"][0].any()
 
 
 def _streamed(mw, ep, ctx, replan=5, chunk_len=10):

@@ -60,6 +60,7 @@ def test_server_bank_equals_offline_cache_byte_for_byte(name, episode_file, tmp_
                 problems = diff_states(chunk.info["memory_state"], cache.state_at(t))
                 assert not problems, f"{ep.name} step {t}: {problems}"
             assert queried == list(range(0, len(ep), 5))
+            assert bool(cache.write[0]) is (name == "multibank")      # the initial state, checked at step 0
             assert fired == [int(s) for s in np.nonzero(cache.anchor[: queried[-1] + 1])[0]]
             assert any(s % 5 for s in fired)            # anchors between queries reached the server's memory
             assert broker.end()["steps"] == len(queried)
