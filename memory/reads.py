@@ -95,11 +95,12 @@ def step_labels(stage: np.ndarray, stage_flags: np.ndarray | None = None, n_stag
     return StepLabels(done, flags, (np.minimum(done, k) / k).astype(np.float32), k)
 
 
-def progress_bin(labels: StepLabels, t: int, bins: int) -> int:
-    """The progress class of step t out of ``bins`` (the progress head's target): ``floor(done * bins / n)``, in
-    integers, capped at ``bins - 1``."""
-    done = min(int(labels.stages_done[t]), labels.n_stages)
-    return min(done * int(bins) // labels.n_stages, int(bins) - 1)
+def progress_bin(stages_done: int, n_stages: int, bins: int) -> int:
+    """The progress class out of ``bins`` (the progress head's target) of a step before which ``stages_done`` of
+    ``n_stages`` stages were complete (:attr:`StepLabels.stages_done`): ``floor(done * bins / n)`` in integers,
+    capped at ``bins - 1``."""
+    n = max(1, int(n_stages))
+    return min(min(int(stages_done), n) * int(bins) // n, int(bins) - 1)
 
 
 def past_actions(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:

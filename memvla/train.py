@@ -95,7 +95,8 @@ class Episode:
     frames: np.ndarray        # (T, H, W, 3) uint8
     states: np.ndarray        # (T, Ds) float32
     actions: np.ndarray       # (T, A) float32
-    labels: object            # dynamem.memory.reads.StepLabels
+    stage_before: np.ndarray  # (T,) stages completed before the action of step t (StepLabels.stages_done)
+    n_stages: int
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
 
@@ -158,7 +159,8 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 episodes.append(Episode(
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
-                    actions=np.asarray(demo.actions, np.float32), labels=labels, weight=w, reads=reads))
+                    actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
+                    n_stages=labels.n_stages, weight=w, reads=reads))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
                          f"{list(demo_paths)} has one")
@@ -328,7 +330,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             f_, p_ = _targets(ep, t, H)
             fut.append(f_)
             past.append(p_)
-            prog.append(progress_bin(ep.labels, t, cfg.progress_bins))
+            prog.append(progress_bin(int(ep.stage_before[t]), ep.n_stages, cfg.progress_bins))
         batch = prepare_batch(obs, mcfg)
         if cfg.slot_dropout > 0:
             keep = torch.rand(batch.mask.shape, generator=gen) >= cfg.slot_dropout

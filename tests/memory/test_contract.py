@@ -118,7 +118,7 @@ def test_append_only_writes_at_anchors_unless_it_asks_for_the_initial_state(epis
         _, (cache,) = read_cache(str(tmp_path / f"c{initial}.h5"))
         assert bool(cache.write[0]) is initial and np.array_equal(cache.write[1:], cache.anchor[1:])
         ep = next(read_episodes(episode_file, [0]))
-        online, mw = served_memory(cfg, ep)
+        online, _ = served_memory(cfg, ep)
         assert bool(online[0]["memory/mask"].any()) is initial
         assert MemoryConfig.from_json(cfg.to_json()) == cfg
 
@@ -149,7 +149,8 @@ def test_step_labels_are_what_was_known_before_the_step():
     assert lab.stages_done.tolist() == [0, 0, 0, 1, 1, 2]
     assert lab.stage_flags.tolist() == [[0, 0], [0, 0], [0, 0], [1, 0], [1, 0], [1, 1]]
     assert lab.progress.tolist() == [0.0, 0.0, 0.0, 0.5, 0.5, 1.0] and lab.n_stages == 2
-    assert [progress_bin(lab, t, 4) for t in range(6)] == [0, 0, 0, 2, 2, 3]
+    assert [progress_bin(int(d), lab.n_stages, 4) for d in lab.stages_done] == [0, 0, 0, 2, 2, 3]
+    assert progress_bin(1, 3, 10) == 3 and progress_bin(5, 3, 10) == 9
     assert step_labels(stage).n_stages == 1 and step_labels(np.zeros(0, np.int16)).stages_done.shape == (0,)
     acts = np.arange(12, dtype=np.float32).reshape(6, 2)
     assert not past_actions(acts, 0, 3).any()
