@@ -1,10 +1,10 @@
 """The offline memory cache: anchors and bank contents at every step of every recorded episode.
 
 Same definition as the online middleware, computed from the episode file: the same :class:`AnchorDetector` over
-the recorded proprio stream, the same write rule (:func:`~dynamem.memory.anchors.is_write_step`: anchors, plus step
-0 for a bank that asks for the initial state), windows cut from the recorded frames by :func:`episode_window`, and the same
-:func:`~dynamem.memory.middleware.write_anchor` (encoder at batch size 1, pinned threads) into the same bank
-class. The online path differs only in where the window's frames come from (a rolling buffer), which is what the
+the recorded proprio stream, the same write rule (:func:`~dynamem.memory.anchors.is_write_step`: anchors, plus
+step 0 for a bank that asks for the initial state), windows cut from the recorded frames by
+:func:`episode_window`, and the same :func:`~dynamem.memory.middleware.write_anchor` (encoder at batch size 1,
+pinned threads) into the same bank class. The online path differs only in where the window's frames come from (a rolling buffer), which is what the
 exactness tests pin down: bank contents equal byte for byte at every step.
 
 Episode files (robomimic-style, as ``dynamem collect`` writes them; keys nest on '/')::
