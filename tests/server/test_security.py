@@ -29,6 +29,7 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
+from dynamem.client.launch import free_port
 from dynamem.protocol import (
     PROTOCOL_VERSION,
     ActRequest,
@@ -39,7 +40,6 @@ from dynamem.protocol import (
     unpackb,
 )
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions, open_session
-from dynamem.server.launch import free_port
 
 DEFAULT_PORT = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
 
@@ -57,7 +57,8 @@ NETNS = _netns_ok()
 
 class Served:
     """A `dynamem serve` process (optionally alone in a fresh network namespace with only loopback up); its
-    stdout and stderr are collected line by line."""
+    stdout and stderr are collected line by line. Not the suite's ServerProcess: a server inside its own network
+    namespace cannot be probed from this one, so readiness is its "serving" line, and refusals are expected."""
 
     def __init__(self, *args: str, netns: bool = False, expect_start: bool = True, timeout: float = 60.0):
         self.namespace = f"s{uuid.uuid4().hex[:8]}"
