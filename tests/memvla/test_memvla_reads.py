@@ -1,6 +1,7 @@
 """Train = inference for what a ``latents`` backbone reads: the reads replayed from the offline cache
 (:func:`dynamem.memory.reads.episode_reads`) equal, byte for byte at every step, the memory keys the DynaMem
-middleware puts into the observation online, for the append-only and the multi-bank."""
+middleware puts into the observation online, for the append-only and the multi-bank (its initial-state write
+included)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,9 @@ def test_cached_reads_equal_online_observation(bank, tmp_path):
                 assert online[k].dtype == offline[k].dtype and online[k].shape == offline[k].shape, (t, k)
                 assert online[k].tobytes() == offline[k].tobytes(), (bank, i, t, k)
         assert int(reads.mask[-1].sum()) >= 2          # the bank really filled
+        assert sorted(rec.seen[0]) == ["memory/bank_ids", "memory/latents", "memory/mask", "memory/times"]
+        # the multi-bank holds the initial state from step 0 (its slot 1); the append-only bank writes at anchors
+        assert bool(rec.seen[0]["memory/mask"].any()) is (bank == "multibank")
 
 
 def test_replay_refuses_a_cache_of_another_config(tmp_path):
