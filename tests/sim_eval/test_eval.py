@@ -134,7 +134,9 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(10)
-    deadline = time.monotonic() + 20
+    # SIGTERM from the kernel: the server drains (up to its 10 s drain timeout) and workers exit; on 2 loaded
+    # cores that has taken ~20 s, so the bound tells "stopped" from "orphaned", not how fast
+    deadline = time.monotonic() + 60
     while _procs_mentioning(str(run)) or _procs_mentioning(f"--namespace {ns}"):
         assert time.monotonic() < deadline, "workers or the embedded server outlived their eval parent"
         time.sleep(0.2)
