@@ -9,7 +9,8 @@ Modules (flat):
 - ``projector``  zero-initialised memory projector, one token per slot (torch)
 - ``config``     ``MemoryConfig`` (frozen, JSON-able)
 - ``middleware`` ``DynaMem``: a BasePolicy wrapping a BasePolicy, per-episode state in ``ctx.state["dynamem"]``
-- ``cache``      the offline cache over recorded episodes (same code as online) and byte-for-byte comparison
+- ``cache``      the offline cache over recorded episodes (same code as online), the one demo reader, comparison
+- ``reads``      what a policy reads at every step (the one builder of the latents keys) and per-step labels
 - ``inspect``    anchor-timeline PNGs; ``cli``: serve flags and the ``dynamem memory`` verbs
 - ``synthetic``  recorded episodes with known events, for tests and benchmarks
 
@@ -22,7 +23,7 @@ import importlib
 
 _LAZY = {
     "AnchorConfig": "anchors", "AnchorDetector": "anchors", "rescan_anchors_numpy": "anchors",
-    "anchors_for_episode": "anchors",
+    "anchors_for_episode": "anchors", "is_write_step": "anchors",
     "BuiltinCausalEncoder": "encoders", "CosmosTokenizerEncoder": "encoders", "VideoEncoder": "encoders",
     "SlidingWindowEncoder": "window", "RollingFrameBuffer": "window", "episode_window": "window",
     "window_indices": "window",
@@ -33,7 +34,8 @@ _LAZY = {
     "MemoryConfig": "config", "EncoderConfig": "config",
     "DynaMem": "middleware", "MemorySession": "middleware", "write_anchor": "middleware",
     "EpisodeCache": "cache", "RecordedEpisode": "cache", "build_cache_file": "cache", "read_cache": "cache",
-    "read_episodes": "cache", "diff_states": "cache",
+    "read_episodes": "cache", "diff_states": "cache", "DemoFile": "cache",
+    "latents_obs": "reads", "episode_reads": "reads", "EpisodeReads": "reads", "step_labels": "reads",
 }
 
 __all__ = sorted(_LAZY)  # noqa: PLE0605 - the lazy table is the one list of public names

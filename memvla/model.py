@@ -2,7 +2,7 @@
 
 Per control step it sees the agent-view image (uint8 HWC), the proprio ``observation/state`` and the ``prompt``,
 and the bank as the middleware hands a ``latents`` backbone: ``memory/latents`` (S, 16, H/8, W/8),
-``memory/mask`` (S,) and, for the multi-bank, ``memory/times`` (S,). It returns an (H, 7) action chunk.
+``memory/mask`` (S,) and ``memory/times`` (S,) (control steps, every bank kind). It returns an (H, 7) action chunk.
 
 Architecture::
 
@@ -54,7 +54,7 @@ class MemVLAConfig:
     ``state_dim``/``action_dim``/``chunk_len``; ``dim``: width; ``max_slots``: most memory slots read;
     ``entry_channels``: latent channels per slot (16 for the DynaMem encoders); ``heads``: attention heads;
     ``progress_bins``: classes of the progress head; ``use_times``: add a time embedding when the read has
-    ``memory/times`` (the multi-bank)."""
+    ``memory/times`` (control steps; every bank kind attaches them)."""
 
     prompts: tuple[str, ...] = ()
     state_dim: int = 8

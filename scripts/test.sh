@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The test command: set up (scripts/setup.sh), then the fast suite (everything not marked slow or gpu). Real
+# The test command: set up (scripts/setup.sh), then the fast suite (everything not marked slow). Real
 # Zenoh sessions between real processes on 127.0.0.1 and real robosuite environments (short horizons, small
 # images). Extra arguments go to pytest; a -m of your own replaces the default selection:
 #   bash scripts/test.sh                         # the fast suite
@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
-select=(-m "not slow and not gpu")
+select=(-m "not slow")
 where=(tests)
 for a in "$@"; do
   case "$a" in

@@ -2,8 +2,8 @@
 
     dynamem serve memvla --arg checkpoint=PATH --memory dynamem
 
-``spec.memory = "latents"``: the DynaMem middleware attaches ``memory/latents`` + ``memory/mask`` (+ ``times``
-for the multi-bank) and the network encodes them itself. ``act_batch`` runs one forward pass for the batch.
+``spec.memory = "latents"``: the DynaMem middleware attaches ``memory/latents`` + ``memory/mask`` + ``memory/times``
+(control steps) and the network encodes them itself. ``act_batch`` runs one forward pass for the batch.
 Deterministic: chunked regression has no sampling, weights are fixed, and ``threads`` pins torch's CPU threads
 (reductions split by thread count, so a server and an in-process model agree bit for bit at equal threads and
 equal batch composition). Without ``--memory`` the server refuses acts with a message that says to add it.
