@@ -13,6 +13,14 @@
 - ``inject_ms_per_act``: the middleware's per-act memory time on steps without an anchor (detector, frame buffer,
   attach cached tokens + mask), tokens backbone with D=1024, 128^2 frames; ``memory_ms_per_act_amortized``: the
   same over all steps, writes included; ``encoder_calls`` == ``anchors`` (steps without an anchor never encode).
+- ``anchor_p99_ratio``: through a real ``dynamem serve noop --memory dynamem`` process (Zenoh, another process),
+  a PolicyClient behind ``ActionChunkBroker(replan=5)`` drives synthetic 128^2 episodes, the client spending
+  ``--step-ms`` (default 10 ms, a robosuite step with a 128^2 render on this CPU) per executed control step, as a
+  sim does: p99 act latency over the requests that wrote the memory (an anchor at any of their steps, observed
+  ones included) / p99 over the requests that did not. The server defers writes no read of the request needs
+  (a backbone that reads no memory) until after the reply, so the encode leaves the act's latency as long as
+  the client's slack covers it. ``anchor_p99_ratio_inline``: the same run with ``debug_memory`` (every write
+  in the request, the exact bank returned), the cost without deferral. Target: ``anchor_p99_ratio`` <= 1.5.
 - ``session_bytes_128`` / ``session_bytes_256``: a live DynaMem session (frame buffer + full K=32 bank + cached
   detector; a latents backbone) at 128^2 / 256^2; ``session_bytes_256_<bank>`` for the other banks, full. Target: <= 8 MB
   at 256^2 for the default.
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -201,6 +210,45 @@ def bench_middleware(size: int, token_dim: int) -> dict:
             "inject_token_dim": token_dim}
 
 
+def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
+    from dataclasses import replace
+
+    from dynamem.client import ActionChunkBroker, PolicyClient
+    from dynamem.memory.synthetic import synthetic_episode
+    from dynamem.protocol.transport import ZenohOptions
+    from dynamem.server.launch import ServerProcess
+
+    out: dict = {}
+    eps = [synthetic_episode(size=128, seed=i, scale=2)[0] for i in range(episodes)]
+    with ServerProcess("noop", "--memory", "dynamem", "--max-batch", "1") as sp:
+        client = PolicyClient(sp.name, namespace=sp.namespace,
+                              zenoh=ZenohOptions(mode="client", connect=(sp.endpoint,)), timeout_s=30)
+        for tag, opts in (("", {}), ("_inline", {"debug_memory": True})):
+            client.config = replace(client.config, request_options=opts)
+            broker = ActionChunkBroker(client, replan=5)
+            anchor, quiet = [], []
+            for i, ep in enumerate(eps):
+                broker.begin(f"anchor-bench{tag}-{i}")
+                for t in range(len(ep)):
+                    obs = ep.obs(t)
+                    t0 = time.perf_counter()
+                    chunk = broker.act(obs)
+                    dt = (time.perf_counter() - t0) * 1e3
+                    if broker.fresh:
+                        (anchor if chunk.info["memory"]["anchor_steps"] else quiet).append(dt)
+                    time.sleep(step_ms / 1e3)          # the sim executes the action
+                broker.end()
+            p99a, p99q = float(np.percentile(anchor, 99)), float(np.percentile(quiet, 99))
+            out.update({f"anchor_p99_ms{tag}": round(p99a, 3), f"non_anchor_p99_ms{tag}": round(p99q, 3),
+                        f"anchor_p50_ms{tag}": round(float(np.median(anchor)), 3),
+                        f"non_anchor_p50_ms{tag}": round(float(np.median(quiet)), 3),
+                        f"anchor_p99_ratio{tag}": round(p99a / p99q, 3),
+                        f"anchor_requests{tag}": len(anchor), f"non_anchor_requests{tag}": len(quiet)})
+        client.close()
+    out["anchor_bench_step_ms"] = step_ms
+    return out
+
+
 def session_bytes(size: int, bank_cfg) -> int:
     from dynamem.memory.config import MemoryConfig
     from dynamem.memory.middleware import MemorySession
@@ -221,13 +269,21 @@ def session_bytes(size: int, bank_cfg) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--step-ms", type=float, default=10.0, help="client time per executed control step")
+    ap.add_argument("--only-anchor", action="store_true", help="only the through-a-server anchor latency")
     args = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
     from dynamem.memory.banks import AppendOnlyConfig, MultiBankConfig, SlotMemoryConfig, TokenMergeConfig
 
-    out: dict = {}
+    out: dict = {"load_avg_start": list(os.getloadavg())}
+    out.update(bench_anchor_latency(2 if args.quick else 4, args.step_ms))
+    if args.only_anchor:
+        out["targets"] = {"anchor_p99_ratio<=1.5": out["anchor_p99_ratio"] <= 1.5}
+        out["load_avg_end"] = list(os.getloadavg())
+        print(json.dumps(out))
+        return 0
     out.update(bench_detector(3000, 600 if args.quick else 3000))
     reps = 5 if args.quick else 15
     e128, w128 = bench_encode(128, reps)
@@ -243,7 +299,9 @@ def main(argv=None) -> int:
     out["targets"] = {"detector_us_per_step<=2": out["detector_us_per_step"] <= 2.0,
                       "write_ms_128<=50": out["write_ms_128"] <= 50.0,
                       "session_bytes_256<=8MB": out["session_bytes_256"] <= 8 * 1024 * 1024,
-                      "encoder_calls==anchors": out["encoder_calls"] == out["anchors"]}
+                      "encoder_calls==anchors": out["encoder_calls"] == out["anchors"],
+                      "anchor_p99_ratio<=1.5": out["anchor_p99_ratio"] <= 1.5}
+    out["load_avg_end"] = list(os.getloadavg())
     out["env"] = {"python": platform.python_version(), "torch": torch.__version__, "torch_threads": 1,
                   "machine": platform.machine()}
     print(json.dumps(out))

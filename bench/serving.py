@@ -4,10 +4,19 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
 
 - ``zenoh_rtt_ms_400k`` / ``ws_rtt_ms_400k`` / ``tcp_rtt_ms_400k``: median round trip of one act call with a
   400 KB observation (two 256x256x3 uint8 images + an 8-float state) against a no-op backbone; ``*_10k``: the
-  same with two 40x40 images. The websockets baseline is openpi's own shape: openpi-client's
-  ``WebsocketClientPolicy`` and msgpack_numpy codec against an asyncio websockets server that sends metadata on
-  connect and answers each observation with ``{"actions": (10, 7)}``. The TCP baseline is a length-prefixed
-  msgpack socket with a thread per connection (the floor for a TCP request/response).
+  same with two 40x40 images. The websockets baseline is the real thing: the published ``openpi-server``
+  package's ``WebsocketPolicyServer`` (openpi's own server) hosting a no-op openpi-client ``BasePolicy``,
+  driven by openpi-client's ``WebsocketClientPolicy``. The TCP baseline is a length-prefixed msgpack socket
+  with a thread per connection (the floor for a TCP request/response). ``zenoh_rtt_ms_400k_shm``: ours with the
+  server started with ``--zenoh-shm`` (same-host shared memory; off by default), ``shm_saving_ms_400k``.
+- ``bare_zenoh_rtt_ms_*``: the Zenoh floor from Python, same sessions config as ours: a queryable whose
+  callback only enqueues the query for ONE worker thread, which replies a fixed payload of our reply's size;
+  the requester a plain ``session.get`` of pre-encoded bytes of the same size as our request. No codec, no
+  sessions, no batching: ``overhead_vs_bare_zenoh_*`` = our act RTT / this floor (target <= 1.3).
+- ``breakdown_*``: where one act's time goes, measured with ``time.perf_counter`` around each step of the
+  path (client request encode, server decode + validate, server reply encode, client reply decode, the
+  server's receipt-to-reply time from the reply's ``timing.total_ms``) and the rest of the round trip (Zenoh
+  transport, wake-ups), each in ms and as a share of the RTT.
 - ``throughput_*``: acts per second with 1, 4, 16 concurrent client processes (noop backbone), Zenoh vs ws.
 - ``batching_speedup_16``: throughput of 16 client processes against a compute-bound small torch network, the
   ``mlp`` backbone 24 layers x 512 wide (6.3 M parameters), one intra-op thread per worker, 2 workers, dynamic
@@ -17,13 +26,12 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   where batch 1 streams the weights once per observation; on this CPU MKL's batch-1 path is already within ~5x of
   its batch-16 efficiency per request and two unbatched workers use both cores, so the ceiling is lower.
 
-Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick]``
+Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick] [--skip-compute]``
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import socket
@@ -51,25 +59,64 @@ def make_obs(kb: int) -> dict:
 
 # ------------------------------------------------------------------ baseline servers (subprocess roles)
 def run_ws_server(port: int) -> None:
-    """openpi-style: metadata on connect, then obs -> {"actions"} on the event loop."""
-    import websockets.asyncio.server as wss
-    from openpi_client import msgpack_numpy
+    """openpi's own server (the ``openpi-server`` package) hosting a no-op openpi-client policy."""
+    from openpi_client.base_policy import BasePolicy as OpenpiPolicy
+    from openpi_server import WebsocketPolicyServer
 
     actions = np.zeros((10, 7), np.float32)
-    packer = msgpack_numpy.Packer()
 
-    async def handler(ws):
-        await ws.send(packer.pack({"backbone": "noop"}))
-        async for msg in ws:
-            msgpack_numpy.unpackb(msg)
-            await ws.send(packer.pack({"actions": actions}))
+    class Noop(OpenpiPolicy):
+        def infer(self, obs):
+            return {"actions": actions}
 
-    async def main():
-        async with wss.serve(handler, "127.0.0.1", port, compression=None, max_size=None):
-            print("ready", flush=True)
-            await asyncio.Future()
+    WebsocketPolicyServer(Noop(), host="127.0.0.1", port=port, metadata={"backbone": "noop"}).serve_forever()
 
-    asyncio.run(main())
+
+def run_bare_zenoh_server(endpoint: str, key: str, reply_bytes: int) -> None:
+    """The floor: a callback queryable that only enqueues, ONE worker thread that replies."""
+    import queue
+
+    from dynamem.protocol.transport import ZenohOptions, open_session
+
+    z = open_session(ZenohOptions(mode="peer", listen=(endpoint,)))
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    reply = b"\x00" * reply_bytes
+
+    def worker():
+        while True:
+            query = q.get()
+            query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(key, reply)
+            query.drop()
+
+    threading.Thread(target=worker, daemon=True).start()
+    z.declare_queryable(key, q.put, complete=True)
+    print("ready", flush=True)
+    threading.Event().wait()
+
+
+class BareZenohClient:
+    def __init__(self, target: str, kb: int):
+        from dynamem.protocol import packb
+        from dynamem.protocol.transport import ZenohOptions, open_session
+
+        endpoint, self.key = target.split(",")
+        self.z = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+        self.payload = packb(make_act_wire(kb))
+
+    def infer(self, obs):
+        for r in self.z.get(self.key, payload=self.payload, timeout=30):
+            return r.ok.payload.to_bytes()
+        raise RuntimeError("no reply")
+
+    def close(self):
+        self.z.close()
+
+
+def make_act_wire(kb: int) -> dict:
+    from dynamem.protocol import ActRequest
+
+    return ActRequest("bench-episode", 0, make_obs(kb), {}, ()).to_wire()
 
 
 def _recv_exact(conn, n: int) -> bytes:
@@ -120,7 +167,9 @@ class TcpClient:
         return self.unpackb(_recv_exact(self.sock, n))
 
 
-def make_client(kind: str, target: str):
+def make_client(kind: str, target: str, kb: int = 10):
+    if kind == "bare":
+        return BareZenohClient(target, kb)
     if kind == "ws":
         from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
@@ -137,7 +186,7 @@ def make_client(kind: str, target: str):
 
 
 def run_load(kind: str, target: str, kb: int, start_at: float, duration: float) -> None:
-    client = make_client(kind, target)
+    client = make_client(kind, target, kb)
     obs = make_obs(kb)
     client.infer(obs)  # warm
     while time.time() < start_at:
@@ -150,7 +199,7 @@ def run_load(kind: str, target: str, kb: int, start_at: float, duration: float) 
 
 
 def rtt(kind: str, target: str, kb: int, calls: int) -> float:
-    client = make_client(kind, target)
+    client = make_client(kind, target, kb)
     obs = make_obs(kb)
     for _ in range(10):
         client.infer(obs)
@@ -174,6 +223,67 @@ def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int 
         out, _ = p.communicate(timeout=120)
         total += json.loads(out.strip().splitlines()[-1])["calls"]
     return total / duration
+
+
+def breakdown(target: str, kb: int, calls: int) -> dict:
+    """Each step of one act's path, median ms, and its share of the median round trip."""
+    from dynamem.protocol import DEFAULT_LIMITS, ActReply, ActRequest, PolicySpec, decode_message, packb
+
+    client = make_client("zenoh", target)
+    obs = make_obs(kb)
+    spec = PolicySpec(observation={}, action_dim=7, chunk_len=10)
+    wire = ActRequest(client.episode_id, 0, obs, {}, ()).to_wire()
+    payload = packb(wire)
+    reply = ActReply(client.episode_id, 0, np.zeros((10, 7), np.float32),
+                     {"queue_ms": 0.0, "infer_ms": 0.0, "memory_ms": 0.0, "total_ms": 0.0}, {}, 1, {})
+    reply_bytes = packb(reply.to_wire())
+
+    def med(fn) -> float:
+        ts = []
+        for _ in range(calls):
+            t = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t) * 1e3)
+        return statistics.median(ts)
+
+    def server_decode():
+        decode_message(payload, ActRequest, DEFAULT_LIMITS).validate(spec)
+
+    parts = {"client_encode": med(lambda: packb(ActRequest(client.episode_id, 0, dict(obs), {}, ()).to_wire())),
+             "server_decode_validate": med(server_decode),
+             "server_reply_encode": med(lambda: packb(reply.to_wire())),
+             "client_reply_decode": med(lambda: decode_message(reply_bytes, ActReply, DEFAULT_LIMITS))}
+    for _ in range(10):
+        client.act(obs)
+    rtts, server = [], []
+    for _ in range(calls):
+        t = time.perf_counter()
+        ch = client.act(obs)
+        rtts.append((time.perf_counter() - t) * 1e3)
+        server.append(ch.info["timing"]["total_ms"])
+    client.close()
+    total = statistics.median(rtts)
+    parts["server_receipt_to_reply"] = statistics.median(server)
+    parts["server_other"] = max(0.0, parts["server_receipt_to_reply"] - parts["server_decode_validate"]
+                                - parts["server_reply_encode"])
+    parts["transport_and_wakeups"] = max(0.0, total - parts["client_encode"] - parts["client_reply_decode"]
+                                         - parts["server_receipt_to_reply"])
+    out = {"rtt_ms": round(total, 4)}
+    for k, v in parts.items():
+        out[f"{k}_ms"] = round(v, 4)
+        out[f"{k}_share"] = round(v / total, 3)
+    return out
+
+
+def wait_port(port: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout_s} s")
 
 
 # ------------------------------------------------------------------ servers
@@ -204,7 +314,7 @@ def stop(p: subprocess.Popen) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--role", choices=("bench", "ws-server", "tcp-server", "load"), default="bench")
+    ap.add_argument("--role", choices=("bench", "ws-server", "tcp-server", "bare-server", "load"), default="bench")
     ap.add_argument("--port", type=int)
     ap.add_argument("--kind")
     ap.add_argument("--target")
@@ -213,34 +323,63 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--quick", action="store_true", help="fewer calls and shorter load phases")
+    ap.add_argument("--skip-compute", action="store_true", help="skip the compute-bound batching section")
+    ap.add_argument("--reply-bytes", type=int, default=400)
     a = ap.parse_args()
     if a.role == "ws-server":
         return run_ws_server(a.port)
     if a.role == "tcp-server":
         return run_tcp_server(a.port)
+    if a.role == "bare-server":
+        endpoint, key = a.target.split(",")
+        return run_bare_zenoh_server(endpoint, key, a.reply_bytes)
     if a.role == "load":
         return run_load(a.kind, a.target, a.kb, a.start_at, a.duration)
 
     calls, dur = (50, 2.0) if a.quick else (a.calls, a.duration)
-    out: dict = {}
-    ws_port, tcp_port = free_port(), free_port()
-    ws = start([sys.executable, __file__, "--role", "ws-server", "--port", str(ws_port)])
+    out: dict = {"load_avg_start": list(os.getloadavg())}
+    from dynamem.protocol import ActReply, packb
+
+    reply_bytes = len(packb(ActReply("bench-episode", 0, np.zeros((10, 7), np.float32),
+                                     {"queue_ms": 0.0, "infer_ms": 0.0, "memory_ms": 0.0, "total_ms": 0.0},
+                                     {}, 1, {}).to_wire()))
+    ws_port, tcp_port, bare_port = free_port(), free_port(), free_port()
+    bare_target = f"tcp/127.0.0.1:{bare_port},bench/bare/{uuid.uuid4().hex[:6]}"
+    ws = start([sys.executable, __file__, "--role", "ws-server", "--port", str(ws_port)], ready=None)
     tcp = start([sys.executable, __file__, "--role", "tcp-server", "--port", str(tcp_port)])
+    bare = start([sys.executable, __file__, "--role", "bare-server", "--target", bare_target,
+                  "--reply-bytes", str(reply_bytes)])
     zen, target = start_dynamem("noop")
+    shm, shm_target = start_dynamem("noop", "--zenoh-shm")
     try:
+        wait_port(ws_port)
         for kb, tag in ((400, "400k"), (10, "10k")):
             out[f"zenoh_rtt_ms_{tag}"] = rtt("zenoh", target, kb, calls)
+            out[f"bare_zenoh_rtt_ms_{tag}"] = rtt("bare", bare_target, kb, calls)
             out[f"ws_rtt_ms_{tag}"] = rtt("ws", str(ws_port), kb, calls)
             out[f"tcp_rtt_ms_{tag}"] = rtt("tcp", str(tcp_port), kb, calls)
             out[f"ratio_vs_ws_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"ws_rtt_ms_{tag}"]
             out[f"ratio_vs_tcp_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"tcp_rtt_ms_{tag}"]
+            out[f"overhead_vs_bare_zenoh_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"bare_zenoh_rtt_ms_{tag}"]
+            out[f"breakdown_{tag}"] = breakdown(target, kb, calls)
+        out["zenoh_rtt_ms_400k_shm"] = rtt("zenoh", shm_target, 400, calls)
+        out["shm_saving_ms_400k"] = out["zenoh_rtt_ms_400k"] - out["zenoh_rtt_ms_400k_shm"]
+        out["ratio_vs_ws_400k_shm"] = out["zenoh_rtt_ms_400k_shm"] / out["ws_rtt_ms_400k"]
         for n in (1, 4, 16):
             out[f"throughput_zenoh_{n}"] = throughput("zenoh", target, n, dur)
             out[f"throughput_ws_{n}"] = throughput("ws", str(ws_port), n, dur)
             out[f"throughput_ratio_vs_ws_{n}"] = out[f"throughput_zenoh_{n}"] / out[f"throughput_ws_{n}"]
     finally:
-        for p in (ws, tcp, zen):
+        for p in (ws, tcp, bare, zen, shm):
             stop(p)
+    out["targets"] = {"ratio_vs_ws_400k": "<= 0.8", "ratio_vs_ws_10k": "<= 1.5", "ratio_vs_tcp_400k": "<= 2",
+                      "overhead_vs_bare_zenoh_10k": "<= 1.3", "overhead_vs_bare_zenoh_400k": "<= 1.3",
+                      "throughput_ratio_vs_ws_16": ">= 1.0", "batching_speedup_16": ">= 3"}
+    out["machine"] = {"cpus": os.cpu_count()}
+    if a.skip_compute:
+        out["load_avg_end"] = list(os.getloadavg())
+        print(json.dumps(_rounded(out)))
+        return
     for net, (width, depth) in (("", (512, 24)), ("_wide", (4096, 3))):
         compute = ("--arg", f"width={width}", "--arg", f"depth={depth}", "--arg", "threads=1", "--workers", "2")
         for tag, mb in (("unbatched", "1"), ("batched", "16")):
@@ -251,10 +390,12 @@ def main() -> None:
                 stop(srv)
         out[f"batching_speedup_16{net}"] = (out[f"compute_throughput{net}_batched_16"]
                                             / out[f"compute_throughput{net}_unbatched_16"])
-    out["targets"] = {"ratio_vs_ws_400k": "<= 0.8", "throughput_ratio_vs_ws_16": ">= 1.0",
-                      "batching_speedup_16": ">= 3"}
-    out["machine"] = {"cpus": os.cpu_count()}
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
+    out["load_avg_end"] = list(os.getloadavg())
+    print(json.dumps(_rounded(out)))
+
+
+def _rounded(out: dict) -> dict:
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
 
 
 if __name__ == "__main__":

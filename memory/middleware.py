@@ -33,6 +33,15 @@ Replies carry ``info["memory"] = {"bank", "slots_used", "anchor", "anchor_steps"
 request, observed ones included, at which an anchor fired; ``observed``: how many observed steps it consumed);
 with ``ctx.request_options["debug_memory"]`` also ``info["memory_state"]``: the bank's exact contents (numpy
 arrays, :meth:`MemoryBank.state`) plus ``step``, to compare with the offline cache byte for byte.
+
+Deferred writes (``defer_writes``, set by a policy server that calls :meth:`DynaMem.complete_writes` after it
+has sent the replies): a write whose result no read of the same request needs is recorded (its window of frames
+and step) instead of encoded, and encoded after the reply, off the act's latency. That is every write of a
+request when the backbone reads no memory (``spec.memory is None``) and the request does not ask for
+``debug_memory``; with a backbone that reads the memory, the act's read includes every write up to its own step,
+so nothing is deferred. Invariant: the next ``act`` (any read) first completes the episode's pending writes, in
+order, so the bank a read sees is the bank the offline cache holds at that step. Replies with deferred writes
+report ``slots_used`` as of the completed writes and ``pending_writes``: how many were recorded.
 """
 
 from __future__ import annotations
@@ -74,6 +83,7 @@ class MemorySession:
         "detector",
         "encode_ms",
         "last_anchor",
+        "pending",
         "t",
         "tokens",
         "tokens_version",
@@ -91,6 +101,8 @@ class MemorySession:
         self.tokens_version = -1
         self.last_anchor = False
         self.encode_ms = 0.0
+        self.pending: list[tuple[list[np.ndarray], int]] = []
+        """Deferred writes, oldest first: (the window's frames, the anchor step)."""
 
     def nbytes(self) -> int:
         n = self.buffer.nbytes() + self.detector.nbytes() + 512
@@ -120,6 +132,9 @@ class DynaMem(BasePolicy):
         self._lock = threading.Lock()
         self._local = EpisodeContext("local")
         self._spec = self._extend_spec(inner.spec)
+        self.defer_writes = False
+        """Record writes no read of the request needs and encode them in :meth:`complete_writes` (a server
+        sets this when it calls ``complete_writes`` after each reply)."""
 
     # ----------------------------------------------------------------- contract
     @property
@@ -228,9 +243,30 @@ class DynaMem(BasePolicy):
             raise BadRequest(f"{c.state_key!r} has non-finite values")
         return s, float(prev[-1]), frame
 
-    def _step(self, sess: MemorySession, inputs) -> bool:
+    def complete_writes(self, ctxs) -> int:
+        """Encode and append every deferred write of these episodes, in order (call it after the replies are
+        sent, before the episode's next request is served). Returns how many writes it made."""
+        n = 0
+        for ctx in ctxs:
+            sess = (ctx if ctx is not None else self._local).state.get(STATE_NAME)
+            if sess is not None:
+                n += self._flush(sess)
+        return n
+
+    def _flush(self, sess: MemorySession) -> int:
+        n = 0
+        while sess.pending:
+            frames, step = sess.pending[0]
+            t0 = time.perf_counter()
+            write_anchor(self.encoder, sess.bank, frames, step)
+            sess.encode_ms = (time.perf_counter() - t0) * 1e3
+            sess.pending.pop(0)
+            n += 1
+        return n
+
+    def _step(self, sess: MemorySession, inputs, defer: bool = False) -> bool:
         """Advance one control step (``inputs`` from :meth:`_read_inputs`). Returns whether an anchor fired (and
-        the bank was written)."""
+        the bank was written, or with ``defer`` the write recorded in ``sess.pending``)."""
         s, grip, frame = inputs
         if sess.bank is None:
             sess.bank = self.config.bank.build(latent_shape(frame.shape))
@@ -240,7 +276,10 @@ class DynaMem(BasePolicy):
             raise BadRequest(f"{self.config.image_key!r}: {exc}") from None
         anchor = sess.detector.step(s[0], s[1], s[2], s[3], s[4], s[5], grip)
         sess.t += 1
-        if anchor:                              # the only place the encoder runs
+        if anchor and defer:
+            sess.pending.append((sess.buffer.window_frames(), sess.t))
+            sess.writes += 1
+        elif anchor:                            # the only place the encoder runs (and _flush, deferred)
             t0 = time.perf_counter()
             write_anchor(self.encoder, sess.bank, sess.buffer.window_frames(), sess.t)
             sess.encode_ms = (time.perf_counter() - t0) * 1e3
@@ -248,9 +287,12 @@ class DynaMem(BasePolicy):
         sess.last_anchor = anchor
         return anchor
 
-    def _advance(self, sess: MemorySession, obs, ctx: EpisodeContext) -> tuple[bool, list[int], int]:
-        """Consume ``ctx.observed`` then the act's own step. Returns (anchor at the act's step, the steps of this
-        request at which an anchor fired, how many observed steps were consumed)."""
+    def _advance(self, sess: MemorySession, obs, ctx: EpisodeContext,
+                 defer: bool = False) -> tuple[bool, list[int], int]:
+        """Consume ``ctx.observed`` then the act's own step (writes deferred with ``defer``). Returns (anchor at
+        the act's step, the steps of this request at which an anchor fired, how many observed steps were
+        consumed)."""
+        self._flush(sess)                      # a read sees every earlier write
         step = ctx.step if ctx.step is not None else -1
         observed: Sequence[ObservedStep] = ctx.observed or ()
         if step >= 0 and step == sess.t:
@@ -276,7 +318,7 @@ class DynaMem(BasePolicy):
         fired = []
         anchor = False
         for inputs in pending:
-            anchor = self._step(sess, inputs)
+            anchor = self._step(sess, inputs, defer)
             if anchor:
                 fired.append(int(sess.t))
         return anchor, fired, len(observed)
@@ -284,8 +326,10 @@ class DynaMem(BasePolicy):
     def _prepare(self, obs, ctx: EpisodeContext):
         t0 = time.perf_counter()
         sess = self.session(ctx)
-        anchor, fired, n_observed = self._advance(sess, obs, ctx)
         opts = ctx.request_options or {}
+        debug = bool(opts.get("debug_memory", False))
+        defer = self.defer_writes and self.mode is None and not debug
+        anchor, fired, n_observed = self._advance(sess, obs, ctx, defer)
         zeroed = bool(self.config.zero_memory or opts.get("zero_memory", False))
         read = sess.bank.read()
         obs2 = obs
@@ -320,8 +364,10 @@ class DynaMem(BasePolicy):
                 "anchor_steps": fired, "last_anchor_step": int(sess.detector.last_anchor_step),
                 "step": int(sess.t), "writes": int(sess.writes), "zeroed": zeroed, "observed": n_observed,
                 "memory_ms": (time.perf_counter() - t0) * 1e3}
+        if defer:
+            info["pending_writes"] = len(sess.pending)
         dbg = None
-        if opts.get("debug_memory", False):
+        if debug:
             dbg = sess.bank.state()
             dbg["step"] = np.array(sess.t, dtype=np.int64)
         return obs2, info, dbg

@@ -1,26 +1,33 @@
 """The policy server daemon: one backbone behind Zenoh queryables, episodes keyed by id, dynamic batching.
 
-Threads (a Zenoh callback queryable runs every handler on ONE Python thread, so handlers never do work in the
-callback; each queryable is fed by a FIFO channel read by its own receiver thread)::
+Threads::
 
-    act receiver ──decode, validate, look up session──> ActQueue ──> workers (batch collector in turn)
-                                                                       └─ act_batch ──> replies
+    act threads (workers + 1, all reading the act queryable's ONE FIFO channel)
+        recv ─ decode, validate, look up session ─> ActQueue ─> the same thread collects a batch (leader)
+                                                                  └─ act_batch ──> replies ──> deferred writes
     reset / meta / health receivers ── answer directly (cheap)
     janitor ── evicts sessions idle past the TTL
 
-Idle workers take turns as the batch collector: the collector takes the oldest eligible request, then waits for
-more requests of *other* episodes (an episode is never twice in flight) for at most ``max_wait_ms`` and at most
-one recent backbone call's duration (waiting longer than a call costs is worse than running two batches: a
-cheap backbone is never held up by the window), and only while some live episode could still send one, so a
-lone client is never delayed. While every worker is busy,
-requests accumulate into bigger batches. A slow batch holds one worker; the others keep serving. (Workers pull
-from the queue themselves: one thread hand-off between receipt and inference, measured ~0.1 ms cheaper per
-request than a separate batcher thread feeding an executor.)
+A Zenoh callback queryable runs every handler on ONE Python thread, so no handler does work in a callback: the
+act queryable is a FIFO channel, read by ``workers + 1`` act threads. The thread that receives a request queues
+it and then, when one of the ``workers`` backbone slots is free, becomes the batch collector itself and runs the
+batch: no thread hand-off between receipt and inference (a wake-up of another Python thread costs ~0.05-0.1 ms
+and a GIL hand-off). The collector takes the oldest eligible request, then waits for more requests of *other*
+episodes (an episode is never twice in flight) for at most ``max_wait_ms`` and at most one recent backbone
+call's duration (waiting longer than a call costs is worse than running two batches: a cheap backbone is never
+held up by the window), and only while some live episode could still send one, so a lone client is never
+delayed. Requests the other act threads receive meanwhile join its batch (leader/follower). A slow batch holds
+one slot and one thread; the others keep receiving and serving, and the spare thread keeps answering
+``overloaded`` when every slot is busy and the queue is full. A thread that finishes a batch serves the queue
+before it reads the channel again, so a queued request never waits for a new arrival.
+
+After the replies of a batch are sent, the worker completes the policy's deferred work for those episodes
+(``complete_writes``: DynaMem's memory writes that no read of the request needed), before the episode's next
+request can be taken: the next read sees the write, and the encode is off the act's latency.
 
 Request handling knows nothing of Zenoh: :meth:`PolicyServer.handle` takes an endpoint name, the payload bytes
-and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). The Zenoh layer
-(``start()``) feeds it from the queryables' channels and maps the reply onto ``query.reply`` / ``reply_err``;
-``start(zenoh=False)`` runs the same workers, queue and sessions with no Zenoh at all, for an in-process
+and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). ``start(zenoh=False)``
+runs ``workers`` plain worker threads on the same queue and sessions with no Zenoh at all, for an in-process
 transport (``dynamem.client.InProcessTransport``).
 
 Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
@@ -153,15 +160,16 @@ class _ActQueue:
         self._items = keep
         return out
 
-    def take_batch(self, max_batch: int, max_wait_s: float, live_episodes) -> list[_Pending]:
-        """Block for >= 1 request (returns [] once closed and empty)."""
+    def take_batch(self, max_batch: int, max_wait_s: float, live_episodes, block: bool = True) -> list[_Pending]:
+        """Block for >= 1 request (returns [] once closed and empty); ``block=False``: [] when none is
+        eligible now."""
         with self._cv:
             taken: set[str] = set()
             while True:
                 batch = self._take(max_batch, taken)
                 if batch:
                     break
-                if self.closed and not self._items:
+                if not block or (self.closed and not self._items):
                     return []
                 self._cv.wait(timeout=0.1)
             deadline = time.monotonic() + max_wait_s
@@ -217,6 +225,12 @@ class PolicyServer:
         b = config.batching
         self._queue = _ActQueue(b.queue_capacity)
         self._collector = threading.Lock()
+        self._slots = threading.Semaphore(b.workers)  # concurrent backbone calls (act threads, zenoh mode)
+        self._complete = getattr(policy, "complete_writes", None)
+        if callable(self._complete) and hasattr(policy, "defer_writes"):
+            policy.defer_writes = True  # this server completes them after each reply
+        else:
+            self._complete = None
         self._call_s = b.max_wait_ms / 1000.0  # EMA of one backbone call's duration (bounds the batch window)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -251,8 +265,9 @@ class PolicyServer:
             raise RuntimeError("this PolicyServer is already started")
         if zenoh:
             self._zsession = open_session(self.config.zenoh)
-        for i in range(self.config.batching.workers):
-            self._spawn(f"worker-{i}", self._worker)
+        else:
+            for i in range(self.config.batching.workers):
+                self._spawn(f"worker-{i}", self._worker)
         self._spawn("janitor", self._janitor)
         if zenoh:
             self._start_zenoh()
@@ -271,7 +286,11 @@ class PolicyServer:
             cap = self.config.batching.queue_capacity if name == "act" else 64
             q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
             self._queryables[name] = q
-            self._spawn(f"recv-{name}", self._receive, q, name)
+            if name == "act":
+                for i in range(self.config.batching.workers + 1):
+                    self._spawn(f"worker-act-{i}", self._act_thread, q)
+            else:
+                self._spawn(f"recv-{name}", self._receive, q, name)
         self._token = z.liveliness().declare_token(self.keys.token)
 
     @property
@@ -353,6 +372,40 @@ class PolicyServer:
             t = time.perf_counter()
             p = query.payload
             self.handle(endpoint, p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
+
+    def _act_thread(self, queryable) -> None:
+        """Receive act queries and serve them on this thread (see the module docstring); once the channel is
+        closed (shutdown), serve what is queued, then exit."""
+        handler = queryable.handler
+        key = self.keys.endpoint("act")
+        while True:
+            while self._serve_queued():
+                pass
+            try:
+                query = handler.recv()
+            except Exception:  # noqa: BLE001 - ZError: channel empty and closed after undeclare
+                break
+            t = time.perf_counter()
+            p = query.payload
+            self.handle("act", p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
+        self._worker()
+
+    def _serve_queued(self) -> bool:
+        """Take a batch and run it if a backbone slot is free and a request is eligible; True if one ran."""
+        b = self.config.batching
+        with self._collector:
+            if not self._slots.acquire(blocking=False):
+                return False  # every slot busy: a thread finishing a batch serves the queue next
+            window = min(b.max_wait_ms / 1000.0, self._call_s)
+            batch = self._queue.take_batch(b.max_batch, window, self.sessions.__len__, block=False)
+            if not batch:
+                self._slots.release()
+                return False
+        try:
+            self._run_batch(batch)
+        finally:
+            self._slots.release()
+        return True
 
     def _reply_error(self, reply: Reply, exc: RemoteError) -> None:
         self.stats["errors"] += 1
@@ -442,6 +495,11 @@ class PolicyServer:
             self._batch_sizes[len(batch)] += 1
             for p, res in zip(batch, results):
                 self._answer(p, res, t_start, t_end, len(batch))
+            if self._complete is not None:
+                try:
+                    self._complete(ctxs)
+                except Exception:  # the next request of the episode retries the write and reports it
+                    log.exception("deferred work failed", extra={"event": "deferred_error"})
         finally:
             now = time.monotonic()
             for p in batch:
