@@ -278,7 +278,7 @@ def main(argv=None) -> int:
     from dynamem.memory.banks import AppendOnlyConfig, MultiBankConfig, SlotMemoryConfig, TokenMergeConfig
 
     out: dict = {"load_avg_start": list(os.getloadavg())}
-    out.update(bench_anchor_latency(2 if args.quick else 4, args.step_ms))
+    out.update(bench_anchor_latency(3 if args.quick else 10, args.step_ms))
     if args.only_anchor:
         out["targets"] = {"anchor_p99_ratio<=1.5": out["anchor_p99_ratio"] <= 1.5}
         out["load_avg_end"] = list(os.getloadavg())

@@ -16,10 +16,25 @@ Episodes: ``begin`` / ``end`` (and openpi's ``reset()``, end then begin) go to t
 :class:`~dynamem.protocol.EpisodeClient` (a PolicyClient); for a local policy the broker sets up a fresh
 :class:`~dynamem.protocol.EpisodeContext` itself. Begin each episode through the broker (or use a new broker),
 so its step count starts at 0 with the server's.
+
+Async mode (``lead`` >= 1, LeRobot-style async inference, openpi's "smooth chunks"): the next chunk is asked
+for while the current one executes, so the sim does not wait for the server. The first chunk of an episode is
+asked for at step 0 and used from step 0, as in sync mode; chunk k >= 1 is asked for at step
+``k * replan - lead`` with that step's observation, in a background thread, and used for steps ``k * replan``
+to ``(k + 1) * replan - 1`` from row ``lead`` on (its first ``lead`` rows are for steps the previous chunk
+executed while the request was in flight). Step numbering is unchanged (``ctx.step`` is the control step of the
+queried observation), and the observed list of a request holds the steps executed before it was sent, in
+order (the steps executed while it was in flight go with the next one), so a server's memory still sees every
+control step once, in order. At most one request is in flight; ``chunk_len >= replan + lead`` is required.
+``waits`` / ``wait_s``: the steps on which the sim had to wait for a chunk (sync mode: every query step) and
+how long in all; ``steps`` the steps executed. A failed background request raises on the step its chunk was
+due; the next ``act`` then asks synchronously, with the failed request's steps again in its observed list.
 """
 
 from __future__ import annotations
 
+import threading
+import time
 import uuid
 from collections.abc import Mapping
 from dataclasses import replace
@@ -40,13 +55,22 @@ __all__ = ["ActionChunkBroker"]
 
 
 class ActionChunkBroker(BasePolicy):
-    """``policy``: the inner BasePolicy (a PolicyClient or a local one); ``replan``: actions executed per chunk."""
+    """``policy``: the inner BasePolicy (a PolicyClient or a local one); ``replan``: actions executed per chunk;
+    ``lead``: 0 (sync) or the number of steps before a chunk is due at which it is asked for (async)."""
 
-    def __init__(self, policy: BasePolicy, replan: int = 5):
+    def __init__(self, policy: BasePolicy, replan: int = 5, lead: int = 0):
         if replan < 1:
             raise ValueError(f"replan must be >= 1, got {replan}")
+        if lead < 0 or (lead and lead >= replan):
+            raise ValueError(f"lead must be 0 (sync) or 1..replan-1 (async), got {lead} with replan {replan}")
         self.policy = policy
         self.replan = int(replan)
+        self.lead = int(lead)
+        self.waits = 0
+        self.wait_s = 0.0
+        self.steps = 0
+        self._inflight: _Inflight | None = None
+        self._fresh = False
         self._chunk: ActionChunk | None = None
         self._i = 0
         self.queries = 0
@@ -67,8 +91,9 @@ class ActionChunkBroker(BasePolicy):
 
     @property
     def fresh(self) -> bool:
-        """True when the last ``act`` queried the inner policy."""
-        return self._i == 1
+        """True when the last ``act`` returned the first action used from a newly received chunk (sync: the
+        step that queried the inner policy)."""
+        return self._fresh
 
     @property
     def step_keys(self) -> tuple[str, ...]:
@@ -78,24 +103,84 @@ class ActionChunkBroker(BasePolicy):
         return self._step_keys
 
     def act(self, obs: Observation, ctx: EpisodeContext | None = None) -> ActionChunk:
+        if self.lead and self._chunk is not None:
+            return self._act_async(obs, ctx)
         if self._chunk is None or self._i >= min(self.replan, len(self._chunk.actions)):
             c = ctx if ctx is not None else self._context()
             c.step, c.observed = self.t, tuple(self._observed)
+            t0 = time.perf_counter()
             try:
                 chunk = self.policy.act(obs, c)
             finally:
                 c.observed = ()
+                self.waits += 1
+                self.wait_s += time.perf_counter() - t0
+            if self.lead and len(chunk.actions) < self.replan + self.lead:
+                raise ValueError(f"async mode needs chunks of >= replan + lead = {self.replan + self.lead} "
+                                 f"actions; the policy returned {len(chunk.actions)}")
             self._chunk, self._i = chunk, 0
             self._observed = []
             self.queries += 1
-        else:
-            keys = self.step_keys
-            if keys:
-                self._observed.append(ObservedStep(self.t, {k: obs[k] for k in keys if k in obs}))
+            return self._emit(fresh=True)
+        self._keep(obs)
+        return self._emit()
+
+    def _keep(self, obs: Observation) -> None:
+        keys = self.step_keys
+        if keys:
+            self._observed.append(ObservedStep(self.t, {k: obs[k] for k in keys if k in obs}))
+
+    def _emit(self, fresh: bool = False) -> ActionChunk:
+        assert self._chunk is not None
+        if self._i >= len(self._chunk.actions):
+            raise RuntimeError(f"step {self.t}: the chunk in use has no action left (chunk_len "
+                               f"{len(self._chunk.actions)}, replan {self.replan}, lead {self.lead})")
         a = self._chunk.actions[self._i]
         self._i += 1
+        self._fresh = fresh
         self.t += 1
-        return ActionChunk(a[None], self._chunk.info if self._i == 1 else {})
+        self.steps += 1
+        return ActionChunk(a[None], self._chunk.info if self._fresh else {})
+
+    def _act_async(self, obs: Observation, ctx: EpisodeContext | None) -> ActionChunk:
+        """Async step: switch to the in-flight chunk when it is due, send the next request ``lead`` steps
+        before the next chunk is due, else execute from the current chunk."""
+        if self.t % self.replan == 0 and self._inflight is not None:
+            req, self._inflight = self._inflight, None
+            waited = not req.done.is_set()
+            t0 = time.perf_counter()
+            req.done.wait()
+            if waited:
+                self.waits += 1
+                self.wait_s += time.perf_counter() - t0
+            if req.error is not None:                  # ask again synchronously, with the unconsumed steps
+                self._observed = [*req.observed, req.own, *self._observed]
+                self._chunk = None
+                raise req.error
+            chunk = req.chunk
+            assert chunk is not None
+            if len(chunk.actions) < self.replan + self.lead:
+                self._chunk = None
+                raise ValueError(f"async mode needs chunks of >= replan + lead = {self.replan + self.lead} "
+                                 f"actions; the policy returned {len(chunk.actions)}")
+            self._chunk, self._i = chunk, self.t - req.step
+            self.queries += 1
+            self._keep(obs)
+            return self._emit(fresh=True)
+        if (self.t + self.lead) % self.replan == 0 and self._inflight is None:
+            c = ctx if ctx is not None else self._context()
+            own = ObservedStep(self.t, {k: obs[k] for k in self.step_keys if k in obs})
+            self._inflight = _Inflight(self.policy, obs, c, self.t, tuple(self._observed), own)
+            self._observed = []
+            return self._emit()
+        self._keep(obs)
+        return self._emit()
+
+    def _settle(self) -> None:
+        """Wait for the request in flight (its chunk or error is dropped): before an episode changes."""
+        if self._inflight is not None:
+            self._inflight.done.wait()
+            self._inflight = None
 
     def step(self, obs: Observation, ctx: EpisodeContext | None = None) -> np.ndarray[Any, Any]:
         action: np.ndarray[Any, Any] = self.act(obs, ctx).actions[0]
@@ -109,7 +194,8 @@ class ActionChunkBroker(BasePolicy):
 
     # ------------------------------------------------------------------ episodes
     def _clear(self) -> None:
-        self._chunk, self._i, self.t, self._observed = None, 0, 0, []
+        self._settle()
+        self._chunk, self._i, self.t, self._observed, self._fresh = None, 0, 0, [], False
 
     def _context(self) -> EpisodeContext:
         if self._ctx is None:
@@ -153,6 +239,33 @@ class ActionChunkBroker(BasePolicy):
                 return
         self.end()
         self.begin(**begin_kwargs)
+
+
+class _Inflight:
+    """One background request: ``policy.act(obs, ctx)`` with ``ctx.step`` = ``step`` and ``ctx.observed`` =
+    ``observed``; ``done`` is set once ``chunk`` or ``error`` holds its outcome."""
+
+    def __init__(self, policy: BasePolicy, obs: Observation, ctx: EpisodeContext, step: int,
+                 observed: tuple[ObservedStep, ...], own: ObservedStep):
+        self.step, self.observed, self.own = step, observed, own
+        self.chunk: ActionChunk | None = None
+        self.error: BaseException | None = None
+        self.done = threading.Event()
+        # the sim may reuse its arrays while the request is encoded: send a snapshot
+        snap = {k: np.array(v, copy=True) if isinstance(v, np.ndarray) else v for k, v in obs.items()}
+        self._args = (policy, snap, ctx)
+        threading.Thread(target=self._run, name="dynamem-broker-prefetch", daemon=True).start()
+
+    def _run(self) -> None:
+        policy, obs, ctx = self._args
+        try:
+            ctx.step, ctx.observed = self.step, self.observed
+            self.chunk = policy.act(obs, ctx)
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the step the chunk was due
+            self.error = exc
+        finally:
+            ctx.observed = ()
+            self.done.set()
 
 
 def _memory_step_keys(policy: BasePolicy) -> tuple[str, ...]:

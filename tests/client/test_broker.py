@@ -153,3 +153,43 @@ def test_openpi_face_over_zenoh(builtin_server, client_factory):
     assert broker.queries == 2
     assert broker.end()["steps"] == 2
     assert c.get_server_metadata()["policy"] == builtin_server.name
+
+
+def test_async_broker_asks_lead_steps_early_and_keeps_every_step_in_order():
+    """replan 5, lead 2: chunk k >= 1 is asked for at step 5k - 2 and used from 5k, from row 2 on; each request's
+    observed list holds the steps executed before it was sent, so the steps reach the policy once, in order."""
+    inner = MemoryLike(chunk_len=10)
+    b = ActionChunkBroker(inner, replan=5, lead=2)
+    b.begin()
+    got = [tuple(b.step(_obs(t))) for t in range(17)]
+    b.end()                                                       # settles the request in flight
+    assert [g[0] for g in inner.got] == [0, 3, 8, 13]
+    assert [[o[0] for o in g[1]] for g in inner.got] == [[], [1, 2], [4, 5, 6, 7], [9, 10, 11, 12]]
+    assert [g[2] for g in inner.got] == [0, 3, 8, 13]             # each request carries its own step's obs
+    seen = sorted([s for g in inner.got for s in [o[0] for o in g[1]] + [g[0]]])
+    assert seen == list(range(14))
+    want = [(1, r) for r in range(5)] + [(2, r) for r in range(2, 7)] + [(3, r) for r in range(2, 7)]
+    assert got[:15] == want and got[15:] == [(4, 2), (4, 3)]
+    assert b.steps == 17 and b.queries == 4
+
+
+def test_async_broker_a_failed_prefetch_raises_when_due_and_the_retry_resends_its_steps():
+    inner = MemoryLike(chunk_len=10, fail_at={8})
+    b = ActionChunkBroker(inner, replan=5, lead=2)
+    for t in range(10):
+        b.step(_obs(t))
+    with pytest.raises(TimeoutError):
+        b.step(_obs(10))                                          # the chunk asked for at step 8 was due
+    assert b.t == 10
+    b.step(_obs(10))                                              # synchronous retry of the same step
+    assert inner.got[-1][0] == 10 and [o[0] for o in inner.got[-1][1]] == [4, 5, 6, 7, 8, 9]
+
+
+def test_async_broker_refuses_bad_leads_and_short_chunks():
+    with pytest.raises(ValueError, match="lead"):
+        ActionChunkBroker(Counting(), replan=5, lead=5)
+    with pytest.raises(ValueError, match="lead"):
+        ActionChunkBroker(Counting(), replan=1, lead=1)
+    b = ActionChunkBroker(Counting(chunk_len=6), replan=5, lead=2)
+    with pytest.raises(ValueError, match="replan \\+ lead"):
+        b.step({})
