@@ -14,7 +14,13 @@ Keys:
 - ``shard_scaling``: episodes_per_hour_2shards / episodes_per_hour_1shard (same run, same machine);
 - ``serving_share_of_step``: of the per-step wall time (policy call + env step), the fraction spent in the
   client -> server -> client path (client-measured act round trips), 1-shard run; ``..._2shards`` too;
-- ``rtt_ms_mean``, ``server_total_ms_mean``, ``env_ms_per_step``: where a step's time goes.
+- ``rtt_ms_mean``, ``server_total_ms_mean``, ``env_ms_per_step``: where a step's time goes;
+- ``sim_wait_share``: the share of steps on which the sim waited for the server (the episodes' records; the
+  scripted expert's chunks are 1 action long, so the broker is synchronous there and asks every step);
+  ``sim_wait_share_sync`` / ``sim_wait_share_async``: one PickPlace episode loop (sim_eval's own loop, a
+  real robosuite env at ``--image-size``) against ``dynamem serve noop --arg chunk_len=10`` with the same
+  ``--memory``, ``ActionChunkBroker(replan=5)`` synchronous vs async (``lead=2``: the next chunk is asked for
+  two steps before it is due). Target: ``sim_wait_share_async`` <= 0.02.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ def _run(shards: int, out: Path, args) -> tuple[list[dict], float]:
         cmd += ["--serve-flags", f"--memory {args.memory}"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    res = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"eval with {shards} shard(s) failed:\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}")
@@ -68,12 +74,50 @@ def _serving_share(recs: list[dict]) -> float:
     return serving / step
 
 
+def _sim_wait(args) -> dict:
+    from dynamem.client import ActionChunkBroker, PolicyClient
+    from dynamem.protocol.transport import ZenohOptions
+    from dynamem.server.launch import ServerProcess
+    from dynamem.sim_eval.rollout import EpisodeRunner, RolloutConfig, _Loop
+
+    extra = ("--memory", args.memory) if args.memory != "none" else ()
+    out: dict = {}
+    runner = EpisodeRunner(RolloutConfig(image_size=args.image_size, cameras=("agentview",), video="none",
+                                         horizon=args.wait_steps))
+    env = runner.env("PickPlace")
+    with ServerProcess("noop", "--arg", "chunk_len=10", *extra) as sp:
+        client = PolicyClient(sp.name, namespace=sp.namespace, timeout_s=30,
+                              zenoh=ZenohOptions(mode="client", connect=(sp.endpoint,)))
+        for tag, lead in (("sync", 0), ("async", 2)):
+            broker = ActionChunkBroker(client, replan=5, lead=lead)
+            obs, info = env.reset(seed=100)
+            broker.begin(f"wait-{tag}", task="PickPlace", seed=100)
+            loop = _Loop(env, broker, None, True)
+            loop.run(obs, info)
+            broker.end()
+            out[f"sim_wait_share_{tag}"] = round(broker.waits / max(broker.steps, 1), 4)
+            out[f"sim_wait_ms_per_step_{tag}"] = round(1e3 * broker.wait_s / max(broker.steps, 1), 3)
+            out[f"env_ms_per_step_{tag}"] = round(1e3 * loop.env_s / max(loop.steps, 1), 2)
+        out["sim_wait_steps"] = loop.steps
+        client.close()
+    runner.close()
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=4, help="seeds per task (2 tasks)")
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--memory", default="none", help="server memory middleware (none, dynamem, ...)")
+    ap.add_argument("--wait-steps", type=int, default=200, help="steps of the sim-wait episodes")
+    ap.add_argument("--only-wait", action="store_true", help="only the sync vs async sim-wait loop")
     args = ap.parse_args()
+    load = list(os.getloadavg())
+    wait = _sim_wait(args)
+    if args.only_wait:
+        print(json.dumps({**wait, "memory": args.memory, "image_size": args.image_size, "load_avg": load,
+                          "targets": {"sim_wait_share_async<=0.02": wait["sim_wait_share_async"] <= 0.02}}))
+        return 0
     with tempfile.TemporaryDirectory(prefix="dynamem-bench-eval-") as tmp:
         r1, w1 = _run(1, Path(tmp) / "s1", args)
         r2, w2 = _run(2, Path(tmp) / "s2", args)
@@ -92,7 +136,11 @@ def main() -> int:
         "env_ms_per_step": round(float(np.mean([r["env_ms_per_step"] for r in r1])), 2),
         "episodes": n, "success_rate_1shard": float(np.mean([r["success"] for r in r1])),
         "image_size": args.image_size, "memory": args.memory, "cpus": os.cpu_count(),
+        "sim_wait_share": round(float(np.mean([r["sim_wait_share"] for r in r1])), 4), **wait,
+        "load_avg_start": load, "load_avg_end": list(os.getloadavg()),
     }
+    out["targets"] = {"serving_share_of_step<=0.05": out["serving_share_of_step"] <= 0.05,
+                      "sim_wait_share_async<=0.02": out["sim_wait_share_async"] <= 0.02}
     print(json.dumps(out))
     return 0
 

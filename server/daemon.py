@@ -9,7 +9,8 @@ Threads::
     janitor ── evicts sessions idle past the TTL
 
 A Zenoh callback queryable runs every handler on ONE Python thread, so no handler does work in a callback: the
-act queryable is a FIFO channel, read by ``workers + 1`` act threads. The thread that receives a request queues
+act queryable's callback only puts the query on a FIFO (``queue.SimpleQueue``, measured ~0.1 ms cheaper per
+request at 10 KB than a Zenoh FIFO channel read by a Python thread), read by ``workers + 1`` act threads. The thread that receives a request queues
 it and then, when one of the ``workers`` backbone slots is free, becomes the batch collector itself and runs the
 batch: no thread hand-off between receipt and inference (a wake-up of another Python thread costs ~0.05-0.1 ms
 and a GIL hand-off). The collector takes the oldest eligible request, then waits for more requests of *other*
@@ -42,6 +43,7 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import threading
@@ -225,6 +227,7 @@ class PolicyServer:
         b = config.batching
         self._queue = _ActQueue(b.queue_capacity)
         self._collector = threading.Lock()
+        self._act_inbox: queue.SimpleQueue = queue.SimpleQueue()  # act queries, put by Zenoh's callback
         self._slots = threading.Semaphore(b.workers)  # concurrent backbone calls (act threads, zenoh mode)
         self._complete = getattr(policy, "complete_writes", None)
         if callable(self._complete) and hasattr(policy, "defer_writes"):
@@ -283,14 +286,15 @@ class PolicyServer:
 
         z = self._zsession
         for name in self._handlers:
-            cap = self.config.batching.queue_capacity if name == "act" else 64
-            q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
-            self._queryables[name] = q
             if name == "act":
-                for i in range(self.config.batching.workers + 1):
-                    self._spawn(f"worker-act-{i}", self._act_thread, q)
+                n = self.config.batching.workers + 1
+                q = z.declare_queryable(self.keys.endpoint(name), self._act_inbox.put, complete=True)
+                for i in range(n):
+                    self._spawn(f"worker-act-{i}", self._act_thread)
             else:
+                q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(64), complete=True)
                 self._spawn(f"recv-{name}", self._receive, q, name)
+            self._queryables[name] = q
         self._token = z.liveliness().declare_token(self.keys.token)
 
     @property
@@ -325,6 +329,9 @@ class PolicyServer:
                 self._token.undeclare()
         for q in self._queryables.values():
             q.undeclare()  # receivers drain their channels, then exit
+        for t in self._threads:
+            if t.name.startswith("dynamem-worker-act"):
+                self._act_inbox.put(None)  # after every query already received: each act thread's last item
         deadline = time.monotonic() + self.config.drain_timeout_s
         for t in self._threads:
             if t.name.startswith("dynamem-recv"):
@@ -373,17 +380,16 @@ class PolicyServer:
             p = query.payload
             self.handle(endpoint, p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
 
-    def _act_thread(self, queryable) -> None:
-        """Receive act queries and serve them on this thread (see the module docstring); once the channel is
-        closed (shutdown), serve what is queued, then exit."""
-        handler = queryable.handler
+    def _act_thread(self) -> None:
+        """Receive act queries and serve them on this thread (see the module docstring); at shutdown (its
+        ``None``), serve what is queued, then exit."""
+        inbox = self._act_inbox
         key = self.keys.endpoint("act")
         while True:
             while self._serve_queued():
                 pass
-            try:
-                query = handler.recv()
-            except Exception:  # noqa: BLE001 - ZError: channel empty and closed after undeclare
+            query = inbox.get()
+            if query is None:
                 break
             t = time.perf_counter()
             p = query.payload

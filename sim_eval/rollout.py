@@ -248,6 +248,7 @@ def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Map
         "env_ms_per_step": round(1e3 * loop.env_s / max(steps, 1), 3),
         "policy_ms_per_step": round(1e3 * loop.policy_s / max(steps, 1), 3),
         "queries": queries,
+        "sim_wait_share": round(getattr(loop.broker, "waits", 0) / max(steps, 1), 4),
         "server": {"server_id": client.server_id, "rtt_ms": st["rtt_ms"].mean(), "rtt_ms_p95": st["rtt_ms"].p95(),
                    "queue_ms": st["queue_ms"].mean(), "infer_ms": st["infer_ms"].mean(),
                    "memory_ms": st["memory_ms"].mean(), "total_ms": st["total_ms"].mean(),
