@@ -8,7 +8,8 @@ episodes), each with ONE Zenoh session shared by its episodes, each episode its 
 act / end) on its own thread, asking for a chunk every ``--period-ms`` (a sim that executes ``replan`` steps
 between requests; the phase of each episode is random) with a 10 KB observation (two 40x40 images + state).
 Latency is the client-measured round trip of each act, over ``--duration`` seconds after every episode has
-begun and warmed up.
+begun and warmed up, and at least long enough for ``--min-acts`` acts (capped at 40 s): a p99 over ~100 acts
+is one outlier on a shared machine.
 
 Keys: ``p50_ms_<n>`` / ``p99_ms_<n>`` / ``acts_<n>`` for n in 1, 4, 16, 64; ``p99_ratio_64`` = p99 at 64
 episodes / p99 at 1 episode (target <= 3); ``load_avg_*`` (this machine is shared: read the figures with it).
@@ -109,8 +110,9 @@ def main() -> int:
     ap.add_argument("--start-at", type=float)
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--period-ms", type=float, default=50.0)
+    ap.add_argument("--min-acts", type=int, default=500, help="acts per point at least (longer for few episodes)")
     ap.add_argument("--procs", type=int, default=2, help="client processes (each a vectorised rollout worker)")
-    ap.add_argument("--quick", action="store_true", help="2 s per point")
+    ap.add_argument("--quick", action="store_true", help="2 s per point, >= 100 acts")
     a = ap.parse_args()
     if a.role == "load":
         endpoint, ns, name = a.target.split(",")
@@ -120,11 +122,14 @@ def main() -> int:
     from dynamem.server.launch import ServerProcess
 
     duration = 2.0 if a.quick else a.duration
-    out: dict = {"load_avg_start": list(os.getloadavg()), "period_ms": a.period_ms, "duration_s": duration,
-                 "backbone": "noop"}
+    if a.quick:
+        a.min_acts = 100
+    out: dict = {"load_avg_start": list(os.getloadavg()), "period_ms": a.period_ms, "backbone": "noop"}
     with ServerProcess("noop") as sp:
         for n in (1, 4, 16, 64):
-            out.update(measure((sp.endpoint, sp.namespace, sp.name), n, a.procs, duration, a.period_ms / 1e3))
+            d = min(40.0, max(duration, a.min_acts * a.period_ms / 1e3 / n))
+            out.update(measure((sp.endpoint, sp.namespace, sp.name), n, a.procs, d, a.period_ms / 1e3))
+            out[f"duration_s_{n}"] = round(d, 1)
     out["p99_ratio_64"] = round(out["p99_ms_64"] / out["p99_ms_1"], 3)
     out["targets"] = {"p99_ratio_64<=3": out["p99_ratio_64"] <= 3.0}
     out["load_avg_end"] = list(os.getloadavg())
