@@ -457,6 +457,34 @@ def test_sigterm_withdraws_the_token_and_answers_what_it_received(server_factory
         observer.close()
 
 
+def test_over_zenoh_a_spare_act_thread_answers_overloaded_while_the_slot_is_busy(server_factory,
+                                                                               client_factory):
+    """The act threads receive and serve; with every backbone slot busy and the queue full, the spare one still
+    receives and answers ``overloaded`` at once, and what was accepted is answered."""
+    sp = server_factory("builtin", "--arg", "allow_sleep=true", "--workers", "1", "--max-batch", "1",
+                        "--queue-capacity", "1")
+    clients = [client_factory(sp, timeout_s=DEADLINE_S) for _ in range(3)]
+    for c in clients:
+        c.begin()
+    out: dict[int, tuple] = {}
+
+    def act(i: int) -> None:
+        out[i] = clients[i].act({**obs_for(i), "debug/sleep_ms": np.array(1500.0)}).actions.shape
+
+    threads = [threading.Thread(target=act, args=(i,), daemon=True) for i in range(2)]
+    for t in threads:
+        t.start()
+    monitor = client_factory(sp)
+    # workers=1, max_batch=1: one queued request means the other one holds the only slot
+    until(lambda: monitor.health().queue_depth == 1, "one request in the backbone and one queued")
+    with pytest.raises(Overloaded, match="retry"):
+        clients[2].act(obs_for(2))
+    for t in threads:
+        t.join(DEADLINE_S)
+    assert out == {0: (10, 7), 1: (10, 7)}
+    assert clients[2].act(obs_for(2)).actions.shape == (10, 7)    # served once a slot is free
+
+
 def test_info_lists_servers(builtin_server):
     r = subprocess.run([sys.executable, "-m", "dynamem.cli", "info", "--namespace", builtin_server.namespace,
                         "--connect", builtin_server.endpoint, "--json"],
