@@ -25,6 +25,11 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   ``batching_speedup_16_wide``: the same with a wide network (3 x 4096, 50 M parameters, 200 MB of weights),
   where batch 1 streams the weights once per observation; on this CPU MKL's batch-1 path is already within ~5x of
   its batch-16 efficiency per request and two unbatched workers use both cores, so the ceiling is lower.
+- ``openpi_compute_throughput_16``: the same deep ``mlp`` backbone behind openpi's ``WebsocketPolicyServer``
+  (one ``infer`` at a time on its event loop, torch with 2 intra-op threads: both cores), 16 client
+  processes; ``batched_vs_openpi_16`` = ours batched / it (target >= 3). ``backbone_alone_batch16_per_s``: the
+  backbone's own ``act_batch`` of 16 observations in one process, 1 thread, best of 20 (acts/s);
+  ``serving_efficiency_16`` = ours batched (2 workers, 1 thread each) / it (target >= 0.8).
 
 Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick] [--skip-compute]``
 """
@@ -70,6 +75,34 @@ def run_ws_server(port: int) -> None:
             return {"actions": actions}
 
     WebsocketPolicyServer(Noop(), host="127.0.0.1", port=port, metadata={"backbone": "noop"}).serve_forever()
+
+
+def run_ws_mlp_server(port: int, width: int, depth: int) -> None:
+    """openpi's server hosting the same torch backbone ours serves (``mlp``), 2 intra-op threads."""
+    from dynamem.server.adapters import make_backbone
+    from openpi_client.base_policy import BasePolicy as OpenpiPolicy
+    from openpi_server import WebsocketPolicyServer
+
+    policy = make_backbone("mlp", width=width, depth=depth, threads=2)
+
+    class Wrapped(OpenpiPolicy):
+        def infer(self, obs):
+            return {"actions": policy.act(obs).actions}
+
+    WebsocketPolicyServer(Wrapped(), host="127.0.0.1", port=port, metadata={"backbone": "mlp"}).serve_forever()
+
+
+def backbone_alone_batch16(width: int, depth: int) -> float:
+    from dynamem.server.adapters import make_backbone
+
+    policy = make_backbone("mlp", width=width, depth=depth, threads=1)
+    obs = [make_obs(10) for _ in range(16)]
+    best = float("inf")
+    for _ in range(20):
+        t = time.perf_counter()
+        policy.act_batch(obs, [None] * 16)
+        best = min(best, time.perf_counter() - t)
+    return 16 / best
 
 
 def run_bare_zenoh_server(endpoint: str, key: str, reply_bytes: int) -> None:
@@ -314,7 +347,8 @@ def stop(p: subprocess.Popen) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--role", choices=("bench", "ws-server", "tcp-server", "bare-server", "load"), default="bench")
+    ap.add_argument("--role", choices=("bench", "ws-server", "ws-mlp-server", "tcp-server", "bare-server", "load"),
+                    default="bench")
     ap.add_argument("--port", type=int)
     ap.add_argument("--kind")
     ap.add_argument("--target")
@@ -330,6 +364,8 @@ def main() -> None:
         return run_ws_server(a.port)
     if a.role == "tcp-server":
         return run_tcp_server(a.port)
+    if a.role == "ws-mlp-server":
+        return run_ws_mlp_server(a.port, 512, 24)
     if a.role == "bare-server":
         endpoint, key = a.target.split(",")
         return run_bare_zenoh_server(endpoint, key, a.reply_bytes)
@@ -390,6 +426,17 @@ def main() -> None:
                 stop(srv)
         out[f"batching_speedup_16{net}"] = (out[f"compute_throughput{net}_batched_16"]
                                             / out[f"compute_throughput{net}_unbatched_16"])
+    port = free_port()
+    ws = start([sys.executable, __file__, "--role", "ws-mlp-server", "--port", str(port)], ready=None)
+    try:
+        wait_port(port)
+        out["openpi_compute_throughput_16"] = throughput("ws", str(port), 16, dur * 1.5)
+    finally:
+        stop(ws)
+    out["batched_vs_openpi_16"] = out["compute_throughput_batched_16"] / out["openpi_compute_throughput_16"]
+    out["backbone_alone_batch16_per_s"] = backbone_alone_batch16(512, 24)
+    out["serving_efficiency_16"] = out["compute_throughput_batched_16"] / out["backbone_alone_batch16_per_s"]
+    out["targets"].update({"batched_vs_openpi_16": ">= 3", "serving_efficiency_16": ">= 0.8"})
     out["load_avg_end"] = list(os.getloadavg())
     print(json.dumps(_rounded(out)))
 
