@@ -218,10 +218,13 @@ def make_client(kind: str, target: str, kb: int = 10):
     return c
 
 
-def run_load(kind: str, target: str, kb: int, start_at: float, duration: float) -> None:
+def run_load(kind: str, target: str, kb: int, duration: float) -> None:
+    """One load process: connect, warm up, say ``ready``, read the start time from stdin, then call."""
     client = make_client(kind, target, kb)
     obs = make_obs(kb)
     client.infer(obs)  # warm
+    print("ready", flush=True)
+    start_at = float(sys.stdin.readline())
     while time.time() < start_at:
         time.sleep(0.001)
     n, end = 0, start_at + duration
@@ -247,10 +250,19 @@ def rtt(kind: str, target: str, kb: int, calls: int) -> float:
 
 
 def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int = 10) -> float:
-    start_at = time.time() + 3.0 + 0.15 * n_clients  # every process connected and warm before the clock starts
+    """Acts/s of ``n_clients`` processes; the clock starts once every one is connected and warm (on a loaded
+    machine 16 interpreters take many seconds to start)."""
     procs = [subprocess.Popen([sys.executable, __file__, "--role", "load", "--kind", kind, "--target", target,
-                               "--kb", str(kb), "--start-at", str(start_at), "--duration", str(duration)],
-                              stdout=subprocess.PIPE, text=True) for _ in range(n_clients)]
+                               "--kb", str(kb), "--duration", str(duration)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(n_clients)]
+    for p in procs:
+        line = p.stdout.readline()
+        if "ready" not in line:
+            raise RuntimeError(f"a {kind} load process did not start: {line!r}")
+    start_at = time.time() + 0.2
+    for p in procs:
+        p.stdin.write(f"{start_at}\n")
+        p.stdin.flush()
     total = 0
     for p in procs:
         out, _ = p.communicate(timeout=120)
@@ -353,7 +365,6 @@ def main() -> None:
     ap.add_argument("--kind")
     ap.add_argument("--target")
     ap.add_argument("--kb", type=int, default=10)
-    ap.add_argument("--start-at", type=float)
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--quick", action="store_true", help="fewer calls and shorter load phases")
@@ -370,7 +381,7 @@ def main() -> None:
         endpoint, key = a.target.split(",")
         return run_bare_zenoh_server(endpoint, key, a.reply_bytes)
     if a.role == "load":
-        return run_load(a.kind, a.target, a.kb, a.start_at, a.duration)
+        return run_load(a.kind, a.target, a.kb, a.duration)
 
     calls, dur = (50, 2.0) if a.quick else (a.calls, a.duration)
     out: dict = {"load_avg_start": list(os.getloadavg())}
