@@ -54,7 +54,7 @@ def _run(shards: int, out: Path, args) -> tuple[list[dict], float]:
         cmd += ["--serve-flags", f"--memory {args.memory}"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env)
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"eval with {shards} shard(s) failed:\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}")
@@ -76,8 +76,8 @@ def _serving_share(recs: list[dict]) -> float:
 
 def _sim_wait(args) -> dict:
     from dynamem.client import ActionChunkBroker, PolicyClient
+    from dynamem.client.launch import ServerProcess
     from dynamem.protocol.transport import ZenohOptions
-    from dynamem.server.launch import ServerProcess
     from dynamem.sim_eval.rollout import EpisodeRunner, RolloutConfig, _Loop
 
     extra = ("--memory", args.memory) if args.memory != "none" else ()

@@ -214,9 +214,9 @@ def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
     from dataclasses import replace
 
     from dynamem.client import ActionChunkBroker, PolicyClient
+    from dynamem.client.launch import ServerProcess
     from dynamem.memory.synthetic import synthetic_episode
     from dynamem.protocol.transport import ZenohOptions
-    from dynamem.server.launch import ServerProcess
 
     out: dict = {}
     eps = [synthetic_episode(size=128, seed=i, scale=2)[0] for i in range(episodes)]

@@ -119,7 +119,7 @@ def main() -> int:
         run_load(endpoint, ns, name, a.episodes, a.start_at, a.duration, a.period_ms / 1e3)
         return 0
 
-    from dynamem.server.launch import ServerProcess
+    from dynamem.client.launch import ServerProcess
 
     duration = 2.0 if a.quick else a.duration
     if a.quick:

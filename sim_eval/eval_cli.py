@@ -42,7 +42,7 @@ from typing import Any
 from dynamem.config import ConfigError, check_keys, given, load_toml, suggest
 
 from .plan import DEFAULT_ENDPOINT, EvalPlan, ServeSpec, parse_seeds, parse_shard, split_flags
-from .rollout import RolloutConfig
+from .rollout import PAIRED_SEEDS, RolloutConfig
 
 __all__ = ["EvalConfig", "build_plan", "eval_config", "parse_arms", "register"]
 
@@ -365,8 +365,9 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--horizon", help="step budget: N for every task, or TASK=N,TASK=N (default: per task)")
     p.add_argument("--task-option", action="append", metavar="TASK.KEY=VALUE",
                    help="task option, e.g. PressButtonN.n_presses=1 (repeatable)")
-    p.add_argument("--video", choices=("none", "first", "all"), help=f"record MP4s (default {d.video}: the first "
-                   "success and first failure per task and arm)")
+    p.add_argument("--video", choices=("none", "first", "paired", "all"), help=f"record MP4s (default {d.video}; "
+                   "first: the first success and first failure per task and arm; paired: every arm of each "
+                   f"task's first {PAIRED_SEEDS} seeds, the ones report.html shows side by side)")
     p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
@@ -382,7 +383,7 @@ def run_report_cmd(args) -> int:
 
     try:
         path = write_report([Path(d) for d in args.runs], Path(args.output) if args.output else None,
-                            videos=not args.no_videos)
+                            videos=not args.no_videos, html=not args.no_html)
     except MergeConflict as exc:
         print(f"dynamem report: {exc}", file=sys.stderr)
         return 2
@@ -391,6 +392,8 @@ def run_report_cmd(args) -> int:
         return 2
     print(path.read_text())
     print(f"report written to {path}")
+    if not args.no_html:
+        print(f"open {path.with_name('report.html')}")
     return 0
 
 
@@ -399,6 +402,7 @@ def add_report_parser(sub) -> None:
     p.add_argument("runs", nargs="+", help="run directories (their results/*.jsonl are merged)")
     p.add_argument("-o", "--output", help="report directory (default RUN/report of the first run)")
     p.add_argument("--no-videos", action="store_true", help="do not copy the chosen episodes' MP4s")
+    p.add_argument("--no-html", action="store_true", help="leave report.html (the page) out")
     p.set_defaults(func=run_report_cmd)
 
 
