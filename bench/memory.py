@@ -226,7 +226,7 @@ def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
         for tag, opts in (("", {}), ("_inline", {"debug_memory": True})):
             client.config = replace(client.config, request_options=opts)
             broker = ActionChunkBroker(client, replan=5)
-            anchor, quiet = [], []
+            anchor, quiet, srv_a, srv_q = [], [], [], []
             for i, ep in enumerate(eps):
                 broker.begin(f"anchor-bench{tag}-{i}")
                 for t in range(len(ep)):
@@ -235,7 +235,9 @@ def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
                     chunk = broker.act(obs)
                     dt = (time.perf_counter() - t0) * 1e3
                     if broker.fresh:
-                        (anchor if chunk.info["memory"]["anchor_steps"] else quiet).append(dt)
+                        wrote = bool(chunk.info["memory"]["anchor_steps"])
+                        (anchor if wrote else quiet).append(dt)
+                        (srv_a if wrote else srv_q).append(chunk.info["timing"]["total_ms"])
                     time.sleep(step_ms / 1e3)          # the sim executes the action
                 broker.end()
             p99a, p99q = float(np.percentile(anchor, 99)), float(np.percentile(quiet, 99))
@@ -243,6 +245,8 @@ def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
                         f"anchor_p50_ms{tag}": round(float(np.median(anchor)), 3),
                         f"non_anchor_p50_ms{tag}": round(float(np.median(quiet)), 3),
                         f"anchor_p99_ratio{tag}": round(p99a / p99q, 3),
+                        f"anchor_server_p50_ms{tag}": round(float(np.median(srv_a)), 3),
+                        f"non_anchor_server_p50_ms{tag}": round(float(np.median(srv_q)), 3),
                         f"anchor_requests{tag}": len(anchor), f"non_anchor_requests{tag}": len(quiet)})
         client.close()
     out["anchor_bench_step_ms"] = step_ms
