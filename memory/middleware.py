@@ -253,6 +253,11 @@ class DynaMem(BasePolicy):
                 n += self._flush(sess)
         return n
 
+    def pending_writes(self, ctx: EpisodeContext | None) -> int:
+        """How many deferred writes this episode holds (0: nothing for :meth:`complete_writes` to do)."""
+        sess = (ctx if ctx is not None else self._local).state.get(STATE_NAME)
+        return len(sess.pending) if sess is not None else 0
+
     def _flush(self, sess: MemorySession) -> int:
         n = 0
         while sess.pending:

@@ -22,9 +22,11 @@ one slot and one thread; the others keep receiving and serving, and the spare th
 ``overloaded`` when every slot is busy and the queue is full. A thread that finishes a batch serves the queue
 before it reads the channel again, so a queued request never waits for a new arrival.
 
-After the replies of a batch are sent, the worker completes the policy's deferred work for those episodes
-(``complete_writes``: DynaMem's memory writes that no read of the request needed), before the episode's next
-request can be taken: the next read sees the write, and the encode is off the act's latency.
+After the replies of a batch are sent, the policy's deferred work for those episodes (``complete_writes``:
+DynaMem's memory writes that no read of the request needed) goes to a writer thread at a lower CPU priority
+(nice +10, so the reply's transport and other requests go first); the episode stays in flight until its
+writes are done, so its next request is taken only then: the next read sees the write, the encode is off the
+act's latency, and the worker's backbone slot is free at once.
 
 Request handling knows nothing of Zenoh: :meth:`PolicyServer.handle` takes an endpoint name, the payload bytes
 and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). ``start(zenoh=False)``
@@ -188,6 +190,9 @@ class _ActQueue:
             return batch
 
 
+_KICK = object()  # put on the act inbox: "serve the queue" (no query)
+
+
 def _fingerprint(desc: dict) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -230,10 +235,12 @@ class PolicyServer:
         self._act_inbox: queue.SimpleQueue = queue.SimpleQueue()  # act queries, put by Zenoh's callback
         self._slots = threading.Semaphore(b.workers)  # concurrent backbone calls (act threads, zenoh mode)
         self._complete = getattr(policy, "complete_writes", None)
-        if callable(self._complete) and hasattr(policy, "defer_writes"):
+        self._has_pending = getattr(policy, "pending_writes", None)
+        if callable(self._complete) and callable(self._has_pending) and hasattr(policy, "defer_writes"):
             policy.defer_writes = True  # this server completes them after each reply
         else:
             self._complete = None
+        self._writes: queue.SimpleQueue = queue.SimpleQueue()  # (ctxs, episode ids) for the writer
         self._call_s = b.max_wait_ms / 1000.0  # EMA of one backbone call's duration (bounds the batch window)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -272,6 +279,8 @@ class PolicyServer:
             for i in range(self.config.batching.workers):
                 self._spawn(f"worker-{i}", self._worker)
         self._spawn("janitor", self._janitor)
+        if self._complete is not None:
+            self._spawn("writer", self._writer)
         if zenoh:
             self._start_zenoh()
         self._running = True
@@ -340,6 +349,10 @@ class PolicyServer:
         for t in self._threads:
             if t.name.startswith("dynamem-worker"):
                 t.join(max(0.0, deadline - time.monotonic()))
+        self._writes.put(None)  # after every batch's writes
+        for t in self._threads:
+            if t.name == "dynamem-writer":
+                t.join(max(0.0, deadline - time.monotonic()))
         self.sessions.clear()
         if self._zsession is not None:
             self._zsession.close()
@@ -391,6 +404,8 @@ class PolicyServer:
             query = inbox.get()
             if query is None:
                 break
+            if query is _KICK:  # the writer made a queued request eligible: serve it
+                continue
             t = time.perf_counter()
             p = query.payload
             self.handle("act", p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
@@ -475,6 +490,7 @@ class PolicyServer:
 
     def _run_batch(self, batch: list[_Pending]) -> None:
         t_start = time.perf_counter()
+        handed: list[str] = []  # episodes whose deferred writes the writer completes (and marks done)
         try:
             for p in batch:
                 p.session.lock.acquire()
@@ -502,17 +518,35 @@ class PolicyServer:
             for p, res in zip(batch, results):
                 self._answer(p, res, t_start, t_end, len(batch))
             if self._complete is not None:
-                try:
-                    self._complete(ctxs)
-                except Exception:  # the next request of the episode retries the write and reports it
-                    log.exception("deferred work failed", extra={"event": "deferred_error"})
+                todo = [(p.req.episode_id, c) for p, c in zip(batch, ctxs) if self._has_pending(c)]
+                if todo:
+                    handed = [e for e, _ in todo]
+                    self._writes.put(([c for _, c in todo], handed))
         finally:
             now = time.monotonic()
             for p in batch:
                 p.session.last_used = now
                 if p.session.lock.locked():
                     p.session.lock.release()
-            self._queue.done(p.req.episode_id for p in batch)
+            self._queue.done(p.req.episode_id for p in batch if p.req.episode_id not in handed)
+
+    def _writer(self) -> None:
+        """Complete deferred writes at a lower CPU priority, then let the episodes' next requests be taken."""
+        with contextlib.suppress(AttributeError, OSError):  # Linux: a thread's own nice value
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        while True:
+            item = self._writes.get()
+            if item is None:
+                return
+            ctxs, episodes = item
+            try:
+                self._complete(ctxs)
+            except Exception:  # the episode's next request retries the write and reports it
+                log.exception("deferred work failed", extra={"event": "deferred_error"})
+            finally:
+                self._queue.done(episodes)
+                if self._zsession is not None and len(self._queue):
+                    self._act_inbox.put(_KICK)  # act threads wait on their inbox, not on the queue
 
     def _answer(self, p: _Pending, res, t_start: float, t_end: float, batch_size: int) -> None:
         if isinstance(res, RemoteError):
