@@ -1,26 +1,36 @@
 """The policy server daemon: one backbone behind Zenoh queryables, episodes keyed by id, dynamic batching.
 
-Threads (a Zenoh callback queryable runs every handler on ONE Python thread, so handlers never do work in the
-callback; each queryable is fed by a FIFO channel read by its own receiver thread)::
+Threads::
 
-    act receiver ──decode, validate, look up session──> ActQueue ──> workers (batch collector in turn)
-                                                                       └─ act_batch ──> replies
+    act threads (workers + 1, all reading the act queryable's ONE FIFO channel)
+        recv ─ decode, validate, look up session ─> ActQueue ─> the same thread collects a batch (leader)
+                                                                  └─ act_batch ──> replies ──> deferred writes
     reset / meta / health receivers ── answer directly (cheap)
     janitor ── evicts sessions idle past the TTL
 
-Idle workers take turns as the batch collector: the collector takes the oldest eligible request, then waits for
-more requests of *other* episodes (an episode is never twice in flight) for at most ``max_wait_ms`` and at most
-one recent backbone call's duration (waiting longer than a call costs is worse than running two batches: a
-cheap backbone is never held up by the window), and only while some live episode could still send one, so a
-lone client is never delayed. While every worker is busy,
-requests accumulate into bigger batches. A slow batch holds one worker; the others keep serving. (Workers pull
-from the queue themselves: one thread hand-off between receipt and inference, measured ~0.1 ms cheaper per
-request than a separate batcher thread feeding an executor.)
+A Zenoh callback queryable runs every handler on ONE Python thread, so no handler does work in a callback: the
+act queryable's callback only puts the query on a FIFO (``queue.SimpleQueue``, measured ~0.1 ms cheaper per
+request at 10 KB than a Zenoh FIFO channel read by a Python thread), read by ``workers + 1`` act threads. The thread that receives a request queues
+it and then, when one of the ``workers`` backbone slots is free, becomes the batch collector itself and runs the
+batch: no thread hand-off between receipt and inference (a wake-up of another Python thread costs ~0.05-0.1 ms
+and a GIL hand-off). The collector takes the oldest eligible request, then waits for more requests of *other*
+episodes (an episode is never twice in flight) for at most ``max_wait_ms`` and at most one recent backbone
+call's duration (waiting longer than a call costs is worse than running two batches: a cheap backbone is never
+held up by the window), and only while some live episode could still send one, so a lone client is never
+delayed. Requests the other act threads receive meanwhile join its batch (leader/follower). A slow batch holds
+one slot and one thread; the others keep receiving and serving, and the spare thread keeps answering
+``overloaded`` when every slot is busy and the queue is full. A thread that finishes a batch serves the queue
+before it reads the channel again, so a queued request never waits for a new arrival.
+
+After the replies of a batch are sent, the policy's deferred work for those episodes (``complete_writes``:
+DynaMem's memory writes that no read of the request needed) goes to a writer thread at a lower CPU priority
+(nice +10, so the reply's transport and other requests go first); the episode stays in flight until its
+writes are done, so its next request is taken only then: the next read sees the write, the encode is off the
+act's latency, and the worker's backbone slot is free at once.
 
 Request handling knows nothing of Zenoh: :meth:`PolicyServer.handle` takes an endpoint name, the payload bytes
-and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). The Zenoh layer
-(``start()``) feeds it from the queryables' channels and maps the reply onto ``query.reply`` / ``reply_err``;
-``start(zenoh=False)`` runs the same workers, queue and sessions with no Zenoh at all, for an in-process
+and a :class:`~dynamem.protocol.transport.Reply` (answer once: ok bytes or error bytes). ``start(zenoh=False)``
+runs ``workers`` plain worker threads on the same queue and sessions with no Zenoh at all, for an in-process
 transport (``dynamem.client.InProcessTransport``).
 
 Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
@@ -35,6 +45,7 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import threading
@@ -153,15 +164,16 @@ class _ActQueue:
         self._items = keep
         return out
 
-    def take_batch(self, max_batch: int, max_wait_s: float, live_episodes) -> list[_Pending]:
-        """Block for >= 1 request (returns [] once closed and empty)."""
+    def take_batch(self, max_batch: int, max_wait_s: float, live_episodes, block: bool = True) -> list[_Pending]:
+        """Block for >= 1 request (returns [] once closed and empty); ``block=False``: [] when none is
+        eligible now."""
         with self._cv:
             taken: set[str] = set()
             while True:
                 batch = self._take(max_batch, taken)
                 if batch:
                     break
-                if self.closed and not self._items:
+                if not block or (self.closed and not self._items):
                     return []
                 self._cv.wait(timeout=0.1)
             deadline = time.monotonic() + max_wait_s
@@ -176,6 +188,9 @@ class _ActQueue:
                 batch += self._take(max_batch - len(batch), taken)
             self.inflight.update(taken)
             return batch
+
+
+_KICK = object()  # put on the act inbox: "serve the queue" (no query)
 
 
 def _fingerprint(desc: dict) -> str:
@@ -217,6 +232,15 @@ class PolicyServer:
         b = config.batching
         self._queue = _ActQueue(b.queue_capacity)
         self._collector = threading.Lock()
+        self._act_inbox: queue.SimpleQueue = queue.SimpleQueue()  # act queries, put by Zenoh's callback
+        self._slots = threading.Semaphore(b.workers)  # concurrent backbone calls (act threads, zenoh mode)
+        self._complete = getattr(policy, "complete_writes", None)
+        self._has_pending = getattr(policy, "pending_writes", None)
+        if callable(self._complete) and callable(self._has_pending) and hasattr(policy, "defer_writes"):
+            policy.defer_writes = True  # this server completes them after each reply
+        else:
+            self._complete = None
+        self._writes: queue.SimpleQueue = queue.SimpleQueue()  # (ctxs, episode ids) for the writer
         self._call_s = b.max_wait_ms / 1000.0  # EMA of one backbone call's duration (bounds the batch window)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -251,9 +275,12 @@ class PolicyServer:
             raise RuntimeError("this PolicyServer is already started")
         if zenoh:
             self._zsession = open_session(self.config.zenoh)
-        for i in range(self.config.batching.workers):
-            self._spawn(f"worker-{i}", self._worker)
+        else:
+            for i in range(self.config.batching.workers):
+                self._spawn(f"worker-{i}", self._worker)
         self._spawn("janitor", self._janitor)
+        if self._complete is not None:
+            self._spawn("writer", self._writer)
         if zenoh:
             self._start_zenoh()
         self._running = True
@@ -268,10 +295,15 @@ class PolicyServer:
 
         z = self._zsession
         for name in self._handlers:
-            cap = self.config.batching.queue_capacity if name == "act" else 64
-            q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(cap), complete=True)
+            if name == "act":
+                n = self.config.batching.workers + 1
+                q = z.declare_queryable(self.keys.endpoint(name), self._act_inbox.put, complete=True)
+                for i in range(n):
+                    self._spawn(f"worker-act-{i}", self._act_thread)
+            else:
+                q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(64), complete=True)
+                self._spawn(f"recv-{name}", self._receive, q, name)
             self._queryables[name] = q
-            self._spawn(f"recv-{name}", self._receive, q, name)
         self._token = z.liveliness().declare_token(self.keys.token)
 
     @property
@@ -306,6 +338,9 @@ class PolicyServer:
                 self._token.undeclare()
         for q in self._queryables.values():
             q.undeclare()  # receivers drain their channels, then exit
+        for t in self._threads:
+            if t.name.startswith("dynamem-worker-act"):
+                self._act_inbox.put(None)  # after every query already received: each act thread's last item
         deadline = time.monotonic() + self.config.drain_timeout_s
         for t in self._threads:
             if t.name.startswith("dynamem-recv"):
@@ -313,6 +348,10 @@ class PolicyServer:
         self._queue.close()  # workers answer what is queued, then exit
         for t in self._threads:
             if t.name.startswith("dynamem-worker"):
+                t.join(max(0.0, deadline - time.monotonic()))
+        self._writes.put(None)  # after every batch's writes
+        for t in self._threads:
+            if t.name == "dynamem-writer":
                 t.join(max(0.0, deadline - time.monotonic()))
         self.sessions.clear()
         if self._zsession is not None:
@@ -353,6 +392,41 @@ class PolicyServer:
             t = time.perf_counter()
             p = query.payload
             self.handle(endpoint, p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
+
+    def _act_thread(self) -> None:
+        """Receive act queries and serve them on this thread (see the module docstring); at shutdown (its
+        ``None``), serve what is queued, then exit."""
+        inbox = self._act_inbox
+        key = self.keys.endpoint("act")
+        while True:
+            while self._serve_queued():
+                pass
+            query = inbox.get()
+            if query is None:
+                break
+            if query is _KICK:  # the writer made a queued request eligible: serve it
+                continue
+            t = time.perf_counter()
+            p = query.payload
+            self.handle("act", p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
+        self._worker()
+
+    def _serve_queued(self) -> bool:
+        """Take a batch and run it if a backbone slot is free and a request is eligible; True if one ran."""
+        b = self.config.batching
+        with self._collector:
+            if not self._slots.acquire(blocking=False):
+                return False  # every slot busy: a thread finishing a batch serves the queue next
+            window = min(b.max_wait_ms / 1000.0, self._call_s)
+            batch = self._queue.take_batch(b.max_batch, window, self.sessions.__len__, block=False)
+            if not batch:
+                self._slots.release()
+                return False
+        try:
+            self._run_batch(batch)
+        finally:
+            self._slots.release()
+        return True
 
     def _reply_error(self, reply: Reply, exc: RemoteError) -> None:
         self.stats["errors"] += 1
@@ -416,6 +490,7 @@ class PolicyServer:
 
     def _run_batch(self, batch: list[_Pending]) -> None:
         t_start = time.perf_counter()
+        handed: list[str] = []  # episodes whose deferred writes the writer completes (and marks done)
         try:
             for p in batch:
                 p.session.lock.acquire()
@@ -442,13 +517,36 @@ class PolicyServer:
             self._batch_sizes[len(batch)] += 1
             for p, res in zip(batch, results):
                 self._answer(p, res, t_start, t_end, len(batch))
+            if self._complete is not None:
+                todo = [(p.req.episode_id, c) for p, c in zip(batch, ctxs) if self._has_pending(c)]
+                if todo:
+                    handed = [e for e, _ in todo]
+                    self._writes.put(([c for _, c in todo], handed))
         finally:
             now = time.monotonic()
             for p in batch:
                 p.session.last_used = now
                 if p.session.lock.locked():
                     p.session.lock.release()
-            self._queue.done(p.req.episode_id for p in batch)
+            self._queue.done(p.req.episode_id for p in batch if p.req.episode_id not in handed)
+
+    def _writer(self) -> None:
+        """Complete deferred writes at a lower CPU priority, then let the episodes' next requests be taken."""
+        with contextlib.suppress(AttributeError, OSError):  # Linux: a thread's own nice value
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        while True:
+            item = self._writes.get()
+            if item is None:
+                return
+            ctxs, episodes = item
+            try:
+                self._complete(ctxs)
+            except Exception:  # the episode's next request retries the write and reports it
+                log.exception("deferred work failed", extra={"event": "deferred_error"})
+            finally:
+                self._queue.done(episodes)
+                if self._zsession is not None and len(self._queue):
+                    self._act_inbox.put(_KICK)  # act threads wait on their inbox, not on the queue
 
     def _answer(self, p: _Pending, res, t_start: float, t_end: float, batch_size: int) -> None:
         if isinstance(res, RemoteError):
