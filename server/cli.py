@@ -46,6 +46,8 @@ class ServeConfig:
     multicast: bool = False
     allow_remote: bool = False               # needed for an all-interfaces listen such as tcp/0.0.0.0:7447
     zenoh_shm: bool = False                  # Zenoh shared memory for same-host clients (docs/operations.md)
+    openpi_port: int | None = None           # also serve openpi's websocket protocol on this port
+    openpi_host: str = "127.0.0.1"           # a wildcard host needs allow_remote
     ttl_s: float = _SERVER_DEFAULTS.session_ttl_s
     max_sessions: int = _SERVER_DEFAULTS.max_sessions
     max_payload_mb: float = _SERVER_DEFAULTS.limits.max_payload_bytes / (1024 * 1024)
@@ -65,6 +67,8 @@ class ServeConfig:
             raise ValueError(f"log_format must be text or json, got {self.log_format!r}")
         if not self.ttl_s > 0 or self.max_sessions < 1 or not self.max_payload_mb > 0:
             raise ValueError("ttl_s and max_payload_mb must be > 0 and max_sessions >= 1")
+        if self.openpi_port is not None and not 0 <= int(self.openpi_port) < 65536:
+            raise ValueError(f"openpi_port must be a TCP port (0-65535), got {self.openpi_port}")
 
     @property
     def policy_name(self) -> str:
@@ -84,7 +88,8 @@ class ServeConfig:
 _SERVER_KEYS = {"name": "name", "namespace": "namespace", "server_id": "server_id", "listen": "listen",
                 "connect": "connect", "zenoh_config": "zenoh_config", "multicast": "multicast", "ttl_s": "ttl",
                 "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format",
-                "zenoh_shm": "zenoh_shm", "allow_remote": "allow_remote"}
+                "zenoh_shm": "zenoh_shm", "allow_remote": "allow_remote", "openpi_port": "openpi_port",
+                "openpi_host": "openpi_host"}
 _BATCH_KEYS = {k: k for k in _BATCH}
 _TABLES = ("server", "batching", "backbone", "memory")
 
@@ -132,6 +137,10 @@ def add_serve_parser(sub) -> None:
     p.add_argument("--zenoh-shm", action="store_true", default=None,
                    help="enable Zenoh shared memory for same-host clients: faster for large observations, but "
                         "~17 MB locked per client process ever connected (off; see docs/operations.md)")
+    p.add_argument("--openpi-port", type=int, help="also speak openpi's websocket protocol on this port "
+                   "(openpi_client.WebsocketClientPolicy; one connection = one episode; GET /healthz)")
+    p.add_argument("--openpi-host", help=f"host the openpi port binds (default {d.openpi_host}; a wildcard such "
+                   "as 0.0.0.0 needs --allow-remote)")
     p.add_argument("--arg", action="append", type=_kv, default=None, metavar="KEY=VALUE",
                    help="backbone factory argument (repeatable)")
     p.add_argument("--max-batch", type=int, help=f"most requests per backbone call (default {_BATCH['max_batch']}; "
@@ -187,10 +196,19 @@ def build_server(args):
 
     cfg = args if isinstance(args, ServeConfig) else serve_config(args)
     check_listen_endpoints(cfg.listen, cfg.allow_remote)
+    if cfg.openpi_port is not None:
+        from .openpi_door import check_openpi_host
+
+        check_openpi_host(cfg.openpi_host, cfg.openpi_port, cfg.allow_remote)
     policy = make_backbone(cfg.backbone, **dict(cfg.backbone_args))
     if cfg.memory is not None:
         policy = cfg.memory.wrap(policy)
-    return PolicyServer(policy, cfg.server_config())
+    server = PolicyServer(policy, cfg.server_config())
+    if cfg.openpi_port is not None:
+        from .openpi_door import OpenpiDoor
+
+        server.add_door(OpenpiDoor(server, cfg.openpi_host, cfg.openpi_port))
+    return server
 
 
 def run_serve(args) -> int:
@@ -211,8 +229,13 @@ def run_serve(args) -> int:
         server.start()
     except TransportUnavailable as exc:  # e.g. the port is taken, or the config file is refused by Zenoh
         raise SystemExit(f"dynamem serve: {exc}") from None
+    except OSError as exc:  # the openpi port is taken or its host is not ours
+        server.shutdown()
+        raise SystemExit(f"dynamem serve: cannot open --openpi-port {cfg.openpi_port} on {cfg.openpi_host}: "
+                         f"{exc}") from None
+    openpi = f" and openpi ws://{cfg.openpi_host}:{cfg.openpi_port}" if cfg.openpi_port is not None else ""
     print(f"serving {server.meta.backbone!r} as policy {server.config.policy_name!r} on "
-          f"{', '.join(server.config.zenoh.listen)} (key {server.keys.token})", flush=True)
+          f"{', '.join(server.config.zenoh.listen)}{openpi} (key {server.keys.token})", flush=True)
     server.serve_forever()
     return 0
 

@@ -266,6 +266,7 @@ class PolicyServer:
         self._running = False
         self._handlers = {"act": self._on_act, "reset": self._on_reset, "meta": self._on_meta,
                           "health": self._on_health}
+        self._doors: list = []  # other front doors (start()/stop()), e.g. server.openpi_door.OpenpiDoor
 
     # ---------------------------------------------------------------- lifecycle
     def start(self, *, zenoh: bool = True) -> PolicyServer:
@@ -281,6 +282,8 @@ class PolicyServer:
         self._spawn("janitor", self._janitor)
         if self._complete is not None:
             self._spawn("writer", self._writer)
+        for door in self._doors:  # before the token: a client that sees the token finds every door open
+            door.start()
         if zenoh:
             self._start_zenoh()
         self._running = True
@@ -305,6 +308,20 @@ class PolicyServer:
                 self._spawn(f"recv-{name}", self._receive, q, name)
             self._queryables[name] = q
         self._token = z.liveliness().declare_token(self.keys.token)
+
+    def add_door(self, door) -> None:
+        """Serve another front door (an object with ``start()`` and ``stop()`` that drives :meth:`handle`):
+        started by :meth:`start` before the liveliness token is declared, stopped first by :meth:`shutdown`."""
+        self._doors.append(door)
+        if self._running:
+            door.start()
+
+    def wake(self) -> None:
+        """Have an act thread serve the queue: call after :meth:`handle` queued an act that did not arrive on
+        the Zenoh act queryable (whose threads serve what they receive). Without Zenoh the workers wait on the
+        queue itself, so this is a no-op."""
+        if self._zsession is not None and not self._draining:
+            self._act_inbox.put(_KICK)
 
     @property
     def accepting(self) -> bool:
@@ -333,6 +350,9 @@ class PolicyServer:
         self._stop.set()
         log.info("shutting down: token withdrawn, answering in-flight requests",
                  extra={"event": "shutdown", "queued": len(self._queue)})
+        for door in self._doors:
+            with contextlib.suppress(Exception):  # a door that fails to close must not stop the drain
+                door.stop()
         if self._token is not None:
             with contextlib.suppress(Exception):  # already gone
                 self._token.undeclare()
