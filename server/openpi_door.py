@@ -11,7 +11,8 @@ speaks the protocol of openpi's ``WebsocketPolicyServer`` / ``openpi_client.Webs
   {"episode_id", "step", "batch_size", "memory"}}``;
 - an error is one text frame ``"dynamem <code>: <message>"`` (no traceback; openpi's client raises it as a
   ``RuntimeError``) and the connection stays open, so the client may send the next observation;
-- ``GET /healthz`` answers ``200 OK``.
+- ``GET /healthz`` answers ``200 OK``; a frame over the server's ``max_payload_bytes`` closes the connection
+  (websocket code 1009, message too big), and past ``max_sessions`` open connections a new one gets HTTP 503.
 
 Episodes: one websocket connection is one episode stream. Its first observation begins an episode (its
 ``prompt``, if a string, is the episode's task); each observation is the next step (0, 1, 2, ...: one step per
@@ -106,7 +107,8 @@ class OpenpiDoor:
         if self._ws is not None:
             raise RuntimeError("this OpenpiDoor is already started")
         self._ws = serve(self._connection, self.host, self.port, compression=None,
-                         max_size=self.server.config.limits.max_payload_bytes, process_request=_healthz)
+                         max_size=self.server.config.limits.max_payload_bytes,
+                         process_request=self._process_request)
         self.port = int(self._ws.socket.getsockname()[1])
         self._thread = threading.Thread(target=self._ws.serve_forever, name="dynamem-openpi-door", daemon=True)
         self._thread.start()
@@ -210,11 +212,16 @@ class OpenpiDoor:
                             "memory": dict(rep.memory)}}
 
 
+    def _process_request(self, connection: Any, request: Any) -> Any:
+        """``/healthz``: 200 OK. A connection past ``max_sessions`` open ones: 503 (each holds a thread)."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._ws is not None and len(self._ws.connections) >= self.server.config.max_sessions:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"{self.server.config.max_sessions} openpi connections are open; retry "
+                                      "later or raise --max-sessions\n")
+        return None
+
+
 def _text(code: str, message: str) -> str:
     return f"dynamem {code}: {message}"
-
-
-def _healthz(connection: Any, request: Any) -> Any:
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None

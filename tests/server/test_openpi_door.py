@@ -202,3 +202,25 @@ def test_wildcard_openpi_host_needs_allow_remote():
                        timeout=120)
     assert p.returncode != 0
     assert "--allow-remote" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_openpi_port_from_the_config_file_and_the_connection_cap(tmp_path):
+    """``[server] openpi_port`` in a TOML file opens the door; past ``--max-sessions`` open connections a new one
+    is refused with HTTP 503 (the first keeps serving); a reset before any observation ends nothing."""
+    from websockets.exceptions import InvalidStatus
+
+    port = free_port()
+    cfg = tmp_path / "server.toml"
+    cfg.write_text(f'[server]\nopenpi_port = {port}\nopenpi_host = "127.0.0.1"\nmax_sessions = 1\n')
+    sp = ServerProcess("builtin", "--config", str(cfg))
+    sp.start(timeout_s=90)
+    try:
+        client = _openpi(port)
+        assert client.infer({"__dynamem__": "reset"}) == {"__dynamem__": "reset", "ended": {}}
+        with pytest.raises(InvalidStatus, match="503"):
+            _openpi(port)
+        out = client.infer(_obs(np.random.default_rng(3)))
+        assert out["actions"].shape == (CHUNK, 7) and out["dynamem"]["step"] == 0
+        _close(client)
+    finally:
+        assert sp.stop() == 0
