@@ -320,7 +320,7 @@ class PolicyServer:
         """Have an act thread serve the queue: call after :meth:`handle` queued an act that did not arrive on
         the Zenoh act queryable (whose threads serve what they receive). Without Zenoh the workers wait on the
         queue itself, so this is a no-op."""
-        if self._zsession is not None and not self._draining:
+        if self._zsession is not None:
             self._act_inbox.put(_KICK)
 
     @property

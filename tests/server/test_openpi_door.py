@@ -206,8 +206,9 @@ def test_wildcard_openpi_host_needs_allow_remote():
 
 def test_openpi_port_from_the_config_file_and_the_connection_cap(tmp_path):
     """``[server] openpi_port`` in a TOML file opens the door; past ``--max-sessions`` open connections a new one
-    is refused with HTTP 503 (the first keeps serving); a reset before any observation ends nothing."""
-    from websockets.exceptions import InvalidStatus
+    is refused with HTTP 503 (the first keeps serving); a reset before any observation ends nothing; SIGTERM with
+    a connection open drains and exits 0, and the client sees the connection close."""
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
 
     port = free_port()
     cfg = tmp_path / "server.toml"
@@ -221,6 +222,8 @@ def test_openpi_port_from_the_config_file_and_the_connection_cap(tmp_path):
             _openpi(port)
         out = client.infer(_obs(np.random.default_rng(3)))
         assert out["actions"].shape == (CHUNK, 7) and out["dynamem"]["step"] == 0
-        _close(client)
     finally:
         assert sp.stop() == 0
+    with pytest.raises(ConnectionClosed):
+        client.infer(_obs(np.random.default_rng(4)))
+    assert "episode end" in sp.output()         # the open connection's episode was ended by the drain
