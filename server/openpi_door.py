@@ -19,7 +19,9 @@ Episodes: one websocket connection is one episode stream. Its first observation 
 inference request, since an openpi client sends nothing between two of them); a reconnect begins a new episode.
 A client that runs several episodes on one connection marks the boundary by sending ``{"__dynamem__":
 "reset"}``: the current episode ends (the reply ``{"__dynamem__": "reset", "ended": {...}}`` carries its
-summary) and the next observation begins a new one. Closing the connection ends its episode.
+summary) and the next observation begins a new one. Closing the connection ends its episode. An episode the
+server evicted (idle past its TTL) answers the next observation with ``unknown_episode``; the one after begins a
+new episode.
 
 Requests go through :meth:`PolicyServer.handle`, exactly as Zenoh requests do: the same sessions, queue,
 batching, memory middleware and typed errors. The door binds loopback unless told otherwise; a wildcard host
@@ -36,7 +38,16 @@ import time
 import uuid
 from typing import Any
 
-from dynamem.protocol import ActReply, ActRequest, ErrorReply, RemoteError, ResetReply, ResetRequest, packb
+from dynamem.protocol import (
+    ActReply,
+    ActRequest,
+    ErrorReply,
+    RemoteError,
+    ResetReply,
+    ResetRequest,
+    UnknownEpisode,
+    packb,
+)
 from dynamem.protocol.codec import unpackb
 
 __all__ = ["RESET_MESSAGE", "OpenpiDoor", "check_openpi_host"]
@@ -150,6 +161,11 @@ class OpenpiDoor:
                         episode = self._begin(msg)
                     out = self._act(episode, step, msg)
                     step += 1
+                except UnknownEpisode as exc:  # evicted (idle past the TTL): start over on this connection
+                    episode, step, prev_total_ms = None, 0, None
+                    ws.send(_text(exc.code, f"{exc.message} (this connection's next observation begins a new "
+                                            "episode)"))
+                    continue
                 except RemoteError as exc:
                     ws.send(_text(exc.code, exc.message))
                     continue
@@ -185,8 +201,7 @@ class OpenpiDoor:
         if not waiter.event.wait(timeout_s):
             raise _DoorError(f"timeout: no reply within {timeout_s:g} s; the server is busy, retry")
         if waiter.failed:
-            err = ErrorReply.from_wire(unpackb(waiter.payload, self.server.config.limits))
-            raise _DoorError(f"{err.code}: {err.message}")
+            raise ErrorReply.from_wire(unpackb(waiter.payload, self.server.config.limits)).to_exception()
         return waiter.payload
 
     def _begin(self, obs: dict) -> str:
@@ -210,7 +225,6 @@ class OpenpiDoor:
         return {"actions": rep.actions, "server_timing": dict(rep.timing),
                 "dynamem": {"episode_id": episode, "step": step, "batch_size": rep.batch_size,
                             "memory": dict(rep.memory)}}
-
 
     def _process_request(self, connection: Any, request: Any) -> Any:
         """``/healthz``: 200 OK. A connection past ``max_sessions`` open ones: 503 (each holds a thread)."""

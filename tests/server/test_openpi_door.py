@@ -227,3 +227,21 @@ def test_openpi_port_from_the_config_file_and_the_connection_cap(tmp_path):
     with pytest.raises(ConnectionClosed):
         client.infer(_obs(np.random.default_rng(4)))
     assert "episode end" in sp.output()         # the open connection's episode was ended by the drain
+
+
+def test_an_evicted_episode_starts_over_on_the_same_connection():
+    """An episode idle past ``--ttl`` is evicted; its connection's next observation gets an ``unknown_episode``
+    text frame, and the one after begins a new episode from step 0 (the connection is never stuck)."""
+    sp, port = _serve("--ttl", "1")
+    try:
+        client = _openpi(port)
+        rng = np.random.default_rng(5)
+        first = client.infer(_obs(rng))["dynamem"]
+        assert _wait_episodes(sp, 0, timeout_s=30.0) == 0       # the janitor evicted it
+        with pytest.raises(RuntimeError, match="dynamem unknown_episode: .*next observation begins a new"):
+            client.infer(_obs(rng))
+        fresh = client.infer(_obs(rng))["dynamem"]
+        assert fresh["episode_id"] != first["episode_id"] and fresh["step"] == 0
+        _close(client)
+    finally:
+        assert sp.stop() == 0
