@@ -49,12 +49,15 @@ def _unlink(path: str) -> None:
 
 
 class ServerProcess:
-    """``dynamem serve BACKBONE EXTRA...`` listening on ``tcp/127.0.0.1:<port>`` in namespace ``namespace``.
+    """``dynamem serve BACKBONE EXTRA...`` listening on ``<scheme>/127.0.0.1:<port>`` in namespace ``namespace``.
 
     ``port``/``namespace``/``name`` default to a free port, a fresh random namespace and the backbone name;
     ``backbone=None`` leaves it to a ``--config`` file among ``extra`` (then ``name`` is needed).
     ``client_config``: a Zenoh JSON5 file the readiness check's session loads (e.g. user/password when the
-    server demands authentication). ``env``: extra environment variables for the server process.
+    server demands authentication, or the CA certificate of a TLS server). ``scheme``: the Zenoh link
+    protocol of the listen endpoint, ``tcp`` by default; ``tls`` needs a ``--zenoh-config`` among ``extra``
+    naming the server's key and certificate, and a ``client_config`` naming the CA. ``env``: extra
+    environment variables for the server process.
     ``log_path``: append the server's output to this file (kept) instead of a temporary one.
     ``preexec_fn``: run in the child before exec (e.g. ask the kernel to stop it when its parent dies).
     """
@@ -62,9 +65,9 @@ class ServerProcess:
     def __init__(self, backbone: str | None = "builtin", *extra: str, port: int | None = None,
                  namespace: str | None = None, name: str | None = None, env: dict[str, str] | None = None,
                  client_config: str | None = None, log_path: str | Path | None = None,
-                 preexec_fn: Callable[[], None] | None = None):
+                 preexec_fn: Callable[[], None] | None = None, scheme: str = "tcp"):
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
         self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
         if not (name or backbone):
             raise ValueError("ServerProcess needs a backbone or, when a --config file names it, name=")
