@@ -37,21 +37,10 @@ import time
 import uuid
 
 import numpy as np
-from dynamem.client.launch import free_port
+from dynamem.client.launch import free_port, process_memory_mb
 
 TARGETS = {"rss_growth_mb_per_100_client_procs": 10.0, "rss_growth_mb_per_10k_requests": 2.0,
            "rss_growth_mb_per_1k_episodes": 5.0}
-
-
-def proc_status(pid: int) -> dict:
-    """VmRSS and VmLck of ``pid`` in MB."""
-    out = {}
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmLck"):
-                out[key] = int(value.split()[0]) / 1024.0
-    return out
 
 
 def obs_for(step: int, side: int, images: int = 1, grip: float = -1.0) -> dict:
@@ -112,7 +101,7 @@ class Server:
         raise RuntimeError(f"dynamem serve {backbone} {' '.join(extra)} did not start")
 
     def status(self) -> dict:
-        return proc_status(self.proc.pid)
+        return process_memory_mb(self.proc.pid)
 
     def _client_cmd(self, episodes: int, acts: int, side: int, warm_episodes: int = 0, warm_acts: int = 0):
         return [sys.executable, os.path.abspath(__file__), "--client", self.endpoint, self.namespace, self.name,

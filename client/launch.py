@@ -30,7 +30,7 @@ from typing import Any, Self
 from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message
 from dynamem.protocol.transport import ZenohOptions, map_zenoh_errors, open_session, zenoh_reply_payload
 
-__all__ = ["ServerProcess", "free_port"]
+__all__ = ["ServerProcess", "free_port", "process_memory_mb"]
 
 
 def free_port() -> int:
@@ -39,6 +39,17 @@ def free_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
+
+
+def process_memory_mb(pid: int) -> dict[str, float]:
+    """``{"VmRSS": MB, "VmLck": MB}`` of a live process (Linux ``/proc``): what a soak or leak check samples."""
+    out: dict[str, float] = {}
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmLck"):
+                out[key] = int(value.split()[0]) / 1024.0
+    return out
 
 
 def _unlink(path: str) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from dynamem.client.launch import ServerProcess
+from dynamem.client.launch import ServerProcess, process_memory_mb
 
 N_PROCS = 8
 # Locked memory and RSS growth allowed for N_PROCS client processes: the fixed server grows ~0.05 MB per client
@@ -40,16 +40,6 @@ print("ok")
 """
 
 
-def _status_mb(pid: int) -> dict:
-    out = {}
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmLck"):
-                out[key] = int(value.split()[0]) / 1024.0
-    return out
-
-
 def _run_clients(endpoint: str, namespace: str, n: int) -> None:
     for _ in range(n):  # one after the other: each is a fresh process, a fresh Zenoh session
         r = subprocess.run([sys.executable, "-c", CLIENT, endpoint, namespace, str(ACTS)], check=False,
@@ -61,9 +51,9 @@ def _growth(*extra: str) -> tuple[dict, dict]:
     with ServerProcess("builtin", *extra) as sp:
         assert sp.proc is not None
         _run_clients(sp.endpoint, sp.namespace, 1)  # warm-up: first-request allocations are not growth
-        before = _status_mb(sp.proc.pid)
+        before = process_memory_mb(sp.proc.pid)
         _run_clients(sp.endpoint, sp.namespace, N_PROCS)
-        after = _status_mb(sp.proc.pid)
+        after = process_memory_mb(sp.proc.pid)
         assert sp.running(), "server died"
         return before, after
 
