@@ -20,6 +20,7 @@ array headers raise :class:`~dynamem.protocol.errors.BadRequest`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,6 +110,12 @@ class _Decoder:
             raise BadRequest(f"array dtype {dtype} is refused (object/void/complex); send a numeric dtype")
         if not isinstance(data, bytes) or not isinstance(shape, list):
             raise BadRequest("array 'data' must be bytes and 'shape' a list of ints")
+        if dtype.itemsize == 0:  # zero-size items fit any shape in 0 bytes: no limit on elements would hold
+            raise BadRequest(f"array dtype {dtype} has zero-size items; send a numeric dtype")
+        if all(isinstance(d, int) and d >= 0 for d in shape) and math.prod(shape) > self.limits.max_array_elements:
+            # counted in Python ints: numpy's own element count wraps around past 2**63
+            raise TooLarge(f"array of shape {tuple(shape)} has {math.prod(shape)} elements, over the limit of "
+                           f"{self.limits.max_array_elements}")
         try:  # a view over the received bytes; numpy checks the buffer is large enough
             arr: np.ndarray[Any, np.dtype[Any]] = np.ndarray(shape, dtype, buffer=data)
         except (TypeError, ValueError) as exc:
