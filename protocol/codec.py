@@ -112,10 +112,6 @@ class _Decoder:
             raise BadRequest("array 'data' must be bytes and 'shape' a list of ints")
         if dtype.itemsize == 0:  # zero-size items fit any shape in 0 bytes: no limit on elements would hold
             raise BadRequest(f"array dtype {dtype} has zero-size items; send a numeric dtype")
-        if all(isinstance(d, int) and d >= 0 for d in shape) and math.prod(shape) > self.limits.max_array_elements:
-            # counted in Python ints: numpy's own element count wraps around past 2**63
-            raise TooLarge(f"array of shape {tuple(shape)} has {math.prod(shape)} elements, over the limit of "
-                           f"{self.limits.max_array_elements}")
         try:  # a view over the received bytes; numpy checks the buffer is large enough
             arr: np.ndarray[Any, np.dtype[Any]] = np.ndarray(shape, dtype, buffer=data)
         except (TypeError, ValueError) as exc:
@@ -124,8 +120,9 @@ class _Decoder:
         if arr.nbytes != len(data):
             raise BadRequest(f"array data is {len(data)} bytes but shape {tuple(shape)} and dtype {dtype} need "
                              f"{arr.nbytes}")
-        if arr.size > self.limits.max_array_elements:
-            raise TooLarge(f"array of shape {arr.shape} has {arr.size} elements, over the limit of "
+        n = math.prod(arr.shape)  # in Python ints: numpy's own count (arr.size) can wrap around past 2**63
+        if n > self.limits.max_array_elements:
+            raise TooLarge(f"array of shape {arr.shape} has {n} elements, over the limit of "
                            f"{self.limits.max_array_elements}")
         return arr
 

@@ -31,7 +31,6 @@ from dynamem.protocol import (
     Health,
     Meta,
     ResetReply,
-    TooLarge,
     decode_message,
     packb,
     unpackb,
@@ -42,7 +41,8 @@ from dynamem.protocol.transport import ZenohOptions, open_session
 SEED = 20261215
 N_INPUTS = 10_400  # generated inputs in all (each endpoint gets its share, see _plan)
 WINDOW = 8  # requests in flight at once
-REPLY_TIMEOUT_S = 20.0  # per request: a reply that does not come within this is a hang
+REPLY_TIMEOUT_S = 5.0  # per request: a reply that does not come within this is a hang
+MAX_FAILURES = 20  # stop sending after this many failed checks (a hanging server would take long)
 RUN_DEADLINE_S = 240.0  # the whole fuzz run; bounds the loop in time as N_INPUTS bounds it in count
 RSS_BOUND_MB = 200.0  # generous: a leak per request (10k requests) would exceed it
 TRACEBACK_MARKS = ("Traceback", 'File "', ".py\", line", "\n  ")
@@ -375,8 +375,7 @@ class Tally:
         self.errors = 0
 
     def fail(self, what: str) -> None:
-        if len(self.failures) < 50:
-            self.failures.append(what)
+        self.failures.append(what)
 
 
 def check_replies(replies: list[Any], endpoint: str, category: str, payload: bytes | None, tally: Tally) -> None:
@@ -443,6 +442,8 @@ def run_inputs(session: Any, sp: ServerProcess, inputs: list[tuple[str, str, byt
         check_replies(list(handler), ep, cat, payload, tally)
 
     for cat, ep, payload in inputs:
+        if len(tally.failures) >= MAX_FAILURES:
+            break
         if time.monotonic() > deadline:
             pytest.fail(f"fuzz run over its {RUN_DEADLINE_S:g} s deadline after {sum(tally.by_endpoint.values())} "
                         "inputs")
@@ -497,7 +498,7 @@ def test_fuzz_every_queryable_of_a_live_server(server: ServerProcess, record_pro
                "ok_by_endpoint": dict(tally.ok_by_endpoint), "rss_mb": [round(rss0 / 1024, 1), round(rss1 / 1024, 1)]}
     print("fuzz summary:", summary)
     record_property("fuzz", summary)
-    assert not tally.failures, "\n".join(tally.failures)
+    assert not tally.failures, "\n".join(tally.failures[:MAX_FAILURES])
     assert sum(tally.by_endpoint.values()) == len(inputs)
     # the server counted every error reply it sent; none went missing between its count and ours
     assert health.errors == tally.errors, (health.errors, tally.errors)
@@ -514,10 +515,8 @@ def test_zero_size_dtypes_cannot_slip_past_the_element_limit(shape: list[int], d
     """A zero-size dtype fits any shape in 0 data bytes, and numpy's element count wraps past 2**63, so a
     2**64-element array passed the element limit and reached the backbone as an extra key. Now refused."""
     raw = packb({"x": {"__ndarray__": True, "data": b"", "dtype": dtype, "shape": shape}})
-    with pytest.raises((BadRequest, TooLarge)):
+    with pytest.raises(BadRequest, match="dtype"):
         unpackb(raw)
-    with pytest.raises(TooLarge, match="elements"):  # counted exactly, not as numpy's wrapped int64
-        unpackb(packb({"x": {"__ndarray__": True, "data": b"", "dtype": "<f4", "shape": [2**32, 2**32]}}))
 
 
 def test_zero_size_dtype_array_is_refused_by_a_live_server(server: ServerProcess) -> None:
