@@ -20,6 +20,7 @@ array headers raise :class:`~dynamem.protocol.errors.BadRequest`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,6 +110,8 @@ class _Decoder:
             raise BadRequest(f"array dtype {dtype} is refused (object/void/complex); send a numeric dtype")
         if not isinstance(data, bytes) or not isinstance(shape, list):
             raise BadRequest("array 'data' must be bytes and 'shape' a list of ints")
+        if dtype.itemsize == 0:  # zero-size items fit any shape in 0 bytes: no limit on elements would hold
+            raise BadRequest(f"array dtype {dtype} has zero-size items; send a numeric dtype")
         try:  # a view over the received bytes; numpy checks the buffer is large enough
             arr: np.ndarray[Any, np.dtype[Any]] = np.ndarray(shape, dtype, buffer=data)
         except (TypeError, ValueError) as exc:
@@ -117,8 +120,9 @@ class _Decoder:
         if arr.nbytes != len(data):
             raise BadRequest(f"array data is {len(data)} bytes but shape {tuple(shape)} and dtype {dtype} need "
                              f"{arr.nbytes}")
-        if arr.size > self.limits.max_array_elements:
-            raise TooLarge(f"array of shape {arr.shape} has {arr.size} elements, over the limit of "
+        n = math.prod(arr.shape)  # in Python ints: numpy's own count (arr.size) can wrap around past 2**63
+        if n > self.limits.max_array_elements:
+            raise TooLarge(f"array of shape {arr.shape} has {n} elements, over the limit of "
                            f"{self.limits.max_array_elements}")
         return arr
 
