@@ -302,7 +302,13 @@ class ErrorReply:
 
     @classmethod
     def from_exception(cls, exc: RemoteError) -> ErrorReply:
-        return cls(exc.code, exc.message, exc.details)
+        """The reply for ``exc``, bounded: messages quote the client's input (a key, an event name, a version),
+        so the message is cut at ``MAX_ERROR_MESSAGE`` characters and each detail must be a scalar or a short
+        string (anything else is replaced by its type name): an error reply never echoes a payload back."""
+        message = exc.message
+        if len(message) > MAX_ERROR_MESSAGE:
+            message = message[: MAX_ERROR_MESSAGE - 1] + "…"
+        return cls(exc.code, message, {str(k)[:64]: _bounded_detail(v) for k, v in exc.details.items()})
 
     def to_exception(self) -> RemoteError:
         return error_from_code(self.code, self.message, dict(self.details))
@@ -326,6 +332,18 @@ class FromWire(Protocol[_T_co]):
     """A message class: ``from_wire(map) -> message``."""
 
     def from_wire(self, m: Any, /) -> _T_co: ...
+
+
+MAX_ERROR_MESSAGE = 1000
+"""Longest ``message`` of an error reply, in characters."""
+
+
+def _bounded_detail(value: Any) -> Any:
+    if value is None or isinstance(value, (bool, int, float)):
+        return value
+    if isinstance(value, str):
+        return value if len(value) <= 200 else value[:199] + "…"
+    return f"<{type(value).__name__}>"
 
 
 def decode_message(data: bytes | bytearray | memoryview, cls: FromWire[_T], limits: Limits = DEFAULT_LIMITS) -> _T:

@@ -150,3 +150,22 @@ def test_act_request_validate_against_the_spec():
     many = ActRequest("e", 4, _step_obs(4), {}, [ObservedStep(s, {}) for s in range(4)])
     with pytest.raises(BadRequest, match="at most 3 steps"):
         many.validate(spec)
+
+
+def test_error_replies_never_echo_a_payload_back():
+    """Messages and details quote client input (keys, event names, versions): the reply bounds both."""
+    from dynamem.protocol import BadRequest, VersionMismatch
+    from dynamem.protocol.messages import MAX_ERROR_MESSAGE, ErrorReply
+
+    long_key = "k" * 50_000
+    rep = ErrorReply.from_exception(BadRequest(f"observation key {long_key!r} has dtype float64"))
+    assert len(rep.message) == MAX_ERROR_MESSAGE and rep.message.endswith("…")
+    assert rep.message.startswith("observation key 'kkk")
+    v = VersionMismatch("bad version", details={"got": list(range(10_000)), "expected": 1, "name": "x" * 500,
+                                                "ok": True, "none": None})
+    d = ErrorReply.from_exception(v).details
+    assert d["got"] == "<list>" and d["expected"] == 1 and d["ok"] is True and d["none"] is None
+    assert len(d["name"]) == 200 and d["name"].endswith("…")
+    short = ErrorReply.from_exception(BadRequest("short", details={"reason": "timeout"}))
+    assert short.message == "short" and dict(short.details) == {"reason": "timeout"}
+    assert len(ErrorReply.from_exception(BadRequest("y" * 5000)).encode()) < 1200
