@@ -28,16 +28,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
 import statistics
 import subprocess
 import sys
-import threading
 import time
 import uuid
 
 import numpy as np
-from dynamem.client.launch import free_port, process_memory_mb
+from dynamem.client.launch import ServerProcess, process_memory_mb
 
 TARGETS = {"rss_growth_mb_per_100_client_procs": 10.0, "rss_growth_mb_per_10k_requests": 2.0,
            "rss_growth_mb_per_1k_episodes": 5.0}
@@ -81,24 +79,14 @@ def run_client(endpoint: str, namespace: str, name: str, episodes: int, acts: in
 
 
 class Server:
-    """A ``dynamem serve`` subprocess on a free loopback port; ready once its start-up line is printed."""
+    """A ``dynamem serve`` subprocess on a free loopback port (:class:`ServerProcess`), ready once it answers."""
 
     def __init__(self, backbone: str, *extra: str, timeout: float = 60.0):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.namespace = f"soak{uuid.uuid4().hex[:8]}"
-        self.name = backbone
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "dynamem.cli", "serve", backbone, "--listen", self.endpoint, "--namespace",
-             self.namespace, "--ttl", "600", *extra], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        lines: queue.Queue = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
-        try:  # logs go to stderr; stdout carries the one start-up line
-            if lines.get(timeout=timeout).startswith("serving "):
-                return
-        except queue.Empty:
-            pass
-        self.stop()
-        raise RuntimeError(f"dynamem serve {backbone} {' '.join(extra)} did not start")
+        self._sp = ServerProcess(backbone, "--ttl", "600", *extra, namespace=f"soak{uuid.uuid4().hex[:8]}")
+        self._sp.start(timeout_s=timeout)
+        assert self._sp.proc is not None
+        self.proc = self._sp.proc
+        self.endpoint, self.namespace, self.name = self._sp.endpoint, self._sp.namespace, self._sp.name
 
     def status(self) -> dict:
         return process_memory_mb(self.proc.pid)
@@ -142,13 +130,7 @@ class Server:
                 raise RuntimeError(f"client process failed ({p.returncode}):\n{err[-2000:]}")
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        self._sp.stop()
 
 
 def rtt_ms(side: int, calls: int) -> dict:

@@ -47,6 +47,7 @@ report ``slots_used`` as of the completed writes and ``pending_writes``: how man
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections.abc import Sequence
@@ -72,6 +73,15 @@ def write_anchor(encoder: SlidingWindowEncoder, bank: MemoryBank, window_frames:
     latent = encoder.latent_at(window_frames)
     bank.write(latent, step)
     return latent
+
+
+@functools.lru_cache(maxsize=32)
+def _zero_tokens(slots: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zeroed (or closed-gate) memory tokens and their all-False mask: read-only, one pair for every request."""
+    tokens, mask = np.zeros((slots, dim), np.float32), np.zeros(slots, np.bool_)
+    tokens.setflags(write=False)
+    mask.setflags(write=False)
+    return tokens, mask
 
 
 class MemorySession:
@@ -345,10 +355,8 @@ class DynaMem(BasePolicy):
             obs2 = dict(obs)
             projector = None if zeroed else self._projector(sess.bank)
             if projector is None or not projector.open:      # zeroed, or a closed (untrained) gate: no memory
-                obs2["memory/tokens"] = np.zeros((sess.bank.slots, self.inner.spec.memory_token_dim), np.float32)
-                obs2["memory/mask"] = np.zeros(sess.bank.slots, dtype=bool)
-                obs2["memory/tokens"].setflags(write=False)
-                obs2["memory/mask"].setflags(write=False)
+                obs2["memory/tokens"], obs2["memory/mask"] = _zero_tokens(sess.bank.slots,
+                                                                          self.inner.spec.memory_token_dim)
             else:
                 if sess.tokens_version != sess.bank.version:
                     sess.tokens = projector.project(read)

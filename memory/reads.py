@@ -23,6 +23,7 @@ slot into it (an append-only bank of K=32 at 128 px would otherwise hold 512 KB 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,18 +48,23 @@ def _frozen(a: np.ndarray, dtype=None) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=32)
+def _zero_latents(latents_shape: tuple[int, ...], slots: int) -> tuple[np.ndarray, ...]:
+    """The zeroed arm's memory keys for one bank shape: read-only, so one set serves every request."""
+    out = (np.zeros(latents_shape, np.float32), np.zeros(slots, np.bool_), np.zeros(slots, np.float32),
+           np.zeros(slots, np.int16))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def latents_obs(read: BankRead, zeroed: bool = False) -> dict[str, np.ndarray]:
     """The memory keys of a ``latents`` backbone's observation for one read (:data:`LATENTS_KEYS`), read-only.
 
     ``times`` are control steps (float32), ``bank_ids`` the bank of each slot (all 0 for single banks).
     ``zeroed``: the zeroing switch (all-zero latents, times and bank ids, all-False mask)."""
     if zeroed:
-        out = {"memory/latents": np.zeros_like(read.latents), "memory/mask": np.zeros_like(read.mask),
-               "memory/times": np.zeros(read.times.shape, np.float32),
-               "memory/bank_ids": np.zeros(read.bank_ids.shape, np.int16)}
-        for a in out.values():
-            a.setflags(write=False)
-        return out
+        return dict(zip(LATENTS_KEYS, _zero_latents(read.latents.shape, read.mask.shape[0])))
     return {"memory/latents": _frozen(read.latents, np.float32), "memory/mask": _frozen(read.mask, np.bool_),
             "memory/times": _frozen(read.times, np.float32), "memory/bank_ids": _frozen(read.bank_ids, np.int16)}
 
