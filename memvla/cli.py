@@ -16,6 +16,9 @@ import sys
 
 
 def register(sub) -> None:
+    from .study import register as register_study
+
+    register_study(sub)
     p = sub.add_parser("train", help="train the memvla memory policy (demos + offline memory cache)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--demos", action="append", required=True, help="demo file from `dynamem collect` (repeat)")

@@ -54,7 +54,10 @@ class MemVLAConfig:
     ``state_dim``/``action_dim``/``chunk_len``; ``dim``: width; ``max_slots``: most memory slots read;
     ``entry_channels``: latent channels per slot (16 for the DynaMem encoders); ``heads``: attention heads;
     ``progress_bins``: classes of the progress head; ``use_times``: add a time embedding when the read has
-    ``memory/times`` (control steps; every bank kind attaches them)."""
+    ``memory/times`` (control steps; every bank kind attaches them); ``scene_keys``: the scene-vector layout
+    (:mod:`dynamem.memvla.scene`; empty = no scene input); ``image_size``: the image is average-pooled down to
+    this side inside the network (0 = as given); ``mem_pool``: each memory latent is average-pooled to
+    ``mem_pool`` x ``mem_pool`` before its MLP encoder; ``trunk_blocks``: residual MLP blocks of the trunk."""
 
     prompts: tuple[str, ...] = ()
     state_dim: int = 8
@@ -66,6 +69,10 @@ class MemVLAConfig:
     heads: int = 4
     progress_bins: int = 10
     use_times: bool = True
+    scene_keys: tuple[tuple[str, int], ...] = ()
+    image_size: int = 32
+    mem_pool: int = 4
+    trunk_blocks: int = 3
 
     def __post_init__(self):
         if self.dim % self.heads:
@@ -76,6 +83,7 @@ class MemVLAConfig:
     def to_json(self) -> str:
         d = asdict(self)
         d["prompts"] = list(self.prompts)
+        d["scene_keys"] = [list(p) for p in self.scene_keys]
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -86,7 +94,18 @@ class MemVLAConfig:
         if unknown:
             raise ValueError(f"memvla config: unknown key(s) {unknown}; known: {sorted(known)}")
         d["prompts"] = tuple(d.get("prompts", ()))
+        d["scene_keys"] = tuple((str(k), int(n)) for k, n in d.get("scene_keys", ()))
         return cls(**d)
+
+    @property
+    def scene_dim(self) -> int:
+        from .scene import scene_dim
+
+        return scene_dim(self.scene_keys)
+
+    @property
+    def entry_features(self) -> int:
+        return self.entry_channels * self.mem_pool * self.mem_pool
 
 
 def _conv(cin: int, cout: int, k: int = 3, s: int = 2) -> nn.Sequential:
@@ -131,12 +150,13 @@ class MemVLANet(nn.Module):
         self.img = nn.Sequential(_conv(3, 32, 5), _conv(32, 64), _conv(64, 64), _conv(64, 64),
                                  nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(64 * 16, d))
         self.state_in = nn.Linear(cfg.state_dim, d)
+        self.scene_in = nn.Linear(cfg.scene_dim, d) if cfg.scene_dim else None
         self.prompt_emb = nn.Embedding(max(1, len(cfg.prompts)), d)
         self.trunk_norm = nn.LayerNorm(d)
-        self.trunk = nn.Sequential(_Block(d), _Block(d))
-        # memory path
-        self.mem_enc = nn.Sequential(_conv(cfg.entry_channels, 64, 3, 1), _conv(64, 64), nn.AdaptiveAvgPool2d(2),
-                                     nn.Flatten(), nn.Linear(64 * 4, d))
+        self.trunk = nn.Sequential(*(_Block(d) for _ in range(cfg.trunk_blocks)))
+        # memory path: each latent is average-pooled (a fixed op) to mem_pool^2 cells, then an MLP
+        self.mem_enc = nn.Sequential(nn.Linear(cfg.entry_features, d), nn.GELU(), nn.Linear(d, d))
+        self.count_emb = nn.Embedding(cfg.max_slots + 1, d)
         self.slot_pos = nn.Parameter(torch.randn(cfg.max_slots, d) * 0.02)
         self.time_in = nn.Linear(16, d)
         self.mem_norm1, self.mem_norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
@@ -156,19 +176,49 @@ class MemVLANet(nn.Module):
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.register_buffer("entry_mean", torch.zeros(cfg.entry_features))
+        self.register_buffer("entry_std", torch.ones(cfg.entry_features))
+        if cfg.scene_dim:
+            self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
+            self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
 
     # ------------------------------------------------------------------ parts
-    def trunk_features(self, image: torch.Tensor, state: torch.Tensor, prompt: torch.Tensor) -> torch.Tensor:
-        """image (B, H, W, 3) uint8, state (B, Ds) float32, prompt (B,) int64 -> h (B, D)."""
+    def prep_image(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, H, W, 3) uint8 -> (B, 3, h, w) float in [0, 1], average-pooled to ``cfg.image_size`` (a fixed op:
+        training may run it once per frame, the served path runs it per request; the same op either way)."""
         x = image.permute(0, 3, 1, 2).float() / 255.0
+        side = self.cfg.image_size
+        if side and x.shape[-1] > side and x.shape[-1] % side == 0 and x.shape[-2] % side == 0:
+            x = F.avg_pool2d(x, x.shape[-1] // side)
+        return x.contiguous()      # one memory layout for the convs, whichever path made x
+
+    def trunk_features(self, image: torch.Tensor | None, state: torch.Tensor, prompt: torch.Tensor,
+                       scene: torch.Tensor | None = None, image_prepped: torch.Tensor | None = None) -> torch.Tensor:
+        """image (B, H, W, 3) uint8 (or ``image_prepped`` from :meth:`prep_image`), state (B, Ds) float32,
+        prompt (B,) int64, scene (B, Dc) -> h (B, D)."""
+        x = self.prep_image(image) if image_prepped is None else image_prepped
         s = (state - self.state_mean) / self.state_std
         h = self.img(x) + self.state_in(s) + self.prompt_emb(prompt)
+        if self.scene_in is not None:
+            if scene is None:
+                raise ValueError("this memvla model reads a scene vector; the batch has none")
+            h = h + self.scene_in((scene - self.scene_mean) / self.scene_std)
         return self.trunk(self.trunk_norm(h))
 
-    def memory_readout(self, h: torch.Tensor, latents: torch.Tensor, mask: torch.Tensor,
-                       times: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def pool_entries(self, latents: torch.Tensor) -> torch.Tensor:
+        """(..., C, h, w) latents -> (..., C * p * p) pooled features (fixed, no weights: training may pool each
+        distinct bank entry once and gather, the served path pools what it gets; the same op either way)."""
+        lead = latents.shape[:-3]
+        x = latents.reshape(-1, *latents.shape[-3:]).float()
+        p = F.adaptive_avg_pool2d(x, self.cfg.mem_pool)
+        return p.reshape(*lead, -1)
+
+    def memory_readout(self, h: torch.Tensor, latents: torch.Tensor | None, mask: torch.Tensor,
+                       times: torch.Tensor | None = None,
+                       pooled: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (readout r (B, D), any_valid (B,) bool). Rows without a valid slot give r computed over slot 0
-        (finite, never used for actions: the caller selects h for them)."""
+        (finite, never used for actions: the caller selects h for them). ``pooled`` (B, S, F): the entries
+        already through :meth:`pool_entries` (then ``latents`` may be None)."""
         B, S = mask.shape
         if S > self.cfg.max_slots:
             raise ValueError(f"the bank has {S} slots; this model reads at most {self.cfg.max_slots}")
@@ -177,27 +227,32 @@ class MemVLANet(nn.Module):
         safe[:, 0] |= ~any_valid
         # only slots that can be attended to are encoded (masked ones never reach the output): the encoder's
         # cost follows the bank's fill, not its capacity
-        flat = latents.reshape(B * S, *latents.shape[2:])
+        if pooled is None:
+            pooled = self.pool_entries(latents)
+        flat = pooled.reshape(B * S, -1)
         live = torch.nonzero(safe.reshape(-1), as_tuple=True)[0]
-        enc = self.mem_enc(flat[live].float())
+        enc = self.mem_enc((flat[live] - self.entry_mean) / self.entry_std)
         m = torch.zeros(B * S, enc.shape[1], dtype=enc.dtype, device=enc.device).index_copy(0, live, enc)
         m = m.view(B, S, -1) + self.slot_pos[:S][None]
         if times is not None and self.cfg.use_times:
             m = m + self.time_in(_time_features(times))
         m = m + self.mem_self(self.mem_norm1(m), self.mem_norm1(m), safe)
-        m = self.mem_mlp(m)
+        mf = m.reshape(B * S, -1)       # the MLP on live slots only (the others are never read)
+        m = mf.index_copy(0, live, self.mem_mlp(mf[live])).view(B, S, -1)
         r = self.read_attn(self.read_norm(h)[:, None, :], self.mem_norm2(m), safe)[:, 0]
+        r = r + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))   # how many entries: counting tasks
         return r, any_valid
 
-    def forward(self, image, state, prompt, latents=None, mask=None, times=None) -> dict[str, torch.Tensor]:
+    def forward(self, image, state, prompt, latents=None, mask=None, times=None, scene=None,
+                pooled=None, image_prepped=None) -> dict[str, torch.Tensor]:
         """-> {"actions" (B, H, A) de-normalised, "actions_norm", and with memory "progress_logits", "past"}.
 
-        ``latents=None``: the model with its memory path removed."""
+        ``latents=None`` and ``pooled=None``: the model with its memory path removed."""
         cfg = self.cfg
-        h = self.trunk_features(image, state, prompt)
+        h = self.trunk_features(image, state, prompt, scene, image_prepped)
         out: dict[str, torch.Tensor] = {}
-        if latents is not None:
-            r, any_valid = self.memory_readout(h, latents, mask, times)
+        if latents is not None or pooled is not None:
+            r, any_valid = self.memory_readout(h, latents, mask, times, pooled)
             delta = torch.tanh(self.gate) * self.read_out(r)
             h = torch.where(any_valid[:, None], h + delta, h)
             out["progress_logits"] = self.progress_head(r)
@@ -229,6 +284,7 @@ class Batch:
     latents: torch.Tensor | None = None
     mask: torch.Tensor | None = None
     times: torch.Tensor | None = None
+    scene: torch.Tensor | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -257,6 +313,19 @@ def prepare_batch(obs: list[dict], cfg: MemVLAConfig, use_memory: bool = True) -
         raise ValueError(f"images in one batch differ in size: {sorted({i.shape for i in imgs})}")
     b = Batch(torch.from_numpy(np.stack(imgs)), torch.from_numpy(np.stack(states)),
               torch.tensor(prompts, dtype=torch.int64))
+    if cfg.scene_keys:
+        from .scene import SCENE_OBS_KEY, scene_vector
+
+        if all(SCENE_OBS_KEY in o for o in obs):
+            vecs = [np.asarray(o[SCENE_OBS_KEY], np.float32) for o in obs]
+            if any(v.shape != (cfg.scene_dim,) for v in vecs):
+                raise ValueError(f"{SCENE_OBS_KEY!r} must be ({cfg.scene_dim},) float32")
+            b.scene = torch.from_numpy(np.stack(vecs))
+        elif not all(any(k in o for k, _ in cfg.scene_keys) for o in obs):
+            raise ValueError("memvla reads the scene vector from the task's 'privileged/*' keys (what the cameras "
+                             f"show now: {[k for k, _ in cfg.scene_keys]}); the observation has none of them")
+        else:
+            b.scene = torch.from_numpy(np.stack([scene_vector(o, cfg.scene_keys) for o in obs]))
     if not use_memory:
         return b
     if not all("memory/latents" in o and "memory/mask" in o for o in obs):

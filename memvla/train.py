@@ -58,6 +58,10 @@ class TrainConfig:
     aux_progress: float = 0.0
     aux_past: float = 0.0
     progress_bins: int = 10
+    scene: bool = True
+    image_size: int = 64
+    mem_pool: int = 4
+    trunk_blocks: int = 3
     checkpoint_every: int = 500
     log_every: int = 10
     threads: int = 0
@@ -99,6 +103,10 @@ class Episode:
     n_stages: int
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
+    scene_raw: dict = field(default_factory=dict)   # privileged/<key> -> (T, ...) as recorded
+    scene: np.ndarray | None = None                  # (T, Dc) float32 (dynamem.memvla.scene.scene_matrix)
+    pooled: object = None                            # (P, F) torch: each distinct bank entry pooled once
+    prepped: object = None                           # (T, 3, h, w) torch: each frame through prep_image once
 
 
 @dataclass
@@ -107,19 +115,25 @@ class TrainData:
     prompts: tuple[str, ...]
     slots: int
     multi: bool
+    scene_keys: tuple = ()
     index: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (N, 2) (episode, step)
 
     def __len__(self) -> int:
         return len(self.index)
 
 
-def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_critical", upweight: float = 1.0
-                       ) -> TrainData:
-    """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos."""
+def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_critical", upweight: float = 1.0,
+                       scene: bool = True) -> TrainData:
+    """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos.
+
+    ``scene``: build the scene vector (:mod:`dynamem.memvla.scene`) from the demos' ``privileged/*`` keys (the
+    union of the keys over all demos); demos without such keys give a model without a scene input."""
     import h5py
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.reads import episode_reads, step_labels
     from dynamem.sim_eval.demos import DemoReader
+
+    from .scene import SCENE_PREFIX, scene_layout, scene_matrix
 
     episodes: list[Episode] = []
     slots, multi = None, None
@@ -156,17 +170,28 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                         raise ValueError(f"{dpath}:{demo.name}/{upweight_key} is {crit.shape}, need ({len(demo)},)")
                     w[crit] = float(upweight)
                     marked += 1
+                raw_scene = {k: np.asarray(v) for k, v in demo.obs.items() if k.startswith(SCENE_PREFIX)} \
+                    if scene else {}
                 episodes.append(Episode(
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
-                    n_stages=labels.n_stages, weight=w, reads=reads))
+                    n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
                          f"{list(demo_paths)} has one")
+    shapes: dict[str, tuple[int, ...]] = {}
+    for e in episodes:
+        for k, v in e.scene_raw.items():
+            if shapes.setdefault(k, v.shape[1:]) != v.shape[1:]:
+                raise ValueError(f"{e.name}: {k!r} is {v.shape[1:]} per step, other demos have {shapes[k]}")
+    layout = scene_layout(shapes)
+    for e in episodes:
+        e.scene = scene_matrix(e.scene_raw, layout, len(e.actions)) if layout else None
+        e.scene_raw = {}
     prompts = tuple(sorted({e.prompt for e in episodes}))
     index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)
-    return TrainData(episodes, prompts, int(slots), bool(multi), index)
+    return TrainData(episodes, prompts, int(slots), bool(multi), layout, index)
 
 
 def _targets(ep: Episode, t: int, H: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,10 +203,59 @@ def _targets(ep: Episode, t: int, H: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_obs(ep: Episode, t: int, zeroed: bool) -> dict:
-    """The observation of step t as the served policy sees it behind DynaMem (memory keys included)."""
+    """The observation of step t as the served policy sees it behind DynaMem (memory keys included).
+
+    A model with a scene input gets the scene vector already built (key ``memvla/scene``, which
+    :func:`dynamem.memvla.model.prepare_batch` takes in place of the ``privileged/*`` keys; the two agree:
+    :func:`dynamem.memvla.scene.scene_matrix` row t equals :func:`~dynamem.memvla.scene.scene_vector`)."""
     o = {"observation/image": ep.frames[t], "observation/state": ep.states[t], "prompt": ep.prompt}
+    if ep.scene is not None:
+        from .scene import SCENE_OBS_KEY
+
+        o[SCENE_OBS_KEY] = ep.scene[t]
     o.update(ep.reads.obs_at(t, zeroed=zeroed))
     return o
+
+
+def sample_inputs(ep: Episode, t: int, zeroed: bool) -> dict:
+    """The training loop's sample: the same inputs as :func:`sample_obs` with each bank entry already pooled
+    (``memory/pooled`` (S, F) gathered from the episode's pooled entries; zeros when ``zeroed``).
+
+    The network's output on these inputs equals its output on :func:`sample_obs` (a test checks it bit for bit):
+    pooling is a fixed op, done once per distinct entry instead of once per slot per sample."""
+    import torch
+
+    r = ep.reads
+    v = int(r.version[t])
+    o = {"observation/image": ep.frames[t], "image_prepped": None if ep.prepped is None else ep.prepped[t],
+         "observation/state": ep.states[t], "prompt": ep.prompt, "scene": None if ep.scene is None else ep.scene[t]}
+    if zeroed:
+        o["memory/mask"] = np.zeros(r.slots, bool)
+        o["memory/pooled"] = torch.zeros(r.slots, ep.pooled.shape[1])
+        o["memory/times"] = np.zeros(r.slots, np.float32)
+    else:
+        o["memory/mask"] = r.mask[v]
+        o["memory/pooled"] = ep.pooled[torch.from_numpy(r.index[v].astype(np.int64))]
+        o["memory/times"] = r.times[v].astype(np.float32)
+    return o
+
+
+def collate(samples: list[dict], vocab: dict[str, int]):
+    """:func:`sample_inputs` dicts -> the network's keyword arguments."""
+    import torch
+
+    if all(s.get("image_prepped") is not None for s in samples):
+        kw = {"image": None, "image_prepped": torch.stack([s["image_prepped"] for s in samples])}
+    else:
+        kw = {"image": torch.from_numpy(np.stack([s["observation/image"] for s in samples]))}
+    kw |= {"state": torch.from_numpy(np.stack([s["observation/state"] for s in samples]).astype(np.float32)),
+          "prompt": torch.tensor([vocab[s["prompt"]] for s in samples], dtype=torch.int64),
+          "mask": torch.from_numpy(np.stack([s["memory/mask"] for s in samples])),
+          "times": torch.from_numpy(np.stack([s["memory/times"] for s in samples])),
+          "pooled": torch.stack([s["memory/pooled"] for s in samples])}
+    if samples[0]["scene"] is not None:
+        kw["scene"] = torch.from_numpy(np.stack([s["scene"] for s in samples]))
+    return kw
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:
@@ -272,7 +346,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     from tqdm import tqdm
 
     from .checkpoint import save_checkpoint
-    from .model import MemVLAConfig, MemVLANet, prepare_batch
+    from .model import MemVLAConfig, MemVLANet
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -280,11 +354,13 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if data is None:
-        data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight)
+        data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene)
     ep0 = data.episodes[0]
     mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
-                        entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins)
+                        entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
+                        scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
+                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks)
     torch.manual_seed(cfg.seed)
     net = MemVLANet(mcfg)
     all_states = np.concatenate([e.states for e in data.episodes])
@@ -294,6 +370,20 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         net.state_std.copy_(torch.from_numpy(np.maximum(all_states.std(0), 1e-3)))
         net.action_mean.copy_(torch.from_numpy(all_actions.mean(0)))
         net.action_std.copy_(torch.from_numpy(np.maximum(all_actions.std(0), 1e-3)))
+        if mcfg.scene_dim:
+            all_scene = np.concatenate([e.scene for e in data.episodes])
+            net.scene_mean.copy_(torch.from_numpy(all_scene.mean(0)))
+            net.scene_std.copy_(torch.from_numpy(np.maximum(all_scene.std(0), 1e-3)))
+        for e in data.episodes:   # each distinct bank entry pooled once (fixed op; see sample_inputs)
+            if e.pooled is None or e.pooled.shape[1] != mcfg.entry_features:
+                e.pooled = net.pool_entries(torch.from_numpy(np.asarray(e.reads.pool, np.float32)))
+            e.prepped = torch.cat([net.prep_image(torch.from_numpy(e.frames[i:i + 256]))
+                                   for i in range(0, len(e.frames), 256)])
+        entries = torch.cat([e.pooled for e in data.episodes if len(e.pooled)])
+        if len(entries):
+            net.entry_mean.copy_(entries.mean(0))
+            net.entry_std.copy_(entries.std(0, unbiased=False).clamp(min=1e-3))
+    vocab = {p: i for i, p in enumerate(mcfg.prompts)}
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = torch.from_numpy(np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64))
@@ -326,16 +416,16 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         for b, j in enumerate(pick):
             i, t = (int(x) for x in data.index[j])
             ep = data.episodes[i]
-            obs.append(sample_obs(ep, t, zeroed=cfg.arm == "control" or bool(drop_all[b])))
+            obs.append(sample_inputs(ep, t, zeroed=cfg.arm == "control" or bool(drop_all[b])))
             f_, p_ = _targets(ep, t, H)
             fut.append(f_)
             past.append(p_)
             prog.append(progress_bin(int(ep.stage_before[t]), ep.n_stages, cfg.progress_bins))
-        batch = prepare_batch(obs, mcfg)
+        kw = collate(obs, vocab)
         if cfg.slot_dropout > 0:
-            keep = torch.rand(batch.mask.shape, generator=gen) >= cfg.slot_dropout
-            batch.mask = batch.mask & keep
-        o = net(batch.image, batch.state, batch.prompt, batch.latents, batch.mask, batch.times)
+            keep = torch.rand(kw["mask"].shape, generator=gen) >= cfg.slot_dropout
+            kw["mask"] = kw["mask"] & keep
+        o = net(**kw)
         a_mean, a_std = net.action_mean, net.action_std
         fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std
         l_act = (o["actions_norm"] - fut_n).abs().mean()      # up-weighting acts through the sampler

@@ -33,10 +33,14 @@ class MemVLAPolicy(BasePolicy):
         self.device = device
         self.use_memory = bool(memory)
         cfg = self.net.cfg
+        observation = {"observation/image": ArraySpec((None, None, 3), "uint8"),
+                       "observation/state": ArraySpec((cfg.state_dim,), "float32"),
+                       "prompt": ArraySpec((), "str")}
+        if cfg.scene_keys:
+            # the scene vector (dynamem.memvla.scene): rollout clients send privileged/* keys to this server
+            observation["privileged/"] = ArraySpec((None,), "float32", required=False)
         self._spec = PolicySpec(
-            observation={"observation/image": ArraySpec((None, None, 3), "uint8"),
-                         "observation/state": ArraySpec((cfg.state_dim,), "float32"),
-                         "prompt": ArraySpec((), "str")},
+            observation=observation,
             action_dim=cfg.action_dim, chunk_len=cfg.chunk_len, memory="latents" if self.use_memory else None)
 
     @property
@@ -73,12 +77,13 @@ class MemVLAPolicy(BasePolicy):
         except ValueError as exc:
             raise BadRequest(str(exc)) from None
         d = self.device
+        scene = None if b.scene is None else b.scene.to(d)
         with torch.inference_mode():
             if self.use_memory:
                 out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d), b.latents.to(d), b.mask.to(d),
-                               None if b.times is None else b.times.to(d))
+                               None if b.times is None else b.times.to(d), scene)
             else:
-                out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d))
+                out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d), scene=scene)
             acts = out["actions"].float().cpu().numpy()
         return [ActionChunk(a.copy()) for a in acts]
 

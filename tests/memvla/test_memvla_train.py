@@ -69,14 +69,14 @@ def test_control_arm_never_sees_memory(dataset, tmp_path, monkeypatch):
 
     demos, cache, _, _ = dataset
     seen = []
-    orig = tr.sample_obs
+    orig = tr.sample_inputs
 
     def spy(ep, t, zeroed):
         o = orig(ep, t, zeroed)
-        seen.append((bool(o["memory/mask"].any()), bool(o["memory/latents"].any())))
+        seen.append((bool(o["memory/mask"].any()), bool(o["memory/pooled"].any())))
         return o
 
-    monkeypatch.setattr(tr, "sample_obs", spy)
+    monkeypatch.setattr(tr, "sample_inputs", spy)
     data = tr.load_training_data([demos], [cache])
     s = tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "c"), arm="control", steps=3,
                                 batch_size=8, dim=32, aux_progress=1.0, progress=False), data, log=lambda *_: None)
@@ -154,13 +154,13 @@ def test_upweight_samples_marked_steps_more(dataset, tmp_path, monkeypatch):
 
     demos, cache, _, _ = dataset
     picked = []
-    orig = tr.sample_obs
+    orig = tr.sample_inputs
 
     def spy(ep, t, zeroed):
         picked.append((ep.name.endswith("demo_1"), t))
         return orig(ep, t, zeroed)
 
-    monkeypatch.setattr(tr, "sample_obs", spy)
+    monkeypatch.setattr(tr, "sample_inputs", spy)
     counts = {}
     for w in (1.0, 20.0):
         picked.clear()
@@ -187,3 +187,33 @@ def test_multibank_cache_trains_with_times(tmp_path):
     s = train(TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "mb"), steps=2, batch_size=4, dim=32,
                           progress=False), data, log=lambda *_: None)
     assert np.isfinite(s["final"]["loss"])
+
+
+def test_training_inputs_equal_the_served_observation(dataset, tmp_path):
+    """The training loop's pooled-once inputs give bit for bit the output of the served observation path
+    (prepare_batch on sample_obs: raw latents pooled inside the network), memory on and zeroed."""
+    import torch
+    from dynamem.memvla import train as tr
+    from dynamem.memvla.checkpoint import load_checkpoint
+    from dynamem.memvla.model import prepare_batch
+
+    demos, cache, _, _ = dataset
+    data = tr.load_training_data([demos], [cache])
+    tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "e"), steps=3, batch_size=4,
+                            dim=32, progress=False), data, log=lambda *_: None)
+    net = load_checkpoint(tmp_path / "e" / "model.safetensors")
+    with torch.no_grad():
+        net.gate.fill_(0.5)                         # make the memory path count
+    vocab = {p: i for i, p in enumerate(net.cfg.prompts)}
+    ep = data.episodes[0]
+    steps = [0, len(ep.actions) // 2, len(ep.actions) - 1]
+    for zeroed in (False, True):
+        kw = tr.collate([tr.sample_inputs(ep, t, zeroed) for t in steps], vocab)
+        b = prepare_batch([tr.sample_obs(ep, t, zeroed) for t in steps], net.cfg)
+        with torch.inference_mode():
+            fast = net(**kw)["actions"]
+            served = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene)["actions"]
+            bare = net(kw["image"], kw["state"], kw["prompt"], scene=kw.get("scene"),
+                       image_prepped=kw.get("image_prepped"))["actions"]
+        assert torch.equal(fast, served)
+        assert torch.equal(fast, bare) == zeroed    # memory moves the actions; zeroed memory is exactly none

@@ -1,0 +1,324 @@
+"""``dynamem study``: the whole memvla measurement in one command.
+
+    dynamem study --config configs/study.toml            # the model card's table (docs/memvla.md)
+    dynamem study --config configs/study.toml --eval-seeds 0-9 --out runs/study-small
+
+Stages (each one is the user-facing verb, run as a subprocess with its command printed; each skips or resumes
+what is already done, so re-running the command continues an interrupted study):
+
+1. ``dynamem collect TASK`` per task: ``demos_per_task`` expert demos from seed ``demo_seed_start`` up (the
+   evaluation seeds ``eval_seeds`` must not overlap them: refused otherwise);
+2. relabel (:mod:`dynamem.memvla.relabel`): the ``memory_critical`` steps the up-weighting samples more;
+3. ``dynamem memory cache`` per bank and task;
+4. ``dynamem train`` per bank: the memory arm and the control arm (same network, data, seed and steps, memory
+   zeroed throughout training);
+5. ``dynamem eval`` per bank: arms ``memory`` (the memory checkpoint), ``zeroed`` (the same server, memory zeroed
+   per request) and ``control`` (the control checkpoint), through real embedded ``dynamem serve memvla``
+   processes, on every task and evaluation seed;
+6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
+   per bank, arm and task, beside the targets.
+
+Layout of ``out``: ``demos/TASK.h5``, ``cache/BANK/TASK.h5``, ``train/BANK/{memory,control}/``,
+``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+__all__ = ["Study", "StudyConfig", "load_study_config", "render_study", "study_table"]
+
+ALL_TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
+BANKS = ("dynamem", "multibank", "tokenmerge", "slot")
+# issue targets (TSR %): memory arm; zeroed/control arms at most the memoryless-expert ceiling + 10
+MEMORY_TARGET = {"PickPlace": 90.0, "PutBackBlock": 80.0, "PressButtonN": 80.0, "BinFill": 80.0,
+                 "ReopenDrawer": 80.0}
+MEMORYLESS_CEILING = {"PutBackBlock": 22.0, "PressButtonN": 34.0, "BinFill": 22.0, "ReopenDrawer": 30.0}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """The ``[study]`` table of ``configs/study.toml`` (flags with ``_``)."""
+
+    out: str = "runs/study"
+    tasks: tuple[str, ...] = ALL_TASKS
+    banks: tuple[str, ...] = ("dynamem",)
+    demos_per_task: int = 40
+    demo_seed_start: int = 1000
+    eval_seeds: str = "0-49"
+    collect_workers: int = 2
+    eval_shards: int = 2
+    image_size: int = 128
+    replan: int = 5
+    steps: int = 3000
+    batch_size: int = 64
+    dim: int = 128
+    lr: float = 1e-3
+    seed: int = 0
+    aux_progress: float = 0.5
+    aux_past: float = 0.0
+    upweight: float = 3.0
+    history_dropout: float = 0.0
+    slot_dropout: float = 0.0
+    threads: int = 1
+    video: str = "first"
+    stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "eval", "report")
+
+    def __post_init__(self):
+        bad = [t for t in self.tasks if t not in ALL_TASKS]
+        if bad:
+            raise ValueError(f"unknown task(s) {bad}; tasks: {list(ALL_TASKS)}")
+        bad = [b for b in self.banks if b not in BANKS]
+        if bad:
+            raise ValueError(f"unknown bank(s) {bad}; banks: {list(BANKS)}")
+        known = ("collect", "relabel", "cache", "train", "eval", "report")
+        bad = [s for s in self.stages if s not in known]
+        if bad:
+            raise ValueError(f"unknown stage(s) {bad}; stages: {list(known)}")
+        if self.demos_per_task < 1 or self.steps < 1:
+            raise ValueError("demos_per_task and steps must be >= 1")
+        ev = set(eval_seed_list(self.eval_seeds))
+        demo_range = set(range(self.demo_seed_start, self.demo_seed_start + 4 * self.demos_per_task))
+        if ev & demo_range:
+            raise ValueError(f"evaluation seeds {self.eval_seeds} overlap the demo seeds from "
+                             f"{self.demo_seed_start}: move demo_seed_start past them")
+
+
+def eval_seed_list(spec: str) -> list[int]:
+    out: list[int] = []
+    for part in str(spec).split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+class Study:
+    def __init__(self, cfg: StudyConfig, log=print):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.log = log
+        self.timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _run(self, *args: str) -> None:
+        cmd = [sys.executable, "-m", "dynamem.cli", *args]
+        self.log("$ dynamem " + " ".join(shlex.quote(a) for a in args))
+        rc = subprocess.call(cmd)
+        if rc != 0:
+            raise RuntimeError(f"`dynamem {args[0]}` exited with {rc}; fix it and re-run the study (it resumes)")
+
+    def _stage(self, name: str, fn) -> None:
+        if name not in self.cfg.stages:
+            return
+        t0 = time.perf_counter()
+        fn()
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        with open(self.out / "study.log", "a") as f:
+            f.write(json.dumps({"stage": name, "wall_s": round(time.perf_counter() - t0, 1),
+                                "at": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
+
+    def demo(self, task: str) -> Path:
+        return self.out / "demos" / f"{task}.h5"
+
+    def cache(self, bank: str, task: str) -> Path:
+        return self.out / "cache" / bank / f"{task}.h5"
+
+    def run_dir(self, bank: str, arm: str) -> Path:
+        return self.out / "train" / bank / arm
+
+    # ------------------------------------------------------------------ stages
+    def collect(self) -> None:
+        c = self.cfg
+        for task in c.tasks:
+            self._run("collect", task, "--episodes", str(c.demos_per_task), "--workers", str(c.collect_workers),
+                      "--seed-start", str(c.demo_seed_start), "--image-size", str(c.image_size),
+                      "-o", str(self.demo(task)), "--no-progress")
+
+    def relabel(self) -> None:
+        from .relabel import relabel_file
+
+        for task in self.cfg.tasks:
+            self.log(f"relabel {self.demo(task)}: {json.dumps(relabel_file(self.demo(task)))}")
+
+    def caches(self) -> None:
+        for bank in self.cfg.banks:
+            for task in self.cfg.tasks:
+                path = self.cache(bank, task)
+                if path.exists() and path.stat().st_mtime >= self.demo(task).stat().st_mtime:
+                    continue
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self._run("memory", "cache", str(self.demo(task)), "-o", str(path), "--memory", bank, "--quiet")
+
+    def train(self) -> None:
+        c = self.cfg
+        for bank in c.banks:
+            pairs: list[str] = []
+            for task in c.tasks:
+                pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
+            for arm in ("memory", "control"):
+                self._run("train", *pairs, "--out", str(self.run_dir(bank, arm)), "--arm", arm,
+                          "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
+                          "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
+                          "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
+                          "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
+                          "--threads", str(c.threads), "--no-progress")
+
+    def eval_config(self, bank: str) -> Path:
+        """The ``dynamem eval`` TOML of one bank (written into the eval folder, so the run can be repeated)."""
+        c = self.cfg
+        seeds = eval_seed_list(c.eval_seeds)
+        d = self.out / "eval" / bank
+        d.mkdir(parents=True, exist_ok=True)
+        mem_flags = ["--memory", bank, "--arg", "threads=1"]
+        lines = [
+            f"# written by `dynamem study` ({bank} bank): dynamem eval --config {d / 'eval.toml'}",
+            "[eval]",
+            f"tasks = {json.dumps(list(c.tasks))}",
+            f"episodes_per_task = {len(seeds)}",
+            f"seeds = {json.dumps(c.eval_seeds)}",
+            f"shards = {c.eval_shards}",
+            f"output = {json.dumps(str(d))}",
+            'policy = "memvla"',
+            'arms = ["memory", "zeroed", "control=memvla-control"]',
+            f"image_size = {c.image_size}",
+            'cameras = ["agentview"]',
+            f"replan = {c.replan}",
+            f"video = {json.dumps(c.video)}",
+            "resume = true",
+            "report = false",
+        ]
+        for name, arm in (("memvla", "memory"), ("memvla-control", "control")):
+            ckpt = (self.run_dir(bank, arm) / "model.safetensors").resolve()
+            lines += ["", "[[serve]]", 'backbone = "memvla"', f"name = {json.dumps(name)}",
+                      f"flags = {json.dumps(mem_flags)}", "[serve.args]", f"checkpoint = {json.dumps(str(ckpt))}"]
+        path = d / "eval.toml"
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+    def evaluate(self) -> None:
+        for bank in self.cfg.banks:
+            self._run("eval", "--config", str(self.eval_config(bank)))
+
+    def report(self) -> None:
+        for bank in self.cfg.banks:
+            d = self.out / "eval" / bank
+            self._run("report", str(d))
+        table = study_table(self.out, self.cfg)
+        (self.out / "study.json").write_text(json.dumps(table, indent=1))
+        (self.out / "study.md").write_text(render_study(table))
+        self.log(render_study(table))
+
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "study_config.json").write_text(json.dumps(asdict(self.cfg), indent=1))
+        t0 = time.perf_counter()
+        self._stage("collect", self.collect)
+        self._stage("relabel", self.relabel)
+        self._stage("cache", self.caches)
+        self._stage("train", self.train)
+        self._stage("eval", self.evaluate)
+        self._stage("report", self.report)
+        summary = {"out": str(self.out), "wall_s": round(time.perf_counter() - t0, 1),
+                   "stages_s": {k: round(v, 1) for k, v in self.timings.items()}}
+        self.log(json.dumps(summary))
+        return summary
+
+
+def study_table(out: Path, cfg: StudyConfig) -> dict:
+    """Per bank, arm and task: n, successes, TSR and its Wilson 95% interval, CSR; from the eval results."""
+    from dynamem.sim_eval.report import build_summary, load_records, wilson
+
+    table: dict = {"banks": {}, "targets": {"memory": MEMORY_TARGET, "memoryless_ceiling": MEMORYLESS_CEILING},
+                   "eval_seeds": cfg.eval_seeds, "demos_per_task": cfg.demos_per_task, "steps": cfg.steps}
+    for bank in cfg.banks:
+        d = out / "eval" / bank
+        if not d.exists():
+            continue
+        records, _, _ = load_records([d])
+        if not records:
+            continue
+        s = build_summary(records, cfg.tasks, ("memory", "zeroed", "control"))
+        rows = {}
+        for arm, cells in s["cells"].items():
+            rows[arm] = {t: {"n": c["n"], "successes": c["successes"], "tsr": c["tsr"],
+                             "tsr_ci": list(wilson(c["successes"], c["n"])), "csr": c["csr"]}
+                         for t, c in cells.items()}
+        table["banks"][bank] = rows
+    return table
+
+
+def render_study(table: dict) -> str:
+    lines = ["# memvla study", "",
+             (f"Evaluation seeds {table['eval_seeds']}, {table['demos_per_task']} demos per task, "
+              f"{table['steps']} training steps. TSR % [Wilson 95%] (successes/n)."), "",
+             "| bank | arm | " + " | ".join(ALL_TASKS) + " |", "|" + " --- |" * (len(ALL_TASKS) + 2)]
+    for bank, rows in table["banks"].items():
+        for arm in ("memory", "zeroed", "control"):
+            if arm not in rows:
+                continue
+            cells = []
+            for t in ALL_TASKS:
+                c = rows[arm].get(t)
+                cells.append("—" if c is None else
+                             f"{c['tsr']:.0f} [{c['tsr_ci'][0]:.0f}, {c['tsr_ci'][1]:.0f}] ({c['successes']}/{c['n']})")
+            lines.append(f"| {bank} | {arm} | " + " | ".join(cells) + " |")
+    lines += ["", "Targets: memory arm >= " + ", ".join(f"{t} {v:.0f}" for t, v in MEMORY_TARGET.items()) +
+              "; zeroed and control arms <= memoryless ceiling + 10 (" +
+              ", ".join(f"{t} {v + 10:.0f}" for t, v in MEMORYLESS_CEILING.items()) + ")."]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------- CLI
+def register(sub) -> None:
+    p = sub.add_parser("study", help="the memvla study: collect, cache, train memory+control, eval 3 arms, report",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, help="TOML file with a [study] table (configs/study.toml)")
+    for f in fields(StudyConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.name in ("tasks", "banks", "stages"):
+            p.add_argument(flag, nargs="+", default=None)
+        elif f.type in ("int", int):
+            p.add_argument(flag, type=int, default=None)
+        elif f.type in ("float", float):
+            p.add_argument(flag, type=float, default=None)
+        else:
+            p.add_argument(flag, default=None)
+    p.set_defaults(func=_cli)
+
+
+def load_study_config(path: Path | None, args: argparse.Namespace | None = None) -> StudyConfig:
+    from dynamem.config import load_toml, merge_into
+
+    conf = load_toml(path, ("study",))
+    table = dict(conf.get("study", {}))
+    flags = {}
+    for f in fields(StudyConfig):
+        v = getattr(args, f.name, None) if args is not None else None
+        if v is not None:
+            flags[f.name] = v
+    for k in ("tasks", "banks", "stages"):
+        for src in (table, flags):
+            if k in src:
+                src[k] = tuple(x for item in src[k] for x in str(item).replace(",", " ").split())
+    return merge_into(StudyConfig, f"{path or 'flags'} [study]", table, flags)
+
+
+def _cli(args) -> int:
+    try:
+        cfg = load_study_config(args.config, args)
+        Study(cfg).run()
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        print(f"dynamem study: {exc}", file=sys.stderr)
+        return 2
+    return 0
