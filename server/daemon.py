@@ -51,7 +51,7 @@ import socket
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from dynamem.protocol import (
@@ -224,7 +224,8 @@ class PolicyServer:
 
     def __init__(self, policy: BasePolicy, config: ServerConfig = ServerConfig()):
         self.policy = policy
-        self.config = config
+        desc = policy.describe()
+        self.config = config = _honour_backbone_batching(config, desc)
         sid = config.server_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         sid = "".join(c if (c.isalnum() or c in "-_.") else "-" for c in sid)
         self.keys = ServerKeys(config.namespace, config.policy_name, sid)
@@ -248,7 +249,6 @@ class PolicyServer:
         self.stats = collections.Counter()
         self._batch_sizes = collections.Counter()
         self._draining = False
-        desc = policy.describe()
         self.meta = Meta(
             server_id=sid,
             policy=config.policy_name,
@@ -600,6 +600,20 @@ class PolicyServer:
             for eid in self.sessions.evict_idle():
                 log.info("episode evicted", extra={"event": "evict", "episode_id": eid,
                                                   "ttl_s": self.config.session_ttl_s})
+
+
+def _honour_backbone_batching(config: ServerConfig, desc: dict) -> ServerConfig:
+    """A backbone's ``describe()["batching"]["max_batch"]`` caps the configured ``max_batch``. The remote
+    adapters declare 1: their batch is a fan-out of upstream requests that the server answers only when the
+    slowest is in, so one slow upstream reply would hold its batch-mates (``meta.batching`` shows the cap)."""
+    want = desc.get("batching") if isinstance(desc, dict) else None
+    cap = want.get("max_batch") if isinstance(want, dict) else None
+    if not isinstance(cap, int) or isinstance(cap, bool) or cap < 1 or cap >= config.batching.max_batch:
+        return config
+    log.info("the backbone caps max_batch", extra={"event": "max_batch_capped", "configured":
+                                                    config.batching.max_batch, "max_batch": cap,
+                                                    "reason": str(want.get("reason", ""))[:200]})
+    return replace(config, batching=replace(config.batching, max_batch=cap))
 
 
 def check_listen_endpoints(endpoints, allow_remote: bool = False) -> list[str]:

@@ -3,8 +3,10 @@
 A remote adapter makes our server the client of a backbone's own server. Each episode holds its own upstream
 connection (in ``ctx.state[<adapter name>]``), opened at its first act and closed on ``release``; every
 upstream call has a timeout; a connection that failed or timed out is closed and dropped, so the episode's
-next act connects afresh. ``act_batch`` sends the batch's requests concurrently (one thread per request, from a
-bounded pool), so a slow upstream reply holds up only its own episode. Several upstream addresses
+next act connects afresh. A remote adapter declares ``describe()["batching"] = {"max_batch": 1}``, which the
+server honours (a batch is answered when its slowest reply is in, so one slow upstream reply would hold its
+batch-mates); ``act_batch``, for other callers, sends the batch's requests concurrently (one thread per request,
+from a bounded pool). Several upstream addresses
 (``url=a,b``) spread episodes over several backbone servers: each new episode takes the one with the fewest
 open episodes.
 
@@ -44,6 +46,12 @@ log = logging.getLogger("dynamem.server.adapters")
 
 MAX_ELEMENTS = 1 << 28
 """Largest array (in elements) a decoder accepts from an upstream."""
+
+
+NO_BATCH_REASON = ("a batch of upstream requests is answered when its slowest reply is in; one request per "
+                   "backbone call keeps a slow upstream reply from holding other episodes (raise --workers for "
+                   "more concurrent episodes)")
+"""Why a remote adapter declares ``describe()["batching"] = {"max_batch": 1}``, which the server honours."""
 
 
 class UpstreamError(InternalError):
@@ -195,7 +203,8 @@ class RemotePolicy(BasePolicy):
         return {"backbone": self.name, "upstream": list(self.urls), "timeout_s": self.timeout_s,
                 "memory": {"reaches_backbone": False, "note": self.memory_note},
                 "obs_map": self.obs_map.describe(), "memory_path": self.memory_note,
-                "upstream_metadata": _jsonable(self.upstream_metadata)}
+                "upstream_metadata": _jsonable(self.upstream_metadata),
+                "batching": {"max_batch": 1, "reason": NO_BATCH_REASON}}
 
     # ------------------------------------------------------------------ subclass hooks
     def _connect(self, url: str, ctx: EpisodeContext) -> Any:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -298,3 +299,50 @@ def test_upstream_dies_mid_episode_typed_error_server_keeps_serving(stack):
             obs = obs_for(5)
             np.testing.assert_allclose(fresh.act(obs).actions, kind.expected(obs)[: fresh.spec.chunk_len],
                                        atol=1e-5)
+
+
+def test_a_remote_backbone_is_not_batched_so_a_slow_reply_holds_only_its_episode(tmp_path):
+    """A server started with batching on (``--max-batch 16`` and a 300 ms window) in front of ONE slow upstream:
+    the remote adapter declares ``describe()["batching"] = {"max_batch": 1}`` and the server honours it, so an
+    episode whose request arrives while another episode's request is held by the upstream is answered at once,
+    not collected into the held request's batch (which the server would answer only when the upstream lets go).
+    Also through DynaMem in front (its describe carries the backbone's)."""
+    kind = KINDS["cosmos"]
+    _skip_unless(kind)
+    from dynamem.memory.config import MemoryConfig
+    from dynamem.memory.middleware import DynaMem
+    from dynamem.server.adapters import make_backbone
+    from dynamem.server.daemon import PolicyServer, ServerConfig
+
+    fake = start_fake(kind.fake)
+    sp = None
+    try:
+        inner = make_backbone(kind.backbone, url=fake.url)
+        assert PolicyServer(DynaMem(inner, MemoryConfig()), ServerConfig()).meta.batching["max_batch"] == 1
+        inner.close()
+        sp = start_server(kind.backbone, "--arg", f"url={fake.url}", "--arg", "timeout_s=30", "--max-batch", "16",
+                          "--max-wait-ms", "300", "--workers", "4", "--ttl", "600")
+        gate = tmp_path / "gate"
+        with make_client(sp, timeout_s=60) as slow, make_client(sp, timeout_s=10) as other:
+            assert slow.meta.batching["max_batch"] == 1     # capped from the configured 16
+            slow.begin()
+            other.begin()
+            held: dict = {}
+            t = threading.Thread(target=lambda: held.setdefault("chunk", slow.act(obs_for(3, prompt=f"wait:{gate}"))))
+            t.start()
+            try:
+                time.sleep(0.05)  # the held request first; the next one lands inside its 300 ms batch window
+                for i in range(3):
+                    obs = obs_for(20 + i)
+                    np.testing.assert_allclose(other.act(obs).actions, kind.expected(obs)[: other.spec.chunk_len],
+                                               atol=1e-5)
+                assert t.is_alive() and "chunk" not in held  # only the gate frees the held request
+            finally:
+                gate.touch()
+                t.join(60)
+            assert "chunk" in held
+            assert other.health().mean_batch == 1.0
+    finally:
+        if sp is not None:
+            sp.stop()
+        fake.kill()
