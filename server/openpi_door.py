@@ -23,6 +23,21 @@ summary) and the next observation begins a new one. Closing the connection ends 
 server evicted (idle past its TTL) answers the next observation with ``unknown_episode``; the one after begins a
 new episode.
 
+DreamZero-style session ids (RoboArena's ``needs_session_id``): an observation may carry ``session_id`` (a
+string or an integer). The first one seen on a connection begins an episode whose id is ``session-<session_id>``
+(the reply's ``dynamem.episode_id``); a *different* session id on the same connection ends the current episode
+and begins the new one, and an observation without a session id continues the current one. A session id that
+another open connection holds is refused (``bad_request``), so two clients never share an episode. DreamZero's
+``endpoint`` key is understood too: ``"infer"`` is an observation, ``"reset"`` ends the episode (as the reset
+message). The session's episode ends with its connection like any other (its state does not outlive it).
+
+Memory switches: an observation may carry ``"__dynamem_options__": {...}``, the act request's options for that
+observation only (``{"zero_memory": True}``: DynaMem answers with zeroed memory, the thesis' zeroed arm); a
+connection may set defaults for all its observations with the control message ``{"__dynamem__": "options",
+"options": {...}}`` (answered ``{"__dynamem__": "options", "options": <the connection's defaults>}``; an empty
+map clears them); an observation's own options override the connection's key by key. The options are removed
+from the observation before it reaches the backbone.
+
 Requests go through :meth:`PolicyServer.handle`, exactly as Zenoh requests do: the same sessions, queue,
 batching, memory middleware and typed errors. The door binds loopback unless told otherwise; a wildcard host
 (``0.0.0.0``, ``::``) is refused without ``--allow-remote`` (openpi's protocol has no authentication).
@@ -56,6 +71,14 @@ log = logging.getLogger("dynamem.server.openpi")
 
 RESET_MESSAGE = {"__dynamem__": "reset"}
 """Sent by a client on an open connection: end this connection's episode; the next observation begins one."""
+
+OPTIONS_KEY = "__dynamem_options__"
+"""An observation's act options (e.g. ``{"zero_memory": True}``), removed before the observation is served."""
+
+SESSION_KEY = "session_id"
+"""DreamZero's session id: a new one on a connection begins a new episode (``session-<id>``)."""
+
+_MAX_SESSION_ID = 200
 
 
 def check_openpi_host(host: str, port: int, allow_remote: bool = False) -> None:
@@ -110,6 +133,8 @@ class OpenpiDoor:
         self._meta = packb(server.meta.to_wire())
         self._ws: Any = None
         self._thread: threading.Thread | None = None
+        self._held: set[str] = set()  # session ids held by open connections
+        self._held_lock = threading.Lock()
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> OpenpiDoor:
@@ -139,6 +164,8 @@ class OpenpiDoor:
         from websockets.exceptions import ConnectionClosed
 
         episode: str | None = None
+        session: str | None = None  # the session id this connection holds (DreamZero style)
+        defaults: dict = {}  # the connection's act options
         step = 0
         prev_total_ms: float | None = None
         try:
@@ -153,13 +180,36 @@ class OpenpiDoor:
                     if not isinstance(msg, dict):
                         raise _DoorError(f"bad_request: an observation must be a msgpack map, got "
                                          f"{type(msg).__name__}")
-                    if msg.get("__dynamem__") is not None:
-                        ws.send(packb(self._control(msg, episode)))
+                    control = msg.get("__dynamem__")
+                    if control == "options":
+                        defaults = _options(msg.get("options"), "the options message's 'options'")
+                        if set(msg) - {"__dynamem__", "options"}:
+                            raise _DoorError("bad_request: the options message is {'__dynamem__': 'options', "
+                                             "'options': {...}}")
+                        ws.send(packb({"__dynamem__": "options", "options": defaults}))
+                        continue
+                    endpoint = msg.pop("endpoint", None)  # DreamZero's
+                    if endpoint not in (None, "infer", "reset"):
+                        raise _DoorError(f"bad_request: 'endpoint' is 'infer' or 'reset', got {endpoint!r:.80}")
+                    new_session = self._session_of(msg, session)
+                    if control is not None or endpoint == "reset":
+                        if control is not None:
+                            self._check_control(msg)
+                        ws.send(packb(self._ended(episode)))
                         episode, step, prev_total_ms = None, 0, None
                         continue
+                    if new_session != session:  # a new session id: the episode boundary
+                        if episode is not None:
+                            self._end(episode)
+                            episode, step, prev_total_ms = None, 0, None
+                        self._release_session(session)
+                        session = None
+                        self._hold_session(new_session)
+                        session = new_session
+                    opts = {**defaults, **_options(msg.pop(OPTIONS_KEY, None), f"{OPTIONS_KEY!r}")}
                     if episode is None:
-                        episode = self._begin(msg)
-                    out = self._act(episode, step, msg)
+                        episode = self._begin(msg, session)
+                    out = self._act(episode, step, msg, opts)
                     step += 1
                 except UnknownEpisode as exc:  # evicted (idle past the TTL): start over on this connection
                     episode, step, prev_total_ms = None, 0, None
@@ -185,13 +235,43 @@ class OpenpiDoor:
         finally:
             if episode is not None:
                 self._end(episode)
+            self._release_session(session)
 
-    def _control(self, msg: dict, episode: str | None) -> dict:
-        what = msg.get("__dynamem__")
-        if what != "reset" or len(msg) != 1:
-            raise _DoorError(f"bad_request: the only control message is {RESET_MESSAGE!r}, got {msg!r:.200}")
+    @staticmethod
+    def _check_control(msg: dict) -> None:
+        if msg.get("__dynamem__") != "reset" or set(msg) - {"__dynamem__", SESSION_KEY}:
+            raise _DoorError(f"bad_request: the control messages are {RESET_MESSAGE!r} and {{'__dynamem__': "
+                             f"'options', 'options': {{...}}}}, got {msg!r:.200}")
+
+    def _ended(self, episode: str | None) -> dict:
         ended = self._end(episode) if episode is not None else None
         return {"__dynamem__": "reset", "ended": ended or {}}
+
+    @staticmethod
+    def _session_of(msg: dict, current: str | None) -> str | None:
+        """The message's session id as text (popped from ``msg``); ``current`` when it carries none."""
+        sid = msg.pop(SESSION_KEY, None)
+        if sid is None:
+            return current
+        if isinstance(sid, bool) or not isinstance(sid, (str, int)) or not str(sid) or \
+                len(str(sid)) > _MAX_SESSION_ID:
+            raise _DoorError(f"bad_request: {SESSION_KEY!r} must be a non-empty string (at most "
+                             f"{_MAX_SESSION_ID} characters) or an integer, got {type(sid).__name__}")
+        return str(sid)
+
+    def _hold_session(self, session: str | None) -> None:
+        if session is None:
+            return
+        with self._held_lock:
+            if session in self._held:
+                raise _DoorError(f"bad_request: session_id {session!r:.80} is in use by another open connection; "
+                                 "use a new session id per episode")
+            self._held.add(session)
+
+    def _release_session(self, session: str | None) -> None:
+        if session is not None:
+            with self._held_lock:
+                self._held.discard(session)
 
     def _request(self, endpoint: str, message: dict, timeout_s: float) -> bytes:
         waiter = _Waiter()
@@ -204,8 +284,8 @@ class OpenpiDoor:
             raise ErrorReply.from_wire(unpackb(waiter.payload, self.server.config.limits)).to_exception()
         return waiter.payload
 
-    def _begin(self, obs: dict) -> str:
-        episode = f"openpi-{uuid.uuid4().hex[:12]}"
+    def _begin(self, obs: dict, session: str | None = None) -> str:
+        episode = f"session-{session}" if session is not None else f"openpi-{uuid.uuid4().hex[:12]}"
         task = obs.get("prompt")
         req = ResetRequest(episode, "begin", task if isinstance(task, str) else None)
         self._request("reset", req.to_wire(), self.act_timeout_s)
@@ -219,8 +299,8 @@ class OpenpiDoor:
             return None
         return {"episode_id": episode, **dict(ResetReply.from_wire(unpackb(raw)).info)}
 
-    def _act(self, episode: str, step: int, obs: dict) -> dict:
-        raw = self._request("act", ActRequest(episode, step, obs).to_wire(), self.act_timeout_s)
+    def _act(self, episode: str, step: int, obs: dict, options: dict | None = None) -> dict:
+        raw = self._request("act", ActRequest(episode, step, obs, options or {}).to_wire(), self.act_timeout_s)
         rep = ActReply.from_wire(unpackb(raw, self.server.config.limits))
         return {"actions": rep.actions, "server_timing": dict(rep.timing),
                 "dynamem": {"episode_id": episode, "step": step, "batch_size": rep.batch_size,
@@ -235,6 +315,16 @@ class OpenpiDoor:
                                       f"{self.server.config.max_sessions} openpi connections are open; retry "
                                       "later or raise --max-sessions\n")
         return None
+
+
+def _options(value: Any, what: str) -> dict:
+    """Act options from a client: a map with string keys (``None``: none)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise _DoorError(f"bad_request: {what} must be a map with string keys, e.g. {{'zero_memory': True}}, got "
+                         f"{type(value).__name__}")
+    return dict(value)
 
 
 def _text(code: str, message: str) -> str:

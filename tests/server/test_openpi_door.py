@@ -7,6 +7,8 @@ chunk, ``reset`` between episodes.
 - one connection is one episode stream; ``{"__dynamem__": "reset"}`` ends it; a reconnect begins a new one;
 - a Zenoh ``PolicyClient`` and an openpi client share one server (health counts both episodes);
 - DynaMem in front sees the openpi episode's steps;
+- DreamZero-style ``session_id``: a new one begins a new episode (``session-<id>``), one held by another open
+  connection is refused, ``endpoint: reset`` ends it; ``zero_memory`` per observation and per connection;
 - a bad observation is one text frame without a traceback, and the connection keeps serving;
 - ``GET /healthz`` is 200 OK; a wildcard ``--openpi-host`` is refused without ``--allow-remote``.
 """
@@ -147,7 +149,7 @@ def test_bad_observation_is_a_text_frame_and_the_connection_keeps_serving():
         del missing["observation/state"]
         with pytest.raises(RuntimeError, match="missing required key"):
             client.infer(missing)
-        with pytest.raises(RuntimeError, match="only control message"):
+        with pytest.raises(RuntimeError, match="the control messages are"):
             client.infer({"__dynamem__": "rewind"})
         again = client.infer(_obs(rng))        # same connection, same episode, next step
         assert again["dynamem"]["episode_id"] == good["dynamem"]["episode_id"]
@@ -245,3 +247,57 @@ def test_an_evicted_episode_starts_over_on_the_same_connection():
         _close(client)
     finally:
         assert sp.stop() == 0
+
+
+def test_session_ids_and_zero_memory_through_the_door():
+    """DreamZero-style session ids on the openpi door, and DynaMem's zeroing switch per observation
+    (``__dynamem_options__``) and per connection (the options control message), with the unmodified client."""
+    sp, port = _serve("--memory", "dynamem")
+    try:
+        client = _openpi(port)
+        rng = np.random.default_rng(6)
+        prev = np.zeros(7, np.float32)
+
+        def obs(**extra):
+            return {**_obs(rng, size=64), "observation/prev_action": prev, **extra}
+
+        a0 = client.infer(obs(session_id="ep-a"))["dynamem"]
+        a1 = client.infer(obs(session_id="ep-a"))["dynamem"]
+        a2 = client.infer(obs())["dynamem"]                  # no session id: the current session goes on
+        assert [d["episode_id"] for d in (a0, a1, a2)] == ["session-ep-a"] * 3
+        assert [d["step"] for d in (a0, a1, a2)] == [0, 1, 2]
+        b0 = client.infer(obs(session_id=7))["dynamem"]      # a new session id: a new episode, from step 0
+        assert (b0["episode_id"], b0["step"], b0["memory"]["step"]) == ("session-7", 0, 0)
+        assert _wait_episodes(sp, 1) == 1                    # ep-a ended when session 7 began
+
+        other = _openpi(port)
+        with pytest.raises(RuntimeError, match="dynamem bad_request: session_id '7' is in use by another"):
+            other.infer(obs(session_id=7))
+        assert other.infer(obs(session_id="ep-c"))["dynamem"]["episode_id"] == "session-ep-c"
+        _close(other)
+
+        # zero_memory per observation: that act only
+        z = client.infer(obs(__dynamem_options__={"zero_memory": True}))["dynamem"]["memory"]
+        n = client.infer(obs())["dynamem"]["memory"]
+        assert (z["zeroed"], n["zeroed"]) == (True, False)
+        # ... and per connection, an observation's own options overriding it
+        assert client.infer({"__dynamem__": "options", "options": {"zero_memory": True}}) == {
+            "__dynamem__": "options", "options": {"zero_memory": True}}
+        seen = [client.infer(obs())["dynamem"]["memory"]["zeroed"],
+                client.infer(obs(__dynamem_options__={"zero_memory": False}))["dynamem"]["memory"]["zeroed"],
+                client.infer(obs())["dynamem"]["memory"]["zeroed"]]
+        assert seen == [True, False, True]
+        client.infer({"__dynamem__": "options", "options": {}})
+        assert client.infer(obs())["dynamem"]["memory"]["zeroed"] is False
+        with pytest.raises(RuntimeError, match="must be a map with string keys"):
+            client.infer(obs(__dynamem_options__=[1]))
+
+        # DreamZero's reset endpoint ends the session's episode; the same session id then begins a fresh one
+        ended = client.infer({"endpoint": "reset", "session_id": 7})
+        assert ended["ended"]["episode_id"] == "session-7" and ended["ended"]["steps"] == 7
+        again = client.infer(obs(endpoint="infer", session_id=7))["dynamem"]
+        assert (again["episode_id"], again["step"], again["memory"]["step"]) == ("session-7", 0, 0)
+        _close(client)
+    finally:
+        assert sp.stop() == 0
+    assert "Traceback" not in sp.output()
