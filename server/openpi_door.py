@@ -182,10 +182,10 @@ class OpenpiDoor:
                                          f"{type(msg).__name__}")
                     control = msg.get("__dynamem__")
                     if control == "options":
-                        defaults = _options(msg.get("options"), "the options message's 'options'")
                         if set(msg) - {"__dynamem__", "options"}:
                             raise _DoorError("bad_request: the options message is {'__dynamem__': 'options', "
                                              "'options': {...}}")
+                        defaults = _options(msg.get("options"), "the options message's 'options'")
                         ws.send(packb({"__dynamem__": "options", "options": defaults}))
                         continue
                     endpoint = msg.pop("endpoint", None)  # DreamZero's
