@@ -4,7 +4,10 @@ url=http://gpu-box:8777``).
 Cosmos Policy's wire: ``POST /act`` with a json_numpy body whose fields are ``task_description``,
 ``primary_image``, ``left_wrist_image``, ``right_wrist_image`` and ``proprio``; the reply is ``{"actions":
 [chunk rows], "future_image_predictions": ..., "value_prediction": ...}``, and any failure is answered as the JSON
-string ``"error"`` with HTTP 200 (so the status code alone never tells). Its chunk runs at a lower rate than
+string ``"error"`` with HTTP 200 (so the status code alone never tells). ``--arg encoded=true`` speaks the
+double-encoded form instead (Cosmos Policy's deploy server, like OpenVLA's, takes it for clients without
+json_numpy): the body is ``{"encoded": <the json_numpy text of the plain body>}`` and the reply a JSON string
+holding the json_numpy text of the plain reply (or ``"error"``). Its chunk runs at a lower rate than
 our control loop (``upstream_hz``, 10 Hz by default): the adapter interpolates it to ``control_hz`` (linear per
 dimension, the gripper dimension held, see ``obsmap.interpolate_chunk``). Each episode holds its own
 keep-alive HTTP connection. The value prediction travels in our reply's ``info["upstream"]``. Needs the
@@ -14,6 +17,7 @@ keep-alive HTTP connection. The value prediction travels in our reply's ``info["
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 from typing import Any
 
@@ -21,6 +25,7 @@ from dynamem.protocol import EpisodeContext
 
 from . import register_backbone
 from .obsmap import ObsMap, StateField, default_images
+from .openpi_remote import _as_bool
 from .upstream import RemotePolicy, UpstreamError, json_numpy_dumps, json_numpy_loads, split_urls
 
 __all__ = ["COSMOS_MAP", "CosmosHttpPolicy", "make_cosmos_http"]
@@ -50,10 +55,16 @@ class CosmosHttpPolicy(RemotePolicy):
 
     name = "cosmos-http"
 
-    def __init__(self, urls, obs_map: ObsMap = COSMOS_MAP, **kw: Any):
+    def __init__(self, urls, obs_map: ObsMap = COSMOS_MAP, encoded: bool = False, **kw: Any):
         import httpx  # noqa: F401 - fail at start-up when the extra is missing
 
+        self.encoded = bool(encoded)
         super().__init__(obs_map, urls, **kw)
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        d["body_form"] = "encoded" if self.encoded else "plain"
+        return d
 
     def _connect(self, url: str, ctx: EpisodeContext | None) -> Any:
         import httpx
@@ -67,7 +78,10 @@ class CosmosHttpPolicy(RemotePolicy):
 
         url = str(ctx.state[self.name]["url"])
         try:
-            with client.stream("POST", "/act", content=json_numpy_dumps(body)) as r:
+            text = json_numpy_dumps(body)
+            if self.encoded:
+                text = json.dumps({"encoded": text})
+            with client.stream("POST", "/act", content=text) as r:
                 content = bytearray()
                 for part in r.iter_bytes():
                     content += part
@@ -85,6 +99,8 @@ class CosmosHttpPolicy(RemotePolicy):
                                 f"({type(exc).__name__})", upstream=url, reason="closed") from None
         try:
             out = json_numpy_loads(content, self.max_reply_bytes) if content else None
+            if isinstance(out, str) and out != "error":  # the double-encoded reply: json_numpy text in a string
+                out = json_numpy_loads(out, self.max_reply_bytes)
         except ValueError:  # not JSON: an error page
             out = None
         if r.status_code != 200 or out == "error" or not isinstance(out, dict):
@@ -108,12 +124,14 @@ class CosmosHttpPolicy(RemotePolicy):
 def make_cosmos_http(url: str = "", timeout_s: float = 10.0, connect_timeout_s: float = 5.0,
                      max_reply_mb: float = 64.0, max_parallel: int = 16, image_size: Any = None,
                      chunk_len: Any = None, action_dim: Any = None, control_hz: Any = None,
-                     upstream_hz: Any = None, state_dim: Any = None) -> CosmosHttpPolicy:
-    """``--arg url=http://host:port[,http://host2:port]`` (required); ``timeout_s`` per reply; map overrides:
+                     upstream_hz: Any = None, state_dim: Any = None, encoded: Any = False) -> CosmosHttpPolicy:
+    """``--arg url=http://host:port[,http://host2:port]`` (required); ``timeout_s`` per reply; ``encoded=true``:
+    the ``{"encoded": ...}`` body form; map overrides:
     ``image_size``, ``chunk_len``, ``action_dim``, ``control_hz``, ``upstream_hz`` (0: no interpolation),
     ``state_dim``."""
     obs_map = COSMOS_MAP.with_overrides(image_size=image_size, chunk_len=chunk_len, action_dim=action_dim,
                                         control_hz=control_hz, upstream_hz=upstream_hz, state_dim=state_dim)
-    return CosmosHttpPolicy(split_urls(url, "http", "https"), obs_map, timeout_s=float(timeout_s),
+    return CosmosHttpPolicy(split_urls(url, "http", "https"), obs_map, encoded=_as_bool(encoded),
+                            timeout_s=float(timeout_s),
                             connect_timeout_s=float(connect_timeout_s), max_reply_mb=float(max_reply_mb),
                             max_parallel=int(max_parallel))

@@ -346,3 +346,34 @@ def test_a_remote_backbone_is_not_batched_so_a_slow_reply_holds_only_its_episode
         if sp is not None:
             sp.stop()
         fake.kill()
+
+
+def test_cosmos_encoded_body_form():
+    """``--arg encoded=true``: Cosmos Policy's double-encoded form (``{"encoded": <json_numpy text>}``, the
+    reply a JSON string of json_numpy text) against the contract fake, which counts the forms it received:
+    the same chunks as the plain form, its ``"error"`` answer still our typed ``upstream_error``."""
+    kind = KINDS["cosmos"]
+    _skip_unless(kind)
+    import httpx
+    from dynamem.server.adapters import make_backbone
+
+    fake = start_fake(kind.fake)
+    policy = make_backbone(kind.backbone, url=fake.url, encoded="true", timeout_s=30)
+    ctx = EpisodeContext(f"enc-{uuid.uuid4().hex[:6]}")
+    policy.setup_episode(ctx)
+    try:
+        assert policy.describe()["body_form"] == "encoded"
+        for i in range(2):
+            obs = obs_for(70 + i)
+            chunk = policy.act(obs, ctx)
+            np.testing.assert_allclose(chunk.actions, kind.expected(obs)[: policy.spec.chunk_len], atol=1e-5)
+            assert chunk.info["upstream"]["value_prediction"] == 0.5
+        with pytest.raises(InternalError) as ei:
+            policy.act(obs_for(72, prompt="boom"), ctx)
+        assert ei.value.details["reason"] == "upstream_error"
+        counts = httpx.get(f"{fake.url}/healthz", timeout=10).json()
+        assert (counts["encoded"], counts["plain"]) == (3, 0)
+    finally:
+        policy.release(ctx)
+        policy.close()
+        fake.kill()

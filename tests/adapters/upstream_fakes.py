@@ -92,23 +92,28 @@ def run_openpi(port: int, horizon: int, dim: int) -> None:
 
 # ------------------------------------------------------------------------------------------------ cosmos
 def run_cosmos(port: int, horizon: int, dim: int) -> None:
-    """CONTRACT FAKE of Cosmos Policy's deploy server: ``POST /act`` with a json_numpy body (or
-    ``{"encoded": <json_numpy text>}``), reply ``{"actions": [chunk rows], "future_image_predictions": ...,
-    "value_prediction": float}``; any failure is answered as the JSON string "error" with HTTP 200."""
+    """CONTRACT FAKE of Cosmos Policy's deploy server: ``POST /act`` with a json_numpy body, reply ``{"actions":
+    [chunk rows], "future_image_predictions": ..., "value_prediction": float}``; or the double-encoded form (for
+    clients without json_numpy): the body ``{"encoded": <json_numpy text>}`` (its only key), answered with a JSON
+    *string* holding the json_numpy text of the reply. Any failure is answered as the JSON string "error" with
+    HTTP 200. ``GET /healthz`` counts the requests of each form (``{"ok", "plain", "encoded"}``)."""
     import json_numpy
     import uvicorn
     from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse, Response
 
     app = FastAPI()
-    stats = {"calls": 0}
+    stats = {"calls": 0, "plain": 0, "encoded": 0}
 
     @app.post("/act")
     async def act(request: Request):
         try:
             payload = json_numpy.loads(await request.body())
-            if isinstance(payload, dict) and "encoded" in payload:
+            double_encode = isinstance(payload, dict) and "encoded" in payload
+            if double_encode:
+                assert len(payload) == 1, "the encoded form has only the key 'encoded'"
                 payload = json_numpy.loads(payload["encoded"])
+            stats["encoded" if double_encode else "plain"] += 1
             prompt = str(payload.get("task_description", ""))
             import asyncio
 
@@ -120,13 +125,15 @@ def run_cosmos(port: int, horizon: int, dim: int) -> None:
             actions = reference_chunk(payload["primary_image"], payload["proprio"], prompt, horizon, dim)
             body = {"actions": [row for row in actions], "future_image_predictions": {},
                     "value_prediction": np.float32(0.5)}
+            if double_encode:
+                return JSONResponse(json_numpy.dumps(body))
             return Response(json_numpy.dumps(body), media_type="application/json")
         except Exception:  # noqa: BLE001 - Cosmos Policy answers every failure this way
             return JSONResponse("error")
 
     @app.get("/healthz")
     async def health():
-        return {"ok": True}
+        return {"ok": True, "plain": stats["plain"], "encoded": stats["encoded"]}
 
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
     server = uvicorn.Server(config)
