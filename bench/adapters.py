@@ -14,13 +14,17 @@ two 224x224 RGB cameras, an 8-D state and a prompt.
 - ``adapter_ms``: median of ``adapter.act(obs, ctx)`` on our observation: the map (resize, stacks, state
   layout), our codec, the per-episode connection, the reply check; ``ratio`` = adapter_ms / direct_ms
   (target <= 1.1); ``ratio_vs_prebuilt`` = adapter_ms / direct_prebuilt_ms;
+- with ``--before REF`` (a git commit, e.g. ``HEAD~1``): the adapters as they were at REF (``server/adapters``
+  extracted from git and imported as a package of their own) as a fourth path in the same rotation:
+  ``adapter_before_ms`` and ``ratio_before`` (its median per-round ratio over the same direct baseline), so a
+  change's before and after come from one run;
 - with ``--served``: ``served_ms``, a ``PolicyClient`` act through a real ``dynamem serve <adapter>`` process
   (Zenoh hop + server), and ``served_added_ms`` = served_ms - direct_ms.
 
 The three paths alternate call by call in a rotating order; each ratio is the median over rounds of the round's adapter median over
 the round's baseline median (``ratio_per_round`` lists them), so drift on a shared machine hits all alike.
 
-Usage: ``python bench/adapters.py [--calls 200] [--rounds 5] [--served] [--only openpi,cosmos]``
+Usage: ``python bench/adapters.py [--calls 200] [--rounds 5] [--served] [--only openpi,cosmos] [--before REF]``
 """
 
 from __future__ import annotations
@@ -125,6 +129,38 @@ def direct_body(kind: str, obs: dict) -> dict:
     raise ValueError(kind)
 
 
+def load_adapters_at(ref: str) -> tuple[str, str]:
+    """``server/adapters`` as of git ``ref``, importable as its own package; -> (package name, temp dir)."""
+    import importlib.util
+    import io
+    import re
+    import subprocess
+    import tarfile
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="dynamem-adapters-at-")
+    data = subprocess.run(["git", "-C", ROOT, "archive", ref, "server/adapters"], check=True,
+                          capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(tmp, filter="data")
+    pkg = "dynamem_adapters_at_" + re.sub(r"\W", "_", ref)
+    where = os.path.join(tmp, "server", "adapters")
+    spec = importlib.util.spec_from_file_location(pkg, os.path.join(where, "__init__.py"),
+                                                  submodule_search_locations=[where])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[pkg] = mod
+    spec.loader.exec_module(mod)
+    return pkg, tmp
+
+
+def make_backbone_at(pkg: str, backbone: str, **kw):
+    """The factory of ``backbone`` from the package :func:`load_adapters_at` made (its own registry)."""
+    import importlib
+
+    importlib.import_module(f"{pkg}.{backbone.replace('-', '_')}")
+    return sys.modules[pkg]._FACTORIES[backbone](**kw)
+
+
 def timed(fn, n: int) -> list[float]:
     out = []
     for _ in range(n):
@@ -134,7 +170,7 @@ def timed(fn, n: int) -> list[float]:
     return out
 
 
-def bench_one(kind: str, calls: int, rounds: int, served: bool) -> dict:
+def bench_one(kind: str, calls: int, rounds: int, served: bool, before: str | None = None) -> dict:
     from dynamem.protocol import EpisodeContext
     from dynamem.server.adapters import make_backbone
 
@@ -147,31 +183,48 @@ def bench_one(kind: str, calls: int, rounds: int, served: bool) -> dict:
         obs = make_obs()
         prebuilt = direct_body(kind, obs)
         call, close = direct_client(kind, fake.url)
-        for _ in range(10):  # warm both paths
-            call(direct_body(kind, obs))
-            policy.act(obs, ctx)
         paths = {"direct": lambda: call(direct_body(kind, obs)), "adapter": lambda: policy.act(obs, ctx),
                  "bare": lambda: call(prebuilt)}
+        old = None
+        if before is not None:
+            old = make_backbone_at(before, backbone, url=fake.url, timeout_s=30)
+            old_ctx = EpisodeContext(f"bench-{kind}-before")
+            old.setup_episode(old_ctx)
+            paths["before"] = lambda: old.act(obs, old_ctx)
+        for _ in range(10):  # warm every path
+            for fn in paths.values():
+                fn()
+        names = list(paths)
         times: dict[str, list[float]] = {k: [] for k in paths}
-        ratios: dict[str, list[float]] = {"direct": [], "bare": []}
+        ratios: dict[str, list[float]] = {k: [] for k in ("direct", "bare", "before_direct")}
         for _ in range(rounds):
             per = {k: [] for k in paths}
-            names = list(paths)
             for i in range(calls):  # the paths alternate call by call, in a rotating order: drift and the
-                for k in names[i % 3:] + names[: i % 3]:  # position in the cycle hit all three alike
+                j = i % len(names)  # position in the cycle hit all alike
+                for k in names[j:] + names[:j]:
                     per[k] += timed(paths[k], 1)
             med = {k: statistics.median(v) for k, v in per.items()}
-            for k, rs in ratios.items():
-                rs.append(med["adapter"] / med[k])
+            ratios["direct"].append(med["adapter"] / med["direct"])
+            ratios["bare"].append(med["adapter"] / med["bare"])
+            if "before" in med:
+                ratios["before_direct"].append(med["before"] / med["direct"])
             for k, v in per.items():
                 times[k] += v
         close()
         policy.release(ctx)
         d, a, b = (statistics.median(times[k]) for k in ("direct", "adapter", "bare"))
         res = {"direct_ms": round(d, 3), "adapter_ms": round(a, 3),
-               "ratio": round(statistics.median(ratios["direct"]), 3), "added_ms": round(a - d, 3), "direct_prebuilt_ms": round(b, 3),
+               "ratio": round(statistics.median(ratios["direct"]), 3), "added_ms": round(a - d, 3),
+               "direct_prebuilt_ms": round(b, 3),
                "ratio_vs_prebuilt": round(statistics.median(ratios["bare"]), 3), "calls": calls * rounds,
                "ratio_per_round": [round(r, 3) for r in ratios["direct"]]}
+        if old is not None:
+            old.release(old_ctx)
+            old.close()
+            ob = statistics.median(times["before"])
+            res.update({"adapter_before_ms": round(ob, 3), "added_before_ms": round(ob - d, 3),
+                        "ratio_before": round(statistics.median(ratios["before_direct"]), 3),
+                        "ratio_before_per_round": [round(r, 3) for r in ratios["before_direct"]]})
         if served:
             res.update(bench_served(backbone, fake.url, obs, calls, d))
         return res
@@ -194,16 +247,32 @@ def bench_served(backbone: str, url: str, obs: dict, calls: int, direct_ms: floa
         sp.stop()
 
 
+def subprocess_out(cmd: list[str]) -> str:
+    import subprocess
+
+    return subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--calls", type=int, default=200, help="calls per round and path")
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds")
     p.add_argument("--served", action="store_true", help="also time a PolicyClient through dynamem serve")
     p.add_argument("--only", default=",".join(ADAPTERS), help="comma-separated subset of " + ",".join(ADAPTERS))
+    p.add_argument("--before", metavar="REF", help="also time the adapters as of this git commit, same run")
     a = p.parse_args(argv)
     out = {"obs": "2 x 224x224x3 uint8 + 8-D state + prompt", "target_ratio": 1.1, "adapters": {}}
-    for kind in [k.strip() for k in a.only.split(",") if k.strip()]:
-        out["adapters"][ADAPTERS[kind][0]] = bench_one(kind, a.calls, a.rounds, a.served)
+    pkg, tmp = load_adapters_at(a.before) if a.before else (None, None)
+    if a.before:
+        out["before"] = subprocess_out(["git", "-C", ROOT, "rev-parse", "--short", a.before])
+    try:
+        for kind in [k.strip() for k in a.only.split(",") if k.strip()]:
+            out["adapters"][ADAPTERS[kind][0]] = bench_one(kind, a.calls, a.rounds, a.served, pkg)
+    finally:
+        if tmp is not None:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
     out["max_ratio"] = max(v["ratio"] for v in out["adapters"].values())
     out["max_ratio_vs_prebuilt"] = max(v["ratio_vs_prebuilt"] for v in out["adapters"].values())
     out["meets_target"] = out["max_ratio"] <= out["target_ratio"]

@@ -23,7 +23,13 @@ from dynamem.protocol.observation import IMAGE_KEY, JOINT_POS_KEY, WRIST_IMAGE_K
 from . import register_backbone
 from .obsmap import ImageField, ObsMap, StateField
 from .openpi_remote import OpenpiRemotePolicy, _as_bool
-from .upstream import UpstreamError, msgpack_numpy_packb, msgpack_numpy_unpackb, split_urls
+from .upstream import (
+    UpstreamError,
+    msgpack_numpy_packb,
+    msgpack_numpy_packed,
+    msgpack_numpy_unpackb,
+    split_urls,
+)
 
 __all__ = ["DREAMZERO_MAP", "DreamZeroPolicy", "make_dreamzero_ws"]
 
@@ -61,7 +67,8 @@ class DreamZeroPolicy(OpenpiRemotePolicy):
         url = str(ctx.state[self.name]["url"])
         msg = {**body, "endpoint": "infer", "session_id": ctx.episode_id}
         try:
-            ws.send(msgpack_numpy_packb(msg))
+            with msgpack_numpy_packed(msg) as frame:
+                ws.send(frame)
             reply = ws.recv(timeout=self.timeout_s)
         except TimeoutError:
             raise UpstreamError(f"the upstream DreamZero server at {url} did not answer within {self.timeout_s:g} s",

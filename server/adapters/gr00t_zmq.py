@@ -26,7 +26,7 @@ from dynamem.protocol.observation import IMAGE_KEY, WRIST_IMAGE_KEY
 from . import register_backbone
 from .obsmap import ImageField, ObsMap, StateField
 from .openpi_remote import _as_bool
-from .upstream import RemotePolicy, UpstreamError, msgpack_numpy_packb, msgpack_numpy_unpackb, split_urls
+from .upstream import RemotePolicy, UpstreamError, msgpack_numpy_packed, msgpack_numpy_unpackb, split_urls
 
 __all__ = ["ACTION_PARTS", "GR00T_MAP", "Gr00tZmqPolicy", "make_gr00t_zmq"]
 
@@ -99,7 +99,9 @@ class Gr00tZmqPolicy(RemotePolicy):
         zmq = self._zmq
         timeout_ms = int(1000 * (timeout_s or self.timeout_s))
         try:
-            conn.sock.send(msgpack_numpy_packb({"endpoint": endpoint, "data": data}), flags=zmq.NOBLOCK, copy=False)
+            with msgpack_numpy_packed({"endpoint": endpoint, "data": data}) as frame:
+                # copied into the message (a zero-copy send, copy=False, measured ~0.03 ms slower here)
+                conn.sock.send(frame, flags=zmq.NOBLOCK)
             events = dict(conn.poller.poll(timeout_ms))
             if conn.sock in events:
                 raw = conn.sock.recv(flags=zmq.NOBLOCK)

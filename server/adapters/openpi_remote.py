@@ -24,7 +24,13 @@ from dynamem.protocol.observation import STATE_KEY
 
 from . import register_backbone
 from .obsmap import ObsMap, StateField, default_images
-from .upstream import RemotePolicy, UpstreamError, msgpack_numpy_packb, msgpack_numpy_unpackb, split_urls
+from .upstream import (
+    RemotePolicy,
+    UpstreamError,
+    msgpack_numpy_packed,
+    msgpack_numpy_unpackb,
+    split_urls,
+)
 
 __all__ = ["OPENPI_MAP", "OpenpiRemotePolicy", "make_openpi_remote"]
 
@@ -94,7 +100,8 @@ class OpenpiRemotePolicy(RemotePolicy):
 
         url = str(ctx.state[self.name]["url"])
         try:
-            ws.send(msgpack_numpy_packb(body))
+            with msgpack_numpy_packed(body) as frame:
+                ws.send(frame)
             reply = ws.recv(timeout=self.timeout_s)
         except TimeoutError:
             raise UpstreamError(f"the upstream openpi server at {url} did not answer within {self.timeout_s:g} s",

@@ -24,12 +24,13 @@ Codecs (our own, written to the published formats; neither ever unpickles):
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
 import json
 import logging
 import math
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -40,7 +41,7 @@ from dynamem.protocol import ActionChunk, BasePolicy, EpisodeContext, InternalEr
 from .obsmap import ObsMap
 
 __all__ = ["RemotePolicy", "UpstreamError", "json_numpy_dumps", "json_numpy_loads", "msgpack_numpy_packb",
-           "msgpack_numpy_unpackb", "split_urls"]
+           "msgpack_numpy_packed", "msgpack_numpy_unpackb", "split_urls"]
 
 log = logging.getLogger("dynamem.server.adapters")
 
@@ -85,7 +86,8 @@ def _np_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind in ("O", "V", "c"):
             raise TypeError(f"cannot send an array of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+        # msgpack packs a (C-contiguous) memoryview as bin straight from the array: no tobytes() copy
+        return {b"__ndarray__": True, b"data": memoryview(np.ascontiguousarray(obj)), b"dtype": obj.dtype.str,
                 b"shape": list(obj.shape)}
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
@@ -115,6 +117,25 @@ def msgpack_numpy_packb(obj: Any) -> bytes:
     if packer is None:
         packer = _packers.packer = msgpack.Packer(default=_np_default)
     return packer.pack(obj)
+
+
+@contextlib.contextmanager
+def msgpack_numpy_packed(obj: Any) -> Iterator[memoryview]:
+    """openpi's msgpack_numpy encoding of ``obj`` as a view of this thread's packer buffer, valid inside the
+    ``with`` block: for a sender that copies it anyway (a ZMQ or websocket send), one 2 x 224x224 observation's
+    worth of copying less than :func:`msgpack_numpy_packb` (which returns the buffer as new bytes)."""
+    packer = getattr(_packers, "view_packer", None)
+    if packer is None:
+        packer = _packers.view_packer = msgpack.Packer(default=_np_default, autoreset=False)
+    try:
+        packer.pack(obj)
+        view = packer.getbuffer()
+        try:
+            yield view
+        finally:
+            view.release()
+    finally:
+        packer.reset()
 
 
 def msgpack_numpy_unpackb(data: bytes, max_bytes: int) -> Any:
