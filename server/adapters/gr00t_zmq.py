@@ -153,9 +153,9 @@ class Gr00tZmqPolicy(RemotePolicy):
         action = out.get("action") if isinstance(out, dict) else None
         if not isinstance(action, dict) or any(p not in action for p in self.action_parts):
             raise ValueError(f"a reply without action parts {list(self.action_parts)}")
-        parts = [np.asarray(action[p], np.float32) for p in self.action_parts]
-        parts = [p[0] if p.ndim == 3 else p for p in parts]  # the batch axis
-        return np.concatenate(parts, axis=-1), {}
+        # one concatenation (a part's shape that does not fit raises ValueError: a bad reply); the map's
+        # actions_from drops the batch axis and checks the chunk
+        return np.concatenate([action[p] for p in self.action_parts], axis=-1), {}
 
     def _close(self, conn: _Conn) -> None:
         with contextlib.suppress(Exception):

@@ -75,11 +75,11 @@ def _safe_dtype(descr: Any) -> np.dtype:
 
 def _array_from(buf: bytes, descr: Any, shape: Any) -> np.ndarray:
     dt = _safe_dtype(descr if isinstance(descr, (str, bytes)) else str(descr))
-    shape = tuple(int(s) for s in shape)
+    shape = tuple(map(int, shape))
     n = math.prod(shape)
-    if any(s < 0 for s in shape) or n > MAX_ELEMENTS or len(buf) != n * dt.itemsize:
+    if n > MAX_ELEMENTS or len(buf) != n * dt.itemsize or (shape and min(shape) < 0):
         raise ValueError(f"array of shape {shape} dtype {dt} does not match its {len(buf)} data bytes")
-    return np.frombuffer(buf, dtype=dt).reshape(shape)
+    return np.ndarray(shape, dt, buf)  # a read-only view of ``buf`` (one call: frombuffer + reshape is two)
 
 
 def _np_default(obj: Any) -> Any:
