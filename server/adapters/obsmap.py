@@ -213,7 +213,7 @@ class ObsMap:
                 img = np.zeros((*f.size, 3), np.uint8)
             key = (f.src, f.size, f.resize)
             if key not in resized:
-                resized[key] = resize_image(np.asarray(img), f.size, f.resize)
+                resized[key] = resize_image(img if type(img) is np.ndarray else np.asarray(img), f.size, f.resize)
             img = resized[key]
             if f.frames > 1:
                 hist = history.setdefault(_fmt_path(f.dst), []) if history is not None else []
@@ -221,11 +221,17 @@ class ObsMap:
                 del hist[:-f.frames]
                 frames = [hist[0]] * (f.frames - len(hist)) + hist
                 img = np.stack(frames)
-            _put(out, f.dst, img.reshape((1,) * f.batch_dims + img.shape))
+            _put(out, f.dst, img.reshape((1,) * f.batch_dims + img.shape) if f.batch_dims else img)
+        vectors: dict[str, np.ndarray] = {}  # one conversion per source vector, however many fields slice it
         for s in self.state:
-            if s.src not in obs:
-                raise BadRequest(f"{self.name} needs {s.src!r} (it becomes upstream {_fmt_path(s.dst)!r})")
-            state = np.asarray(obs[s.src], np.float32).ravel()
+            state = vectors.get(s.src)
+            if state is None:
+                if s.src not in obs:
+                    raise BadRequest(f"{self.name} needs {s.src!r} (it becomes upstream {_fmt_path(s.dst)!r})")
+                state = obs[s.src]
+                if type(state) is not np.ndarray or state.dtype != np.float32 or state.ndim != 1:
+                    state = np.asarray(state, np.float32).ravel()
+                vectors[s.src] = state
             stop = state.size if s.stop is None else s.stop
             if stop > state.size:
                 raise BadRequest(f"{self.name}: {s.src!r} has {state.size} entries; the map reads "
@@ -233,7 +239,8 @@ class ObsMap:
             v = state[s.start:stop]
             if s.pad_to is not None and v.size < s.pad_to:
                 v = np.concatenate([v, np.zeros(s.pad_to - v.size, np.float32)])
-            _put(out, s.dst, np.ascontiguousarray(v.reshape((1,) * s.batch_dims + v.shape)))
+            # a slice of a vector is contiguous; the codecs make any array contiguous anyway
+            _put(out, s.dst, v.reshape((1,) * s.batch_dims + v.shape) if s.batch_dims else v)
         if self.prompt_dst is not None:
             text = obs.get(PROMPT_KEY, "")
             _put(out, self.prompt_dst, [[text]] if self.prompt_nest else text)
@@ -245,7 +252,8 @@ class ObsMap:
         """The upstream's action chunk -> our (chunk_len, action_dim) float32 chunk: interpolated to the control
         rate when ``upstream_hz`` is set, then cut to ``chunk_len`` rows. Raises ``ValueError`` (the adapter
         maps it to an upstream error) when the shape cannot give that."""
-        a = np.asarray(actions, dtype=np.float32)
+        a = actions if type(actions) is np.ndarray and actions.dtype == np.float32 else \
+            np.asarray(actions, dtype=np.float32)
         while a.ndim > 2 and a.shape[0] == 1:  # a leading batch axis
             a = a[0]
         if a.ndim != 2 or a.shape[1] != self.action_dim:
@@ -256,9 +264,11 @@ class ObsMap:
         if a.shape[0] < self.chunk_len:
             raise ValueError(f"{what} returned a chunk of {a.shape[0]} actions; the map serves chunks of "
                              f"{self.chunk_len} (set --arg chunk_len=... to at most the upstream's chunk)")
+        if a.shape[0] > self.chunk_len:
+            a = a[: self.chunk_len]
         if not np.isfinite(a).all():
             raise ValueError(f"{what} returned non-finite actions")
-        return np.ascontiguousarray(a[: self.chunk_len])
+        return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 def _put(out: dict[str, Any], path: Path, value: Any) -> None:
