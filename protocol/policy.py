@@ -210,7 +210,8 @@ class BasePolicy(abc.ABC):
         """Episode end or eviction: free what ``setup_episode`` set up. Default: nothing."""
 
     def describe(self) -> dict[str, Any]:
-        """JSON-able description for ``meta`` (backbone name, fingerprint, memory config)."""
+        """JSON-able description for ``meta`` (backbone name, fingerprint, memory config). ``"batching":
+        {"max_batch": n}`` caps the server's batch size for this backbone (the remote adapters declare 1)."""
         return {"backbone": type(self).__name__}
 
 
