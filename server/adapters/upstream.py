@@ -3,8 +3,10 @@
 A remote adapter makes our server the client of a backbone's own server. Each episode holds its own upstream
 connection (in ``ctx.state[<adapter name>]``), opened at its first act and closed on ``release``; every
 upstream call has a timeout; a connection that failed or timed out is closed and dropped, so the episode's
-next act connects afresh. ``act_batch`` sends the batch's requests concurrently (one thread per request, from a
-bounded pool), so a slow upstream reply holds up only its own episode. Several upstream addresses
+next act connects afresh. A remote adapter declares ``describe()["batching"] = {"max_batch": 1}``, which the
+server honours (a batch is answered when its slowest reply is in, so one slow upstream reply would hold its
+batch-mates); ``act_batch``, for other callers, sends the batch's requests concurrently (one thread per request,
+from a bounded pool). Several upstream addresses
 (``url=a,b``) spread episodes over several backbone servers: each new episode takes the one with the fewest
 open episodes.
 
@@ -22,12 +24,13 @@ Codecs (our own, written to the published formats; neither ever unpickles):
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
 import json
 import logging
 import math
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -38,12 +41,18 @@ from dynamem.protocol import ActionChunk, BasePolicy, EpisodeContext, InternalEr
 from .obsmap import ObsMap
 
 __all__ = ["RemotePolicy", "UpstreamError", "json_numpy_dumps", "json_numpy_loads", "msgpack_numpy_packb",
-           "msgpack_numpy_unpackb", "split_urls"]
+           "msgpack_numpy_packed", "msgpack_numpy_unpackb", "split_urls"]
 
 log = logging.getLogger("dynamem.server.adapters")
 
 MAX_ELEMENTS = 1 << 28
 """Largest array (in elements) a decoder accepts from an upstream."""
+
+
+NO_BATCH_REASON = ("a batch of upstream requests is answered when its slowest reply is in; one request per "
+                   "backbone call keeps a slow upstream reply from holding other episodes (raise --workers for "
+                   "more concurrent episodes)")
+"""Why a remote adapter declares ``describe()["batching"] = {"max_batch": 1}``, which the server honours."""
 
 
 class UpstreamError(InternalError):
@@ -66,18 +75,19 @@ def _safe_dtype(descr: Any) -> np.dtype:
 
 def _array_from(buf: bytes, descr: Any, shape: Any) -> np.ndarray:
     dt = _safe_dtype(descr if isinstance(descr, (str, bytes)) else str(descr))
-    shape = tuple(int(s) for s in shape)
+    shape = tuple(map(int, shape))
     n = math.prod(shape)
-    if any(s < 0 for s in shape) or n > MAX_ELEMENTS or len(buf) != n * dt.itemsize:
+    if n > MAX_ELEMENTS or len(buf) != n * dt.itemsize or (shape and min(shape) < 0):
         raise ValueError(f"array of shape {shape} dtype {dt} does not match its {len(buf)} data bytes")
-    return np.frombuffer(buf, dtype=dt).reshape(shape)
+    return np.ndarray(shape, dt, buf)  # a read-only view of ``buf`` (one call: frombuffer + reshape is two)
 
 
 def _np_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind in ("O", "V", "c"):
             raise TypeError(f"cannot send an array of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+        # msgpack packs a (C-contiguous) memoryview as bin straight from the array: no tobytes() copy
+        return {b"__ndarray__": True, b"data": memoryview(np.ascontiguousarray(obj)), b"dtype": obj.dtype.str,
                 b"shape": list(obj.shape)}
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
@@ -107,6 +117,25 @@ def msgpack_numpy_packb(obj: Any) -> bytes:
     if packer is None:
         packer = _packers.packer = msgpack.Packer(default=_np_default)
     return packer.pack(obj)
+
+
+@contextlib.contextmanager
+def msgpack_numpy_packed(obj: Any) -> Iterator[memoryview]:
+    """openpi's msgpack_numpy encoding of ``obj`` as a view of this thread's packer buffer, valid inside the
+    ``with`` block: for a sender that copies it anyway (a ZMQ or websocket send), one 2 x 224x224 observation's
+    worth of copying less than :func:`msgpack_numpy_packb` (which returns the buffer as new bytes)."""
+    packer = getattr(_packers, "view_packer", None)
+    if packer is None:
+        packer = _packers.view_packer = msgpack.Packer(default=_np_default, autoreset=False)
+    try:
+        packer.pack(obj)
+        view = packer.getbuffer()
+        try:
+            yield view
+        finally:
+            view.release()
+    finally:
+        packer.reset()
 
 
 def msgpack_numpy_unpackb(data: bytes, max_bytes: int) -> Any:
@@ -195,7 +224,8 @@ class RemotePolicy(BasePolicy):
         return {"backbone": self.name, "upstream": list(self.urls), "timeout_s": self.timeout_s,
                 "memory": {"reaches_backbone": False, "note": self.memory_note},
                 "obs_map": self.obs_map.describe(), "memory_path": self.memory_note,
-                "upstream_metadata": _jsonable(self.upstream_metadata)}
+                "upstream_metadata": _jsonable(self.upstream_metadata),
+                "batching": {"max_batch": 1, "reason": NO_BATCH_REASON}}
 
     # ------------------------------------------------------------------ subclass hooks
     def _connect(self, url: str, ctx: EpisodeContext) -> Any:
