@@ -44,6 +44,7 @@ __all__ = ["MemVLAConfig", "MemVLANet", "prepare_batch"]
 IMAGE_KEY = "observation/image"
 STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
+PREV_ACTION_KEY = "observation/prev_action"
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,9 @@ class MemVLAConfig:
     ``memory/times`` (control steps; every bank kind attaches them); ``scene_keys``: the scene-vector layout
     (:mod:`dynamem.memvla.scene`; empty = no scene input); ``image_size``: the image is average-pooled down to
     this side inside the network (0 = as given); ``mem_pool``: each memory latent is average-pooled to
-    ``mem_pool`` x ``mem_pool`` before its MLP encoder; ``trunk_blocks``: residual MLP blocks of the trunk."""
+    ``mem_pool`` x ``mem_pool`` before its MLP encoder; ``trunk_blocks``: residual MLP blocks of the trunk; ``prev_action``: also read ``observation/prev_action`` (the
+    previously executed action, part of every observation: it tells a rising arm from a descending one at the
+    same pose, which the state alone cannot)."""
 
     prompts: tuple[str, ...] = ()
     state_dim: int = 8
@@ -73,6 +76,7 @@ class MemVLAConfig:
     image_size: int = 32
     mem_pool: int = 4
     trunk_blocks: int = 3
+    prev_action: bool = True
 
     def __post_init__(self):
         if self.dim % self.heads:
@@ -151,6 +155,7 @@ class MemVLANet(nn.Module):
                                  nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(64 * 16, d))
         self.state_in = nn.Linear(cfg.state_dim, d)
         self.scene_in = nn.Linear(cfg.scene_dim, d) if cfg.scene_dim else None
+        self.prev_in = nn.Linear(cfg.action_dim, d) if cfg.prev_action else None
         self.prompt_emb = nn.Embedding(max(1, len(cfg.prompts)), d)
         self.trunk_norm = nn.LayerNorm(d)
         self.trunk = nn.Sequential(*(_Block(d) for _ in range(cfg.trunk_blocks)))
@@ -193,7 +198,8 @@ class MemVLANet(nn.Module):
         return x.contiguous()      # one memory layout for the convs, whichever path made x
 
     def trunk_features(self, image: torch.Tensor | None, state: torch.Tensor, prompt: torch.Tensor,
-                       scene: torch.Tensor | None = None, image_prepped: torch.Tensor | None = None) -> torch.Tensor:
+                       scene: torch.Tensor | None = None, image_prepped: torch.Tensor | None = None,
+                       prev_action: torch.Tensor | None = None) -> torch.Tensor:
         """image (B, H, W, 3) uint8 (or ``image_prepped`` from :meth:`prep_image`), state (B, Ds) float32,
         prompt (B,) int64, scene (B, Dc) -> h (B, D)."""
         x = self.prep_image(image) if image_prepped is None else image_prepped
@@ -203,6 +209,10 @@ class MemVLANet(nn.Module):
             if scene is None:
                 raise ValueError("this memvla model reads a scene vector; the batch has none")
             h = h + self.scene_in((scene - self.scene_mean) / self.scene_std)
+        if self.prev_in is not None:
+            if prev_action is None:
+                raise ValueError("this memvla model reads observation/prev_action; the batch has none")
+            h = h + self.prev_in((prev_action - self.action_mean) / self.action_std)
         return self.trunk(self.trunk_norm(h))
 
     def pool_entries(self, latents: torch.Tensor) -> torch.Tensor:
@@ -244,12 +254,12 @@ class MemVLANet(nn.Module):
         return r, any_valid
 
     def forward(self, image, state, prompt, latents=None, mask=None, times=None, scene=None,
-                pooled=None, image_prepped=None) -> dict[str, torch.Tensor]:
+                pooled=None, image_prepped=None, prev_action=None) -> dict[str, torch.Tensor]:
         """-> {"actions" (B, H, A) de-normalised, "actions_norm", and with memory "progress_logits", "past"}.
 
         ``latents=None`` and ``pooled=None``: the model with its memory path removed."""
         cfg = self.cfg
-        h = self.trunk_features(image, state, prompt, scene, image_prepped)
+        h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         out: dict[str, torch.Tensor] = {}
         if latents is not None or pooled is not None:
             r, any_valid = self.memory_readout(h, latents, mask, times, pooled)
@@ -285,6 +295,7 @@ class Batch:
     mask: torch.Tensor | None = None
     times: torch.Tensor | None = None
     scene: torch.Tensor | None = None
+    prev_action: torch.Tensor | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -313,6 +324,14 @@ def prepare_batch(obs: list[dict], cfg: MemVLAConfig, use_memory: bool = True) -
         raise ValueError(f"images in one batch differ in size: {sorted({i.shape for i in imgs})}")
     b = Batch(torch.from_numpy(np.stack(imgs)), torch.from_numpy(np.stack(states)),
               torch.tensor(prompts, dtype=torch.int64))
+    if cfg.prev_action:
+        if not all(PREV_ACTION_KEY in o for o in obs):
+            raise ValueError(f"memvla needs observation key {PREV_ACTION_KEY!r} (the previously executed action, "
+                             "zeros at step 0)")
+        prev = [np.asarray(o[PREV_ACTION_KEY], np.float32) for o in obs]
+        if any(p.shape != (cfg.action_dim,) for p in prev):
+            raise ValueError(f"{PREV_ACTION_KEY!r} must be ({cfg.action_dim},)")
+        b.prev_action = torch.from_numpy(np.stack(prev))
     if cfg.scene_keys:
         from .scene import SCENE_OBS_KEY, scene_vector
 

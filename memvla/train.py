@@ -103,6 +103,7 @@ class Episode:
     n_stages: int
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
+    prev_actions: np.ndarray | None = None           # (T, A) float32 observation/prev_action
     scene_raw: dict = field(default_factory=dict)   # privileged/<key> -> (T, ...) as recorded
     scene: np.ndarray | None = None                  # (T, Dc) float32 (dynamem.memvla.scene.scene_matrix)
     pooled: object = None                            # (P, F) torch: each distinct bank entry pooled once
@@ -176,7 +177,8 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
-                    n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene))
+                    n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene,
+                    prev_actions=_prev_actions(demo.obs, demo.actions)))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
                          f"{list(demo_paths)} has one")
@@ -194,6 +196,15 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     return TrainData(episodes, prompts, int(slots), bool(multi), layout, index)
 
 
+def _prev_actions(obs: dict, actions) -> np.ndarray:
+    """The demo's ``observation/prev_action`` (T, A); demos recorded without it: the executed actions shifted by
+    one (zeros at step 0), which is what the key holds."""
+    if "observation/prev_action" in obs:
+        return np.asarray(obs["observation/prev_action"], np.float32)
+    a = np.asarray(actions, np.float32)
+    return np.concatenate([np.zeros((1, a.shape[1]), np.float32), a[:-1]])
+
+
 def _targets(ep: Episode, t: int, H: int) -> tuple[np.ndarray, np.ndarray]:
     from dynamem.memory.reads import past_actions
 
@@ -208,7 +219,8 @@ def sample_obs(ep: Episode, t: int, zeroed: bool) -> dict:
     A model with a scene input gets the scene vector already built (key ``memvla/scene``, which
     :func:`dynamem.memvla.model.prepare_batch` takes in place of the ``privileged/*`` keys; the two agree:
     :func:`dynamem.memvla.scene.scene_matrix` row t equals :func:`~dynamem.memvla.scene.scene_vector`)."""
-    o = {"observation/image": ep.frames[t], "observation/state": ep.states[t], "prompt": ep.prompt}
+    o = {"observation/image": ep.frames[t], "observation/state": ep.states[t], "prompt": ep.prompt,
+         "observation/prev_action": ep.prev_actions[t]}
     if ep.scene is not None:
         from .scene import SCENE_OBS_KEY
 
@@ -228,7 +240,8 @@ def sample_inputs(ep: Episode, t: int, zeroed: bool) -> dict:
     r = ep.reads
     v = int(r.version[t])
     o = {"observation/image": ep.frames[t], "image_prepped": None if ep.prepped is None else ep.prepped[t],
-         "observation/state": ep.states[t], "prompt": ep.prompt, "scene": None if ep.scene is None else ep.scene[t]}
+         "observation/state": ep.states[t], "prompt": ep.prompt, "scene": None if ep.scene is None else ep.scene[t],
+         "observation/prev_action": ep.prev_actions[t]}
     if zeroed:
         o["memory/mask"] = np.zeros(r.slots, bool)
         o["memory/pooled"] = torch.zeros(r.slots, ep.pooled.shape[1])
@@ -250,6 +263,7 @@ def collate(samples: list[dict], vocab: dict[str, int]):
         kw = {"image": torch.from_numpy(np.stack([s["observation/image"] for s in samples]))}
     kw |= {"state": torch.from_numpy(np.stack([s["observation/state"] for s in samples]).astype(np.float32)),
           "prompt": torch.tensor([vocab[s["prompt"]] for s in samples], dtype=torch.int64),
+          "prev_action": torch.from_numpy(np.stack([s["observation/prev_action"] for s in samples])),
           "mask": torch.from_numpy(np.stack([s["memory/mask"] for s in samples])),
           "times": torch.from_numpy(np.stack([s["memory/times"] for s in samples])),
           "pooled": torch.stack([s["memory/pooled"] for s in samples])}

@@ -36,6 +36,8 @@ class MemVLAPolicy(BasePolicy):
         observation = {"observation/image": ArraySpec((None, None, 3), "uint8"),
                        "observation/state": ArraySpec((cfg.state_dim,), "float32"),
                        "prompt": ArraySpec((), "str")}
+        if cfg.prev_action:
+            observation["observation/prev_action"] = ArraySpec((cfg.action_dim,), "float32")
         if cfg.scene_keys:
             # the scene vector (dynamem.memvla.scene): rollout clients send privileged/* keys to this server
             observation["privileged/"] = ArraySpec((None,), "float32", required=False)
@@ -78,12 +80,13 @@ class MemVLAPolicy(BasePolicy):
             raise BadRequest(str(exc)) from None
         d = self.device
         scene = None if b.scene is None else b.scene.to(d)
+        prev = None if b.prev_action is None else b.prev_action.to(d)
         with torch.inference_mode():
             if self.use_memory:
                 out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d), b.latents.to(d), b.mask.to(d),
-                               None if b.times is None else b.times.to(d), scene)
+                               None if b.times is None else b.times.to(d), scene, prev_action=prev)
             else:
-                out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d), scene=scene)
+                out = self.net(b.image.to(d), b.state.to(d), b.prompt.to(d), scene=scene, prev_action=prev)
             acts = out["actions"].float().cpu().numpy()
         return [ActionChunk(a.copy()) for a in acts]
 

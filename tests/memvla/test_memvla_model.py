@@ -24,7 +24,7 @@ def _fit(memory: bool, steps=60):
     from dynamem.memvla.model import MemVLAConfig, MemVLANet
 
     torch.manual_seed(0)
-    net = MemVLANet(MemVLAConfig(prompts=("p",), dim=32, max_slots=4))
+    net = MemVLANet(MemVLAConfig(prompts=("p",), dim=32, max_slots=4, prev_action=False))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
     losses = []
@@ -53,7 +53,7 @@ def test_rows_do_not_interact():
     from dynamem.memvla.model import MemVLAConfig, MemVLANet
 
     torch.manual_seed(1)
-    net = MemVLANet(MemVLAConfig(prompts=("p", "q"), dim=32, max_slots=4)).eval()
+    net = MemVLANet(MemVLAConfig(prompts=("p", "q"), dim=32, max_slots=4, prev_action=False)).eval()
     with torch.no_grad():
         net.gate.fill_(0.7)
     image, state, lat, mask, _ = _batch(torch.Generator().manual_seed(2), B=4)

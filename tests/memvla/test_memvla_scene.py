@@ -29,7 +29,7 @@ def test_scene_matrix_rows_equal_scene_vector():
 def test_prepare_batch_builds_or_refuses_the_scene():
     from dynamem.memvla.model import MemVLAConfig, prepare_batch
 
-    cfg = MemVLAConfig(prompts=("p",), scene_keys=(("privileged/block_pos", 3),))
+    cfg = MemVLAConfig(prompts=("p",), scene_keys=(("privileged/block_pos", 3),), prev_action=False)
     base = {"observation/image": np.zeros((16, 16, 3), np.uint8), "observation/state": np.zeros(8, np.float32),
             "prompt": "p"}
     b = prepare_batch([{**base, "privileged/block_pos": np.ones(3, np.float32)}], cfg, use_memory=False)

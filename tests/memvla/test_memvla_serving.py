@@ -91,11 +91,13 @@ def test_served_equals_in_process_and_training_path(trained):
     net = _policy(trained["ckpt"]).net
     ep = Episode("e", obs[0]["prompt"], np.stack([o["observation/image"] for o in obs]),
                  np.stack([o["observation/state"] for o in obs]), np.zeros((STEPS, 7), np.float32),
-                 np.zeros(STEPS, np.int64), 1, np.ones(STEPS, np.float32), reads)
+                 np.zeros(STEPS, np.int64), 1, np.ones(STEPS, np.float32), reads,
+                 prev_actions=np.stack([o["observation/prev_action"] for o in obs]))
     with torch.inference_mode():
         for t in range(STEPS):
             b = prepare_batch([sample_obs(ep, t, zeroed=t in zero_at)], net.cfg)
-            a = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times)["actions"][0].numpy()
+            a = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times,
+                    prev_action=b.prev_action)["actions"][0].numpy()
             assert a.tobytes() == served[t].tobytes(), t
     # memory mattered: with entries in the bank, memory and zeroed actions differ
     used = [t for t in range(STEPS) if infos[t]["slots_used"] >= 2 and t not in zero_at]

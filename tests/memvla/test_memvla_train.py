@@ -212,8 +212,9 @@ def test_training_inputs_equal_the_served_observation(dataset, tmp_path):
         b = prepare_batch([tr.sample_obs(ep, t, zeroed) for t in steps], net.cfg)
         with torch.inference_mode():
             fast = net(**kw)["actions"]
-            served = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene)["actions"]
-            bare = net(kw["image"], kw["state"], kw["prompt"], scene=kw.get("scene"),
+            served = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene,
+                         prev_action=b.prev_action)["actions"]
+            bare = net(kw["image"], kw["state"], kw["prompt"], scene=kw.get("scene"), prev_action=kw["prev_action"],
                        image_prepped=kw.get("image_prepped"))["actions"]
         assert torch.equal(fast, served)
         assert torch.equal(fast, bare) == zeroed    # memory moves the actions; zeroed memory is exactly none
