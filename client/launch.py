@@ -8,7 +8,8 @@ Used by the tests, the benchmarks and anything that embeds a server next to a cl
 
 Ready means observable, not "some time has passed": the server's liveliness token is visible from a client
 session on its endpoint and its ``meta`` queryable answers (the token is declared after the queryables).
-Stopping sends SIGTERM (graceful drain), then SIGKILL past a deadline. The server's output goes to a temporary
+Stopping sends SIGINT (shut down now: the requests already received are answered), then SIGKILL past a
+deadline; :meth:`ServerProcess.drain` sends SIGTERM (finish the live episodes, take no new ones, then exit). The server's output goes to a temporary
 file (a pipe nobody reads would block a chatty server), read back by :meth:`ServerProcess.output`.
 """
 
@@ -167,8 +168,9 @@ class ServerProcess:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(sig)
 
-    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int | None:
-        """Send ``sig`` (SIGTERM: drain and exit), wait up to ``timeout_s``, then SIGKILL; the exit code."""
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 15.0) -> int | None:
+        """Send ``sig`` (SIGINT: shut down now, answering what was received; SIGTERM: drain the live episodes
+        first), wait up to ``timeout_s``, then SIGKILL; the exit code."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:
@@ -179,6 +181,11 @@ class ServerProcess:
                 self.proc.kill()
                 self.proc.wait(10)
         return self.proc.returncode
+
+    def drain(self) -> None:
+        """SIGTERM without waiting: the server withdraws from discovery, finishes its live episodes (up to its
+        ``--drain-timeout``), then exits; see :meth:`running` / ``proc.wait``."""
+        self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
         """SIGKILL: the server vanishes without withdrawing anything (a crash)."""

@@ -13,7 +13,15 @@ openpi-style loops use the same object as an openpi-client policy: ``infer(obs) 
 Failure mapping (every call has a timeout; the table is in dynamem.protocol.transport): an error reply becomes
 its typed exception (``UnknownEpisode``, ``BadRequest``, ...); no reply while the server's liveliness token is
 still there is ``RequestTimeout``; no reply and the token gone is ``ServerGone``, after which the episode is lost
-(``EpisodeLost`` on the next act) and the next ``begin`` re-discovers a live server. One client drives one
+(``EpisodeLost`` on the next act) and the next ``begin`` re-discovers a live server.
+
+Replicas: several servers of one policy (``dynamem serve`` replicas, usually behind a ``dynamem router``) share
+its key prefix. Each ``begin`` picks one of the servers that take new episodes (by liveliness token): the one
+whose ``health`` reports the shortest act queue, then the fewest live episodes, ties broken by a random number
+generator (``ClientConfig.pick_seed`` makes the sequence reproducible); every act and the end of that episode
+go to it. A draining replica has withdrawn its discovery token, so it gets no new episodes while its live ones
+finish; a ``begin`` it still refuses (``overloaded``) goes to the next replica. :meth:`PolicyClient.switch_server`
+makes the next ``begin`` avoid the current server (a retry after an infrastructure failure). One client drives one
 episode stream at a time (not thread-safe); many clients may share one Zenoh session (``session=``) or one
 transport (``transport=``, e.g. :class:`~dynamem.client.InProcessTransport` for a server in this process).
 """
@@ -21,9 +29,12 @@ transport (``transport=``, e.g. :class:`~dynamem.client.InProcessTransport` for 
 from __future__ import annotations
 
 import logging
+import math
+import random
 import time
 import uuid
 from collections.abc import Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Self, TypeVar
 
@@ -39,6 +50,7 @@ from dynamem.protocol import (
     Limits,
     Meta,
     NoServerFound,
+    Overloaded,
     PolicySpec,
     RemoteError,
     ResetReply,
@@ -47,6 +59,7 @@ from dynamem.protocol import (
     ServerKeys,
     SpecMismatch,
     TooLarge,
+    TransportError,
     decode_message,
     packb,
 )
@@ -68,7 +81,10 @@ _M = TypeVar("_M")
 class ClientConfig:
     """``timeout_s``: per request. ``discover_timeout_s``: how long to wait for a server to appear.
     ``server_id``: pin one server instead of choosing among all servers of the policy.
-    ``request_options``: sent with every act (e.g. ``{"zero_memory": True}`` for the zeroed arm)."""
+    ``request_options``: sent with every act (e.g. ``{"zero_memory": True}`` for the zeroed arm).
+    ``pick_seed``: seed of the tie-break between equally loaded replicas (None: random).
+    ``health_timeout_s``: how long a replica's ``health`` may take when a ``begin`` compares replicas (one that
+    does not answer in time is picked only if no other is there)."""
 
     policy: str
     namespace: str = "default"
@@ -78,6 +94,8 @@ class ClientConfig:
     server_id: str | None = None
     request_options: Mapping[str, Any] = field(default_factory=dict)
     limits: Limits = DEFAULT_LIMITS
+    pick_seed: int | None = None
+    health_timeout_s: float = 2.0
 
 
 def discover_servers(session: zenoh.Session | Transport, namespace: str, policy: str | None,
@@ -126,6 +144,10 @@ class PolicyClient(BasePolicy):
         self._lost = False
         self._ended: str | None = None
         self._closed = False
+        self._rng = random.Random(self.config.pick_seed if self.config.pick_seed is not None
+                                  else uuid.uuid4().int)
+        self._metas: dict[str, Meta] = {}   # by server token: a replica's meta is read once
+        self._avoid: set[str] = set()       # server ids the next pick avoids if it can (switch_server)
 
     # ---------------------------------------------------------------- discovery
     @property
@@ -135,8 +157,8 @@ class PolicyClient(BasePolicy):
     def _server_alive(self) -> bool:
         return self._keys is not None and self._t.alive(self._keys)
 
-    def connect(self, timeout_s: float | None = None) -> Meta:
-        """Wait for a live server of the policy, read and check its meta. Returns the meta."""
+    def _discover(self, timeout_s: float | None) -> list[ServerKeys]:
+        """Servers of the policy that take new episodes (waiting up to the discovery timeout for one)."""
         timeout = self.config.discover_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
         while True:
@@ -144,21 +166,67 @@ class PolicyClient(BasePolicy):
                                                    min(1.0, max(0.05, deadline - time.monotonic())))
                        if self.config.server_id in (None, k.server_id)]
             if servers:
-                break
+                return servers
             if time.monotonic() >= deadline:
                 pinned = f" with id {self.config.server_id!r}" if self.config.server_id else ""
                 raise NoServerFound(
                     f"no live server of policy {self.config.policy!r}{pinned} in namespace "
                     f"{self.config.namespace!r} within {timeout:g} s (connect={list(self.config.zenoh.connect)}); "
                     "is `dynamem serve` running and reachable?")
-            time.sleep(0.1)
-        # spread clients over servers: each client picks by its own random id
-        self._keys = servers[uuid.uuid4().int % len(servers)]
-        self._meta = self._request("meta", b"", Meta)
-        if self._expect is not None:
-            self._check_spec(self._meta.spec)
-        log.info("connected", extra={"server_id": self._keys.server_id, "backbone": self._meta.backbone})
+            time.sleep(0.05)
+
+    def _load(self, keys: ServerKeys) -> tuple[float, float]:
+        """(act queue depth, live episodes) from a replica's ``health``; (inf, inf) if it does not answer."""
+        try:
+            h = decode_message(self._t.request(keys, "health", b"", self.config.health_timeout_s), Health,
+                               self.config.limits)
+        except (TransportError, RemoteError) as exc:
+            log.debug("health of %s failed: %s", keys.server_id, exc)
+            return (math.inf, math.inf)
+        if h.status != "ok":
+            return (math.inf, math.inf)
+        return (float(h.queue_depth), float(h.episodes))
+
+    def _pick(self, servers: list[ServerKeys], avoid: set[str], refused: AbstractSet[str] = frozenset()) -> ServerKeys:
+        """The replica for the next episode: the shortest health queue, then the fewest live episodes, then the
+        seeded tie-break; never one in ``refused``, one in ``avoid`` only if no other is there."""
+        left = [k for k in servers if k.server_id not in refused] or servers
+        pool = [k for k in left if k.server_id not in avoid] or left
+        if len(pool) == 1:
+            return pool[0]
+        ranked = sorted((self._load(k), self._rng.random(), k.token, k) for k in pool)
+        return ranked[0][3]
+
+    def _use(self, keys: ServerKeys) -> Meta:
+        """Make ``keys`` the current server: read (once) and check its meta."""
+        if self._keys == keys and self._meta is not None:
+            return self._meta
+        self._keys, self._meta = keys, self._metas.get(keys.token)
+        if self._meta is None:
+            meta = self._request("meta", b"", Meta)
+            first = next(iter(self._metas.values()), None)
+            if first is not None and first.fingerprint != meta.fingerprint:
+                log.warning("replica %s of policy %r serves fingerprint %s, replica %s serves %s: episodes "
+                            "will differ by replica", keys.server_id, self.config.policy, meta.fingerprint,
+                            first.server_id, first.fingerprint)
+            self._metas[keys.token] = self._meta = meta
+            if self._expect is not None:
+                self._check_spec(meta.spec)
+            log.info("connected", extra={"server_id": keys.server_id, "backbone": meta.backbone})
         return self._meta
+
+    def connect(self, timeout_s: float | None = None) -> Meta:
+        """Wait for a server of the policy that takes new episodes, pick one (the least loaded replica), read
+        and check its meta. Returns the meta."""
+        avoid, self._avoid = self._avoid, set()
+        return self._use(self._pick(self._discover(timeout_s), avoid))
+
+    def switch_server(self) -> None:
+        """Make the next ``begin`` pick a replica other than the current one if another is there (e.g. to retry
+        an episode after an infrastructure failure on this one)."""
+        if self._keys is not None:
+            self._avoid.add(self._keys.server_id)
+        self._keys, self._meta = None, None
 
     def _check_spec(self, spec: PolicySpec) -> None:
         e, keys = self._expect, self._keys
@@ -200,6 +268,7 @@ class PolicyClient(BasePolicy):
         try:
             raw = self._t.request(keys, endpoint, payload, timeout)
         except ServerGone:
+            self._metas.pop(keys.token, None)
             self._keys, self._meta = None, None
             raise
         msg: _M = decode_message(raw, cls, self.config.limits)
@@ -210,13 +279,28 @@ class PolicyClient(BasePolicy):
 
     def begin(self, episode_id: str | None = None, *, task: str | None = None, seed: int | None = None,
               options: Mapping[str, Any] | None = None) -> str:
-        """Start an episode on the server (creates its session: memory bank, detector, ...). Returns its id."""
-        if self._keys is None or not self._server_alive():
-            self._keys = None
-            self.connect()
+        """Start an episode on a server (creates its session: memory bank, detector, ...). Returns its id.
+
+        Picks the replica for this episode (see the module docstring); a replica that refuses the begin
+        (``overloaded``: draining or full) or is gone by then is skipped for the next one, at most once each."""
         eid = episode_id or uuid.uuid4().hex
-        req = ResetRequest(eid, "begin", task, seed, dict(options or {}))
-        self._request("reset", packb(req.to_wire()), ResetReply)
+        req = packb(ResetRequest(eid, "begin", task, seed, dict(options or {})).to_wire())
+        avoid, self._avoid = set(self._avoid), set()
+        if self._keys is not None and not self._server_alive():
+            avoid.add(self._keys.server_id)
+        refused: set[str] = set()
+        while True:
+            servers = self._discover(None)
+            keys = self._pick(servers, avoid, refused)
+            try:
+                self._use(keys)
+                self._request("reset", req, ResetReply)
+                break
+            except (Overloaded, ServerGone):
+                refused.add(keys.server_id)
+                if not [k for k in servers if k.server_id not in refused]:
+                    raise
+                log.info("replica %s refused the begin or is gone; trying another", keys.server_id)
         self.episode_id, self.step, self._lost, self._ended = eid, 0, False, None
         return eid
 

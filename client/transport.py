@@ -3,8 +3,8 @@
 A transport knows four things and nothing about policies::
 
     request(keys, endpoint, payload, timeout_s) -> reply bytes   (raises the tree of protocol/errors.py)
-    discover(namespace, policy, timeout_s)      -> [ServerKeys]     live servers by liveliness token
-    watch(namespace, policy); alive(keys)       -> bool             liveliness, polled (no callback thread)
+    discover(namespace, policy, timeout_s)      -> [ServerKeys]     servers taking new episodes (their token)
+    watch(namespace, policy); alive(keys)       -> bool             serving or not (its live token), polled
     close()
 
 :class:`ZenohTransport` is what :class:`~dynamem.client.PolicyClient` uses by default (one Zenoh session, its
@@ -58,7 +58,8 @@ class Transport(Protocol):
         ...
 
     def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
-        """Live servers of ``policy`` (all policies if None) in ``namespace``, sorted by token."""
+        """Servers of ``policy`` (all policies if None) in ``namespace`` that take new episodes (a draining
+        server is left out), sorted by token."""
         ...
 
     def watch(self, namespace: str, policy: str | None) -> None:
@@ -66,7 +67,8 @@ class Transport(Protocol):
         ...
 
     def alive(self, keys: ServerKeys) -> bool:
-        """False once the server's liveliness token is known to be gone."""
+        """False once the server is known to be gone (its live token withdrawn: shut down or dead); a
+        draining server is still alive for its live episodes."""
         ...
 
     def close(self) -> None:
@@ -82,6 +84,10 @@ class ZenohTransport:
     subscriber would run a non-daemon Python thread that keeps the interpreter alive until undeclared.
     ``gone_grace_s``: after a request got no reply, how long to watch for the server's token to leave before
     calling it a ``RequestTimeout`` rather than ``ServerGone`` (only on that failure path).
+
+    A server has two tokens (``ServerKeys.token``: takes new episodes, what :meth:`discover` lists;
+    ``ServerKeys.live_token``: serving, withdrawn only at shutdown or death): :meth:`alive` and the
+    gone check follow the live token, so a draining replica's live episodes go on normally.
     """
 
     def __init__(self, session: zenoh.Session, *, limits: Limits = DEFAULT_LIMITS, own_session: bool = False,
@@ -95,6 +101,7 @@ class ZenohTransport:
         self._put = zenoh.SampleKind.PUT
         self._subs: dict[str, Any] = {}
         self._alive: dict[str, bool] = {}
+        self._watched: set[str] = set()  # tokens whose state came from a watch subscriber (kept current)
         self._closed = False
 
     @classmethod
@@ -128,28 +135,47 @@ class ZenohTransport:
         self._poll()
         for k in found:
             self._alive[k.token] = True
+        # Zenoh 1.10: a liveliness get on a session that also holds a matching liveliness subscriber sometimes
+        # yields no token at all (measured through a router: every other call right after an episode ended),
+        # so the watch's current tokens count too (kept current by its PUT/DELETE samples).
+        for token in self._watched:
+            if self._alive.get(token):
+                try:
+                    k = ServerKeys.from_token(token)
+                except ValueError:
+                    continue  # a live token, not a discovery token
+                if k.ns == namespace and policy in (None, k.policy):
+                    found.add(k)
         return sorted(found, key=lambda k: k.token)
 
     def watch(self, namespace: str, policy: str | None) -> None:
         import zenoh
 
-        sel = policy_selector(namespace, policy)
-        if sel in self._subs:
-            return
-        with map_zenoh_errors(f"watching liveliness of {sel}", closed=self._is_closed):
-            self._subs[sel] = self.session.liveliness().declare_subscriber(
-                sel, zenoh.handlers.FifoChannel(1024), history=True)
+        base = policy_selector(namespace, policy)
+        for sel in (base, f"{base}/live"):  # the discovery tokens and the live tokens
+            if sel in self._subs:
+                continue
+            with map_zenoh_errors(f"watching liveliness of {sel}", closed=self._is_closed):
+                self._subs[sel] = self.session.liveliness().declare_subscriber(
+                    sel, zenoh.handlers.FifoChannel(1024), history=True)
 
     def _poll(self) -> None:
         for sub in list(self._subs.values()):
             while (sample := sub.try_recv()) is not None:
-                self._alive[str(sample.key_expr)] = sample.kind == self._put
+                key = str(sample.key_expr)
+                self._alive[key] = sample.kind == self._put
+                self._watched.add(key)
+
+    def _known(self, keys: ServerKeys) -> bool | None:
+        """What the watch says of the server: its live token's state, else (never seen) its discovery token's."""
+        live = self._alive.get(keys.live_token)
+        return live if live is not None else self._alive.get(keys.token)
 
     def alive(self, keys: ServerKeys) -> bool:
         if self._closed:
             return False
         self._poll()
-        return self._alive.get(keys.token, True)
+        return self._known(keys) is not False
 
     def _gone(self, keys: ServerKeys) -> bool:
         """After a request got no reply: is the server's token gone? A crashed server's link drop ends the query
@@ -159,14 +185,15 @@ class ZenohTransport:
         tick = threading.Event()
         while True:
             self._poll()
-            if self._alive.get(keys.token) is False:
+            if self._known(keys) is False:
                 return True
-            try:
-                listed = any(r.ok is not None for r in self.session.liveliness().get(keys.token, timeout=1.0))
+            try:  # either token: a draining server lists only its live one
+                listed = any(r.ok is not None for r in self.session.liveliness().get(f"{keys.token}/**",
+                                                                                      timeout=1.0))
             except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
                 return False
             if not listed:
-                self._alive[keys.token] = False
+                self._alive[keys.token] = self._alive[keys.live_token] = False
                 return True
             if time.monotonic() >= deadline:
                 return False
@@ -192,6 +219,9 @@ class InProcessServer(Protocol):
 
     @property
     def accepting(self) -> bool: ...
+
+    @property
+    def advertised(self) -> bool: ...
 
     def handle(self, endpoint: str, payload: bytes, reply: Reply, t_recv: float | None = None) -> None: ...
 
@@ -263,7 +293,7 @@ class InProcessTransport:
     def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
         if self._closed:
             raise TransportClosed("discovery: this transport is closed")
-        found = {s.keys for s in self._servers if s.accepting and s.keys.ns == namespace
+        found = {s.keys for s in self._servers if s.advertised and s.keys.ns == namespace
                  and policy in (None, s.keys.policy)}
         return sorted(found, key=lambda k: k.token)
 

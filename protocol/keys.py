@@ -3,7 +3,9 @@
 Per server::
 
     <root>/<ns>/<policy>/<server_id>/meta | act | reset | health     queryables
-    <root>/<ns>/<policy>/<server_id>                                   liveliness token
+    <root>/<ns>/<policy>/<server_id>                                   liveliness token: takes new episodes
+    <root>/<ns>/<policy>/<server_id>/live                              liveliness token: serving (kept while a
+                                                                       draining server finishes its episodes)
 
 ``root`` is ``dynamem``; ``ns`` separates deployments sharing one Zenoh network (default ``default``).
 """
@@ -41,6 +43,12 @@ class ServerKeys:
     @property
     def token(self) -> str:
         return f"{ROOT}/{self.ns}/{self.policy}/{self.server_id}"
+
+    @property
+    def live_token(self) -> str:
+        """Declared from start to the end of shutdown; the token above is withdrawn first when the server drains
+        (no new episodes, its live ones finish). Discovery (``policy_selector``) sees only the token above."""
+        return f"{self.token}/live"
 
     def endpoint(self, name: str) -> str:
         if name not in ENDPOINTS:

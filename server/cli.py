@@ -49,6 +49,7 @@ class ServeConfig:
     openpi_port: int | None = None           # also serve openpi's websocket protocol on this port
     openpi_host: str = "127.0.0.1"           # a wildcard host needs allow_remote
     ttl_s: float = _SERVER_DEFAULTS.session_ttl_s
+    drain_timeout_s: float = _SERVER_DEFAULTS.episode_drain_s  # SIGTERM: live episodes may go on this long
     max_sessions: int = _SERVER_DEFAULTS.max_sessions
     max_payload_mb: float = _SERVER_DEFAULTS.limits.max_payload_bytes / (1024 * 1024)
     log_format: str = "text"
@@ -67,6 +68,8 @@ class ServeConfig:
             raise ValueError(f"log_format must be text or json, got {self.log_format!r}")
         if not self.ttl_s > 0 or self.max_sessions < 1 or not self.max_payload_mb > 0:
             raise ValueError("ttl_s and max_payload_mb must be > 0 and max_sessions >= 1")
+        if not float(self.drain_timeout_s) >= 0:
+            raise ValueError(f"drain_timeout_s must be >= 0 s, got {self.drain_timeout_s}")
         if self.openpi_port is not None and not 0 <= int(self.openpi_port) < 65536:
             raise ValueError(f"openpi_port must be a TCP port (0-65535), got {self.openpi_port}")
 
@@ -80,6 +83,7 @@ class ServeConfig:
                              shared_memory=self.zenoh_shm)
         return ServerConfig(policy_name=self.policy_name, namespace=self.namespace, server_id=self.server_id,
                             zenoh=zopts, batching=self.batching, session_ttl_s=float(self.ttl_s),
+                            episode_drain_s=float(self.drain_timeout_s),
                             max_sessions=int(self.max_sessions),
                             limits=Limits(max_payload_bytes=int(float(self.max_payload_mb) * 1024 * 1024)))
 
@@ -89,7 +93,7 @@ _SERVER_KEYS = {"name": "name", "namespace": "namespace", "server_id": "server_i
                 "connect": "connect", "zenoh_config": "zenoh_config", "multicast": "multicast", "ttl_s": "ttl",
                 "max_sessions": "max_sessions", "max_payload_mb": "max_payload_mb", "log_format": "log_format",
                 "zenoh_shm": "zenoh_shm", "allow_remote": "allow_remote", "openpi_port": "openpi_port",
-                "openpi_host": "openpi_host"}
+                "openpi_host": "openpi_host", "drain_timeout_s": "drain_timeout"}
 _BATCH_KEYS = {k: k for k in _BATCH}
 _TABLES = ("server", "batching", "backbone", "memory")
 
@@ -151,6 +155,9 @@ def add_serve_parser(sub) -> None:
                    help=f"queued acts before 'overloaded' (default {_BATCH['queue_capacity']})")
     p.add_argument("--ttl", type=float, help=f"evict episodes idle this many seconds (default {d.ttl_s:g})")
     p.add_argument("--max-sessions", type=int, help=f"most live episodes (default {d.max_sessions})")
+    p.add_argument("--drain-timeout", type=float, metavar="S",
+                   help="on SIGTERM, withdraw from discovery and keep serving the live episodes until they end, "
+                   f"at most S seconds (default {d.drain_timeout_s:g}; 0: stop at once); SIGINT stops at once")
     p.add_argument("--max-payload-mb", type=float,
                    help=f"largest request payload (default {d.max_payload_mb:g} MiB)")
     p.add_argument("--log-format", choices=("text", "json"), help="structured logs: json lines or text")
@@ -225,6 +232,7 @@ def run_serve(args) -> int:
         server = build_server(cfg)
     except ValueError as exc:
         raise SystemExit(f"dynamem serve: {exc}") from None
+    server.install_signal_handlers()  # before start: a signal during start-up is acted on, not lost
     try:
         server.start()
     except TransportUnavailable as exc:  # e.g. the port is taken, or the config file is refused by Zenoh
@@ -240,11 +248,26 @@ def run_serve(args) -> int:
     return 0
 
 
+_ROUTER_HELP = """Run a Zenoh router: a Python Zenoh session in router mode (there is no zenohd binary to install).
+
+Servers (`dynamem serve ... --connect tcp/HOST:7447`) and clients (`PolicyClient(..., zenoh=ZenohOptions(
+mode="client", connect=("tcp/HOST:7447",)))`, `dynamem eval --connect tcp/HOST:7447`) that know only the router
+reach each other through it; several `dynamem serve` replicas of one policy behind one router share its key
+prefix, and each client picks one per episode (docs/operations.md, "Replicas and failover"). Same safety rules
+as `dynamem serve`: loopback by default, an all-interfaces --listen needs --allow-remote, every non-loopback
+endpoint is logged, multicast scouting is off.
+"""
+
+
 def add_router_parser(sub) -> None:
-    p = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode; no zenohd needed)")
+    p = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode; no zenohd needed)",
+                       description=_ROUTER_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", action="append", help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})")
     p.add_argument("--connect", action="append", help="other routers to connect to")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, user/password)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow an all-interfaces --listen such as tcp/0.0.0.0:7447 (refused without it)")
+    p.add_argument("--multicast", action="store_true", help="enable multicast scouting (off)")
     p.set_defaults(func=run_router)
 
 
@@ -254,19 +277,25 @@ def run_router(args) -> int:
 
     from dynamem.protocol.transport import open_session
 
+    from .daemon import check_listen_endpoints
     from .logs import setup_logging
 
     setup_logging("text")
-    opts = ZenohOptions(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
-                        connect=tuple(args.connect or ()), config_file=args.zenoh_config)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        listen = tuple(args.listen or [DEFAULT_ENDPOINT])
+        check_listen_endpoints(listen, bool(getattr(args, "allow_remote", False)))
+        opts = ZenohOptions(mode="router", listen=listen, connect=tuple(args.connect or ()),
+                            config_file=args.zenoh_config, multicast_scouting=bool(getattr(args, "multicast", False)))
+    except ValueError as exc:
+        raise SystemExit(f"dynamem router: {exc}") from None
     try:
         session = open_session(opts)
     except TransportUnavailable as exc:
         raise SystemExit(f"dynamem router: {exc}") from None
     print(f"zenoh router on {', '.join(opts.listen)} (id {session.info.zid()})", flush=True)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     while not stop.wait(0.5):
         pass
     session.close()

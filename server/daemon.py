@@ -34,7 +34,13 @@ runs ``workers`` plain worker threads on the same queue and sessions with no Zen
 transport (``dynamem.client.InProcessTransport``).
 
 Every error is a typed error reply (``reply_err`` with ``{v, code, message}``); tracebacks go to the log only.
-SIGTERM/SIGINT: withdraw the liveliness token, stop taking queries, answer everything already received, close.
+
+Liveliness: two tokens. ``keys.live_token`` (``.../<server_id>/live``) says "this server is serving" from start
+to the end of shutdown; ``keys.token`` (what discovery lists) says "it takes new episodes". SIGTERM *drains*
+(:meth:`PolicyServer.drain`, for replicas behind a router): ``keys.token`` is withdrawn first, a ``begin``
+gets ``overloaded`` (begin elsewhere), the live episodes keep being served until they end (or are evicted
+after the TTL) or ``episode_drain_s`` passes, then the shutdown below. SIGINT, or a second signal while
+draining: shut down now: withdraw both tokens, stop taking queries, answer everything already received, close.
 """
 
 from __future__ import annotations
@@ -108,7 +114,8 @@ class ServerConfig:
     session_ttl_s: float = 300.0
     max_sessions: int = 1024
     limits: Limits = DEFAULT_LIMITS
-    drain_timeout_s: float = 10.0
+    drain_timeout_s: float = 10.0   # shutdown: how long to answer the requests already received
+    episode_drain_s: float = 30.0   # drain (SIGTERM): how long live episodes may go on before the shutdown
 
 
 @dataclass
@@ -247,7 +254,12 @@ class PolicyServer:
         self._started = time.monotonic()
         self.stats = collections.Counter()
         self._batch_sizes = collections.Counter()
-        self._draining = False
+        self._draining = False   # shutting down: no new queries
+        self._retiring = False   # draining: no new episodes, the live ones go on (see drain())
+        self._stop_now = threading.Event()
+        self._drain_asked = threading.Event()
+        self._signalled = threading.Event()  # a signal came (serve_forever wakes); _stop ends the janitor
+        self._signals_installed = False
         desc = policy.describe()
         self.meta = Meta(
             server_id=sid,
@@ -263,6 +275,7 @@ class PolicyServer:
         self._zsession = None
         self._queryables: dict = {}
         self._token = None
+        self._live_token = None
         self._running = False
         self._handlers = {"act": self._on_act, "reset": self._on_reset, "meta": self._on_meta,
                           "health": self._on_health}
@@ -307,6 +320,7 @@ class PolicyServer:
                 q = z.declare_queryable(self.keys.endpoint(name), zenoh.handlers.FifoChannel(64), complete=True)
                 self._spawn(f"recv-{name}", self._receive, q, name)
             self._queryables[name] = q
+        self._live_token = z.liveliness().declare_token(self.keys.live_token)
         self._token = z.liveliness().declare_token(self.keys.token)
 
     def add_door(self, door) -> None:
@@ -325,23 +339,68 @@ class PolicyServer:
 
     @property
     def accepting(self) -> bool:
-        """True between ``start()`` and ``shutdown()``: what the liveliness token says over Zenoh."""
+        """True between ``start()`` and ``shutdown()``: what the live token says over Zenoh."""
         return self._running and not self._draining
+
+    @property
+    def advertised(self) -> bool:
+        """True while the server takes new episodes (not draining): what the discovery token says."""
+        return self.accepting and not self._retiring
 
     def _spawn(self, name, fn, *args):
         t = threading.Thread(target=fn, args=args, name=f"dynamem-{name}", daemon=True)
         t.start()
         self._threads.append(t)
 
+    def install_signal_handlers(self) -> None:
+        """SIGTERM: drain (finish the live episodes, take no new ones), then shut down; SIGINT, or a second
+        signal while draining: shut down now. Call before :meth:`start` so a signal that arrives during
+        start-up is not lost (``serve_forever`` acts on it)."""
+        def on_signal(signum, frame):
+            if signum == signal.SIGTERM and not self._drain_asked.is_set():
+                self._drain_asked.set()
+            else:
+                self._stop_now.set()
+            self._signalled.set()
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, on_signal)
+        self._signals_installed = True
+
     def serve_forever(self) -> None:
-        """Start (if needed), then block until SIGTERM/SIGINT, then shut down gracefully."""
+        """Start (if needed), then block until SIGTERM (drain, then shut down) or SIGINT (shut down now)."""
+        if not self._signals_installed:
+            self.install_signal_handlers()
         if not self._running:
             self.start()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self._stop.set())
-        while not self._stop.wait(0.5):
+        while not self._signalled.wait(0.5):
             pass
+        if self._drain_asked.is_set() and not self._stop_now.is_set():
+            self.drain()
         self.shutdown()
+
+    def drain(self, timeout_s: float | None = None) -> int:
+        """Take no new episodes and let the live ones finish: withdraw the discovery token (clients pick
+        another replica), answer ``begin`` with ``overloaded``, keep serving act/reset/health for the live
+        episodes until none is left (ended, or evicted after the TTL), ``timeout_s`` (default
+        ``episode_drain_s``) passes or SIGINT / a second SIGTERM comes. Returns the episodes still live then
+        (the caller shuts down next)."""
+        timeout = self.config.episode_drain_s if timeout_s is None else float(timeout_s)
+        self._retiring = True
+        if self._token is not None:
+            with contextlib.suppress(Exception):  # already gone
+                self._token.undeclare()
+            self._token = None
+        t0 = time.monotonic()
+        log.info("draining: discovery token withdrawn, no new episodes, serving the live ones",
+                 extra={"event": "drain", "sessions": len(self.sessions), "timeout_s": timeout})
+        deadline = t0 + timeout
+        while len(self.sessions) and time.monotonic() < deadline and not self._stop_now.is_set():
+            self._stop_now.wait(0.05)
+        left = len(self.sessions)
+        log.info("drained" if not left else "drain ended with live episodes",
+                 extra={"event": "drained", "sessions": left, "drain_s": round(time.monotonic() - t0, 3)})
+        return left
 
     def shutdown(self) -> None:
         if self._draining:
@@ -353,9 +412,11 @@ class PolicyServer:
         for door in self._doors:
             with contextlib.suppress(Exception):  # a door that fails to close must not stop the drain
                 door.stop()
-        if self._token is not None:
-            with contextlib.suppress(Exception):  # already gone
-                self._token.undeclare()
+        for token in (self._token, self._live_token):
+            if token is not None:
+                with contextlib.suppress(Exception):  # already gone
+                    token.undeclare()
+        self._token = self._live_token = None
         for q in self._queryables.values():
             q.undeclare()  # receivers drain their channels, then exit
         for t in self._threads:
@@ -464,7 +525,7 @@ class PolicyServer:
     def health(self) -> Health:
         n = sum(self._batch_sizes.values())
         mean = sum(k * v for k, v in self._batch_sizes.items()) / n if n else 0.0
-        return Health(self.keys.server_id, "draining" if self._draining else "ok",
+        return Health(self.keys.server_id, "draining" if (self._draining or self._retiring) else "ok",
                       round(time.monotonic() - self._started, 3), len(self.sessions), len(self._queue),
                       int(self.stats["served"]), int(self.stats["errors"]), n, round(mean, 3))
 
@@ -476,8 +537,9 @@ class PolicyServer:
     def _on_reset(self, payload: bytes, reply: Reply, t) -> None:
         req = decode_message(payload, ResetRequest, self.config.limits)
         if req.event == "begin":
-            if self._draining:
-                raise Overloaded("server is shutting down; begin the episode on another server")
+            if self._draining or self._retiring:
+                raise Overloaded("server is draining (finishing its live episodes, taking no new ones); begin "
+                                 "the episode on another replica")
             sess, replaced = self.sessions.begin(req.episode_id, req.task, req.seed, req.options)
             info = {"replaced": replaced, "server_id": self.keys.server_id}
             log.info("episode begin", extra={"event": "begin", "episode_id": req.episode_id, "task": req.task,

@@ -417,7 +417,7 @@ def test_server_restart_client_recovers(server_factory, client_factory):
 
 def test_sigterm_withdraws_the_token_and_answers_what_it_received(server_factory, client_factory):
     """SIGTERM while one request is in the backbone and one is queued: the token leaves, both are answered,
-    the process exits 0."""
+    the process exits 0 once both episodes have ended (a drain)."""
     sp = server_factory("builtin", "--arg", "allow_sleep=true", "--workers", "1", "--max-batch", "1")
     observer = open_session(ZenohOptions(mode="client", connect=(sp.endpoint,)))
     watch = observer.liveliness().declare_subscriber(policy_selector(sp.namespace, sp.name),
@@ -450,8 +450,11 @@ def test_sigterm_withdraws_the_token_and_answers_what_it_received(server_factory
         until(lambda: drain_watch() and seen[-1] == "DELETE", "the token withdrawn")
         for t in threads:
             t.join(DEADLINE_S)
-        assert sp.proc.wait(DEADLINE_S) == 0, sp.output()
         assert out == {0: (10, 7), 1: (10, 7)}
+        assert sp.proc.poll() is None, "a draining server waits for its live episodes to end"
+        for c in clients:  # SIGTERM drains: the server exits once its live episodes have ended
+            c.end()
+        assert sp.proc.wait(DEADLINE_S) == 0, sp.output()
     finally:
         watch.undeclare()
         observer.close()
