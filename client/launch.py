@@ -31,7 +31,7 @@ from typing import Any, Self
 from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message
 from dynamem.protocol.transport import ZenohOptions, map_zenoh_errors, open_session, zenoh_reply_payload
 
-__all__ = ["ServerProcess", "free_port", "process_memory_mb"]
+__all__ = ["RouterProcess", "ServerProcess", "free_port", "process_memory_mb"]
 
 
 def free_port() -> int:
@@ -202,6 +202,89 @@ class ServerProcess:
 
     def __enter__(self) -> Self:
         return self if self.proc is not None else self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class RouterProcess:
+    """``dynamem router --listen tcp/127.0.0.1:<port> EXTRA...``: a Zenoh router in a subprocess (replicas and
+    clients ``--connect`` to :attr:`endpoint`). Ready when a client session on its endpoint opens. The port is
+    kept across :meth:`restart`, so sessions that knew the old router reconnect to the new one.
+    ``wrap``: argv words put before the command (e.g. ``nsenter -t PID -n`` to run it in a network namespace;
+    then give ``endpoint``, and readiness is the router's own start-up line)."""
+
+    def __init__(self, *extra: str, port: int | None = None, endpoint: str | None = None,
+                 wrap: tuple[str, ...] = (), log_path: str | Path | None = None):
+        self.port = port or free_port()
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{self.port}"
+        self.args = [*wrap, sys.executable, "-m", "dynamem.cli", "router", "--listen", self.endpoint, *extra]
+        self._wrapped = bool(wrap)
+        self._log: str | None = str(log_path) if log_path is not None else None
+        self.proc: subprocess.Popen[str] | None = None
+        self.starts = 0
+
+    def start(self, *, timeout_s: float = 60.0) -> Self:
+        if self.proc is not None and self.proc.poll() is None:
+            raise RuntimeError("this RouterProcess is running")
+        if self._log is None:
+            fd, self._log = tempfile.mkstemp(prefix="dynamem-router-", suffix=".log")
+            os.close(fd)
+            weakref.finalize(self, _unlink, self._log)
+        mark = len(self.output())
+        with open(self._log, "a") as out:
+            self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, text=True)
+        self.starts += 1
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"router exited early ({self.proc.returncode}):\n{self.output()[mark:]}")
+            if "zenoh router on" in self.output()[mark:]:
+                if self._wrapped:
+                    return self
+                try:  # the line is printed once the session is open; a client session proves it listens
+                    open_session(ZenohOptions(mode="client", connect=(self.endpoint,))).close()  # type: ignore[no-untyped-call]
+                    return self
+                except TransportError:
+                    pass
+            time.sleep(0.05)
+        raise TimeoutError(f"router on {self.endpoint} not ready within {timeout_s:g} s:\n{self.output()[mark:]}")
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 15.0) -> int | None:
+        """SIGTERM (the router closes its session), SIGKILL past ``timeout_s``; the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        """SIGKILL: the router vanishes (every link through it drops at once)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def restart(self, *, timeout_s: float = 60.0) -> Self:
+        """Start it again on the same endpoint (after :meth:`kill` or :meth:`stop`)."""
+        self.kill()
+        return self.start(timeout_s=timeout_s)
+
+    def output(self) -> str:
+        if self._log is None:
+            return ""
+        with open(self._log, errors="replace") as f:
+            return f.read()
+
+    def __enter__(self) -> Self:
+        return self if self.running() else self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()

@@ -148,6 +148,8 @@ class PolicyClient(BasePolicy):
                                   else uuid.uuid4().int)
         self._metas: dict[str, Meta] = {}   # by server token: a replica's meta is read once
         self._avoid: set[str] = set()       # server ids the next pick avoids if it can (switch_server)
+        self.episode_server_id: str | None = None
+        """The server the current (or last) episode began on; kept after it is gone (for failure reports)."""
 
     # ---------------------------------------------------------------- discovery
     @property
@@ -302,6 +304,7 @@ class PolicyClient(BasePolicy):
                     raise
                 log.info("replica %s refused the begin or is gone; trying another", keys.server_id)
         self.episode_id, self.step, self._lost, self._ended = eid, 0, False, None
+        self.episode_server_id = keys.server_id
         return eid
 
     def end(self) -> dict[str, Any]:

@@ -123,6 +123,7 @@ class ZenohTransport:
 
     def discover(self, namespace: str, policy: str | None, timeout_s: float) -> list[ServerKeys]:
         found: set[ServerKeys] = set()
+        self._poll()
         with map_zenoh_errors(f"discovering servers in namespace {namespace!r}", closed=self._is_closed):
             if self._closed:
                 raise TransportClosed("this transport is closed")
@@ -132,9 +133,12 @@ class ZenohTransport:
                         found.add(ServerKeys.from_token(str(r.ok.key_expr)))
                     except ValueError:
                         continue
-        self._poll()
-        for k in found:
+        changed = self._poll()
+        for k in found:  # a watch sample that came during the get is newer than its answer (a drain's DELETE)
+            if k.token in changed:
+                continue
             self._alive[k.token] = True
+        found = {k for k in found if self._alive.get(k.token, True)}
         # Zenoh 1.10: a liveliness get on a session that also holds a matching liveliness subscriber sometimes
         # yields no token at all (measured through a router: every other call right after an episode ended),
         # so the watch's current tokens count too (kept current by its PUT/DELETE samples).
@@ -159,12 +163,16 @@ class ZenohTransport:
                 self._subs[sel] = self.session.liveliness().declare_subscriber(
                     sel, zenoh.handlers.FifoChannel(1024), history=True)
 
-    def _poll(self) -> None:
+    def _poll(self) -> set[str]:
+        """Apply the watch subscribers' samples; the tokens they changed."""
+        changed: set[str] = set()
         for sub in list(self._subs.values()):
             while (sample := sub.try_recv()) is not None:
                 key = str(sample.key_expr)
                 self._alive[key] = sample.kind == self._put
-                self._watched.add(key)
+                changed.add(key)
+        self._watched |= changed
+        return changed
 
     def _known(self, keys: ServerKeys) -> bool | None:
         """What the watch says of the server: its live token's state, else (never seen) its discovery token's."""

@@ -48,6 +48,7 @@ __all__ = ["EvalConfig", "build_plan", "eval_config", "parse_arms", "register"]
 
 _ROLLOUT = RolloutConfig()
 _PLAN_TIMEOUT = EvalPlan.__dataclass_fields__["timeout_s"].default
+_PLAN_RETRIES = EvalPlan.__dataclass_fields__["max_retries"].default
 _PLAN_NAMESPACE = EvalPlan.__dataclass_fields__["namespace"].default
 
 
@@ -185,6 +186,7 @@ class EvalConfig:
     task_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     video: str = _ROLLOUT.video
     timeout: float = _PLAN_TIMEOUT
+    max_retries: int = _PLAN_RETRIES
     progress: str | None = None
     max_episodes: int | None = None
 
@@ -214,7 +216,7 @@ class EvalConfig:
 _EVAL_KEYS = {k: k for k in ("policy", "tasks", "episodes_per_task", "seeds", "shards", "shard", "output",
                              "resume", "arms", "serve", "serve_arg", "serve_flags", "connect", "namespace",
                              "image_size", "cameras", "replan", "horizon", "task_option", "video", "timeout",
-                             "report", "progress", "max_episodes")}
+                             "report", "progress", "max_episodes", "max_retries")}
 _EVAL_TABLES = ("horizons", "task_options")
 _SERVE_KEYS = ("backbone", "name", "args", "flags")
 
@@ -247,7 +249,7 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
     per.update({k: int(v) for k, v in (table.get("horizons") or {}).items()})
     values = {k: raw[k] for k in ("policy", "episodes_per_task", "seeds", "shards", "shard", "output", "resume",
                                   "report", "namespace", "image_size", "replan", "video", "timeout", "progress",
-                                  "max_episodes") if raw.get(k) is not None}
+                                  "max_episodes", "max_retries") if raw.get(k) is not None}
     if isinstance(values.get("seeds"), list):
         values["seeds"] = tuple(values["seeds"])
     if "cameras" in raw:
@@ -270,7 +272,7 @@ def build_plan(cfg: EvalConfig) -> EvalPlan:
     connect = {"*": tuple(cfg.connect or (DEFAULT_ENDPOINT,))}
     return EvalPlan(tasks=cfg.tasks, seeds=parse_seeds(cfg.seeds, cfg.episodes_per_task),
                     arms=parse_arms(cfg.arms, cfg.policy), rollout=cfg.rollout(), namespace=cfg.namespace,
-                    connect=connect, timeout_s=float(cfg.timeout))
+                    connect=connect, timeout_s=float(cfg.timeout), max_retries=int(cfg.max_retries))
 
 
 def _run_worker(args) -> int:
@@ -369,6 +371,9 @@ def add_eval_parser(sub) -> None:
                    "first: the first success and first failure per task and arm; paired: every arm of each "
                    f"task's first {PAIRED_SEEDS} seeds, the ones report.html shows side by side)")
     p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
+    p.add_argument("--max-retries", type=int, help=f"run an episode again from its start, on another replica, after "
+                   f"an infrastructure failure (its server died, stopped answering or refused it) at most this many "
+                   f"times (default {d.max_retries})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help=argparse.SUPPRESS)

@@ -78,7 +78,8 @@ def start_embedded(plan: EvalPlan, serve: Sequence[ServeSpec], run_dir: Path,
     missing = sorted({a.policy for a in plan.arms} - {s.policy for s in serve})
     if missing and "*" not in plan.connect:
         raise SystemExit(f"arms use policies {missing} that no --serve starts and no --connect reaches")
-    return EvalPlan(plan.tasks, plan.seeds, plan.arms, plan.rollout, plan.namespace, connect, plan.timeout_s)
+    return EvalPlan(plan.tasks, plan.seeds, plan.arms, plan.rollout, plan.namespace, connect, plan.timeout_s,
+                    plan.max_retries)
 
 
 @contextmanager

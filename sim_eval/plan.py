@@ -56,6 +56,8 @@ class EvalPlan:
 
     ``connect`` maps a policy name to the Zenoh endpoints its server listens on (``"*"``: any policy);
     it is not part of the identity, so shards on other machines may reach the same servers differently.
+    ``max_retries`` (not part of the identity either): how many times an episode is run again from its start
+    after an infrastructure failure (its server went away, stopped answering or refused it; sim_eval.shard).
     """
 
     tasks: tuple[str, ...]
@@ -65,8 +67,11 @@ class EvalPlan:
     namespace: str = "default"
     connect: Mapping[str, tuple[str, ...]] = field(default_factory=lambda: {"*": (DEFAULT_ENDPOINT,)})
     timeout_s: float = 30.0
+    max_retries: int = 2
 
     def __post_init__(self):
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if not self.tasks:
             raise ValueError("no tasks to evaluate: give --tasks")
         if not self.seeds:
@@ -83,7 +88,8 @@ class EvalPlan:
 
     def to_json(self) -> dict:
         return {**self.identity(), "namespace": self.namespace,
-                "connect": {k: list(v) for k, v in self.connect.items()}, "timeout_s": self.timeout_s}
+                "connect": {k: list(v) for k, v in self.connect.items()}, "timeout_s": self.timeout_s,
+                "max_retries": self.max_retries}
 
     @classmethod
     def from_json(cls, m: Mapping) -> EvalPlan:
@@ -91,7 +97,7 @@ class EvalPlan:
                    arms=tuple(ArmSpec.from_json(a) for a in m["arms"]),
                    rollout=RolloutConfig.from_json(m["rollout"]), namespace=str(m.get("namespace", "default")),
                    connect={k: tuple(v) for k, v in m.get("connect", {"*": [DEFAULT_ENDPOINT]}).items()},
-                   timeout_s=float(m.get("timeout_s", 30.0)))
+                   timeout_s=float(m.get("timeout_s", 30.0)), max_retries=int(m.get("max_retries", 2)))
 
     def endpoints_for(self, policy: str) -> tuple[str, ...]:
         return tuple(self.connect.get(policy) or self.connect.get("*") or (DEFAULT_ENDPOINT,))

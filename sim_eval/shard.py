@@ -4,8 +4,17 @@ Each arm gets a PolicyClient (arms reaching the same endpoints share one Zenoh s
 through :class:`~dynamem.sim_eval.rollout.EpisodeRunner` and is appended to the shard's results file as soon
 as it ends. Progress goes to a tqdm bar (interactive) or JSON lines on stdout (under a ``dynamem eval --shards``
 parent, which reads them), one object per event: ``start`` (items, done, todo), ``begin`` (an episode starts),
-``episode`` (it was recorded), ``error`` (it raised; left unrecorded for ``--resume``), ``fatal`` (a server
-cannot be reached: the one-line reason and fix), ``end``.
+``episode`` (it was recorded), ``retry`` (an infrastructure failure: the episode starts over on another
+replica), ``error`` (it raised; left unrecorded for ``--resume``), ``fatal`` (a server cannot be reached: the
+one-line reason and fix), ``end``.
+
+Infrastructure failures are not policy failures. An episode whose server goes away or stops answering
+(``ServerGone``, ``RequestTimeout``, ``EpisodeLost``, ``NoServerFound``) or refuses it (``overloaded``: draining
+or full) is run again from its start (the env reset to the same seed, a fresh episode id) on another replica
+when there is one, at most ``plan.max_retries`` times; each failure is noted in ``logs/errors-<i>-of-<N>.jsonl``
+(``kind: "infrastructure"``), and the record that finally lands carries ``retries`` (how many attempts
+failed) and ``infra_failures`` (their server ids and errors). An episode that exhausts its retries is an
+``error``: left unrecorded, so ``--resume`` runs it.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from .plan import EvalPlan, shard_file, shard_items, work_items
 from .results import ResultsWriter, episode_key, read_run
 from .rollout import ArmSpec, EpisodeRunner, paired_seeds, video_dir, write_video
 
-__all__ = ["ServerUnreachable", "run_shard"]
+__all__ = ["INFRA_ERRORS", "ServerUnreachable", "is_infra_failure", "run_shard"]
 
 log = logging.getLogger("dynamem.sim_eval")
 
@@ -123,6 +132,30 @@ def _close(clients: dict[str, Any], sessions: list) -> None:
         s.close()
 
 
+def _infra_errors() -> tuple[type[BaseException], ...]:
+    from dynamem.protocol import (
+        EpisodeLost,
+        NoServerFound,
+        Overloaded,
+        RequestTimeout,
+        ServerGone,
+    )
+
+    return (ServerGone, RequestTimeout, EpisodeLost, NoServerFound, Overloaded)
+
+
+INFRA_ERRORS: tuple[type[BaseException], ...] = ()  # filled on first use (keeps this module's import light)
+
+
+def is_infra_failure(exc: BaseException) -> bool:
+    """True for a failure of the serving infrastructure (the server went away, stopped answering or refused
+    the episode), as opposed to a policy or environment failure: the episode is worth running again."""
+    global INFRA_ERRORS
+    if not INFRA_ERRORS:
+        INFRA_ERRORS = _infra_errors()
+    return isinstance(exc, INFRA_ERRORS)
+
+
 def _existing_videos(run_dir: Path, arm: str, task: str) -> set[str]:
     d = video_dir(run_dir, arm, task)
     out = set()
@@ -144,10 +177,12 @@ def _todo(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int,
 class _Episodes:
     """This shard's open clients, env runner and results file; runs and records one item at a time."""
 
-    def __init__(self, plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, arm_names: Iterable[str]):
+    def __init__(self, plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, arm_names: Iterable[str],
+                 on_retry=None):
         from dynamem.sim_eval.backbones import wants_privileged
 
         self.plan, self.run_dir, self.shard, self.num_shards = plan, run_dir, shard, num_shards
+        self.on_retry = on_retry  # called with (task, seed, arm, attempt dict) before each retry
         self.arms = {a.name: a for a in plan.arms}
         self.clients, self.sessions = _clients(plan, [self.arms[n] for n in arm_names])
         self.privileged = {name: wants_privileged(c.spec) for name, c in self.clients.items()}
@@ -155,7 +190,39 @@ class _Episodes:
         self.writer = ResultsWriter(run_dir / "results" / shard_file(shard, num_shards))
 
     def run(self, task: str, seed: int, arm_name: str) -> dict:
-        """One episode, its video if the run still wants one, its record appended durably."""
+        """One episode (run again from its start on another replica after an infrastructure failure, at most
+        ``plan.max_retries`` times), its video if the run still wants one, its record appended durably."""
+        client = self.clients[arm_name]
+        failures: list[dict] = []
+        while True:
+            try:
+                rec = self._attempt(task, seed, arm_name)
+                break
+            except Exception as exc:
+                if not is_infra_failure(exc):
+                    raise
+                attempt = {"attempt": len(failures) + 1, "server_id": getattr(client, "episode_server_id", None),
+                           "error": f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:500]}
+                failures.append(attempt)
+                _note_error(self.run_dir, self.shard, self.num_shards, task, seed, arm_name, attempt["error"],
+                            kind="infrastructure", server_id=attempt["server_id"], attempt=attempt["attempt"])
+                if len(failures) > self.plan.max_retries:
+                    raise
+                if self.on_retry is not None:
+                    self.on_retry(task, seed, arm_name, attempt)
+                log.warning("episode %s seed %s arm %s: infrastructure failure on %s (%s); retry %d of %d on "
+                            "another replica", task, seed, arm_name, attempt["server_id"], attempt["error"],
+                            len(failures), self.plan.max_retries)
+                switch = getattr(client, "switch_server", None)
+                if switch is not None:
+                    switch()
+        rec["retries"] = len(failures)
+        rec["infra_failures"] = failures
+        self.writer.append(rec)
+        return rec
+
+    def _attempt(self, task: str, seed: int, arm_name: str) -> dict:
+        """One run of the episode from its start (and its video); the record, not yet appended."""
         video = self.plan.rollout.video
         have = _existing_videos(self.run_dir, arm_name, task) if video == "first" else set()
         every = video == "all" or (video == "paired" and seed in paired_seeds(self.plan.seeds))
@@ -170,7 +237,6 @@ class _Episodes:
             path = video_dir(self.run_dir, arm_name, task) / f"seed{seed:06d}-{outcome}.mp4"
             write_video(path, frames)
             rec["video"] = str(path.relative_to(self.run_dir))
-        self.writer.append(rec)
         return rec
 
     def close(self) -> None:
@@ -206,15 +272,16 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
 
 
 def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int, arm: str,
-                error: str) -> None:
-    """Append an errored episode to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts the retried and the
-    lost ones)."""
+                error: str, kind: str = "episode", **extra: Any) -> None:
+    """Append an errored episode attempt to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts the retried
+    and the lost ones). ``kind``: ``infrastructure`` (the serving side failed; retried on another replica) or
+    ``episode`` (anything else)."""
     import time
 
     path = run_dir / "logs" / f"errors-{shard}-of-{num_shards}.jsonl"
     try:
         with ResultsWriter(path) as w:
-            w.append({"arm": arm, "task": task, "seed": int(seed), "error": error[:500],
+            w.append({"arm": arm, "task": task, "seed": int(seed), "error": error[:500], "kind": kind, **extra,
                       "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
     except OSError as exc:  # the episode stays unrecorded either way; only the report's tally is lost
         log.warning("could not note the error: %s", exc)
@@ -223,7 +290,10 @@ def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int
 def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo: list, prog: _Progress,
                progress: str) -> tuple[int, int]:
     """(errored, recorded) over ``todo``; under a parent (jsonl) stop early if that parent is gone."""
-    eps = _Episodes(plan, run_dir, shard, num_shards, dict.fromkeys(it[2] for it in todo))
+    def on_retry(task: str, seed: int, arm: str, attempt: dict) -> None:
+        prog.event(event="retry", shard=shard, task=task, seed=seed, arm=arm, **attempt)
+
+    eps = _Episodes(plan, run_dir, shard, num_shards, dict.fromkeys(it[2] for it in todo), on_retry=on_retry)
     errors = ran = 0
     parent = os.getppid()
     try:
@@ -235,7 +305,8 @@ def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo:
                 rec = eps.run(task, seed, arm_name)
             except Exception as exc:  # noqa: BLE001 - report, leave unrecorded, go on
                 errors += 1
-                _note_error(run_dir, shard, num_shards, task, seed, arm_name, f"{type(exc).__name__}: {exc}")
+                if not is_infra_failure(exc):  # an infrastructure failure was noted by the retry loop
+                    _note_error(run_dir, shard, num_shards, task, seed, arm_name, f"{type(exc).__name__}: {exc}")
                 prog.event(event="error", shard=shard, task=task, seed=seed, arm=arm_name,
                            error=f"{type(exc).__name__}: {exc}")
                 if progress != "jsonl":
@@ -244,7 +315,7 @@ def _run_items(plan: EvalPlan, run_dir: Path, shard: int, num_shards: int, todo:
                 continue
             ran += 1
             prog.event(event="episode", shard=shard, task=task, seed=seed, arm=arm_name, success=rec["success"],
-                       csr=rec["csr"], steps=rec["steps"], wall_s=rec["wall_s"])
+                       csr=rec["csr"], steps=rec["steps"], wall_s=rec["wall_s"], retries=rec["retries"])
     finally:
         eps.close()
     return errors, ran
