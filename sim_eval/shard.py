@@ -23,10 +23,13 @@ import json
 import logging
 import os
 import sys
+import time
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+from dynamem.protocol.errors import EpisodeLost, NoServerFound, Overloaded, RequestTimeout, ServerGone
 
 from .plan import EvalPlan, shard_file, shard_items, work_items
 from .results import ResultsWriter, episode_key, read_run
@@ -132,27 +135,13 @@ def _close(clients: dict[str, Any], sessions: list) -> None:
         s.close()
 
 
-def _infra_errors() -> tuple[type[BaseException], ...]:
-    from dynamem.protocol import (
-        EpisodeLost,
-        NoServerFound,
-        Overloaded,
-        RequestTimeout,
-        ServerGone,
-    )
-
-    return (ServerGone, RequestTimeout, EpisodeLost, NoServerFound, Overloaded)
-
-
-INFRA_ERRORS: tuple[type[BaseException], ...] = ()  # filled on first use (keeps this module's import light)
+# A failure of the serving side, not of the policy: the episode is worth running again (elsewhere).
+INFRA_ERRORS: tuple[type[BaseException], ...] = (ServerGone, RequestTimeout, EpisodeLost, NoServerFound, Overloaded)
 
 
 def is_infra_failure(exc: BaseException) -> bool:
     """True for a failure of the serving infrastructure (the server went away, stopped answering or refused
     the episode), as opposed to a policy or environment failure: the episode is worth running again."""
-    global INFRA_ERRORS
-    if not INFRA_ERRORS:
-        INFRA_ERRORS = _infra_errors()
     return isinstance(exc, INFRA_ERRORS)
 
 
@@ -216,6 +205,8 @@ class _Episodes:
                 switch = getattr(client, "switch_server", None)
                 if switch is not None:
                     switch()
+                if isinstance(exc, Overloaded):  # every replica may be draining or full: give them a moment
+                    time.sleep(min(5.0, 1.0 * len(failures)))
         rec["retries"] = len(failures)
         rec["infra_failures"] = failures
         self.writer.append(rec)
@@ -276,8 +267,6 @@ def _note_error(run_dir: Path, shard: int, num_shards: int, task: str, seed: int
     """Append an errored episode attempt to ``logs/errors-<i>-of-<N>.jsonl`` (the report counts the retried
     and the lost ones). ``kind``: ``infrastructure`` (the serving side failed; retried on another replica) or
     ``episode`` (anything else)."""
-    import time
-
     path = run_dir / "logs" / f"errors-{shard}-of-{num_shards}.jsonl"
     try:
         with ResultsWriter(path) as w:
