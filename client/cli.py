@@ -23,7 +23,14 @@ def register(sub: Any) -> None:
 def run_info(args: argparse.Namespace) -> int:
     import sys
 
-    from dynamem.protocol import DEFAULT_LIMITS, DynamemError, Meta, TransportUnavailable, decode_message
+    from dynamem.protocol import (
+        DEFAULT_LIMITS,
+        DynamemError,
+        Health,
+        Meta,
+        TransportUnavailable,
+        decode_message,
+    )
 
     from .transport import ZenohTransport
 
@@ -55,6 +62,13 @@ def run_info(args: argparse.Namespace) -> int:
                       f"{spec.memory or '-'} {json.dumps(dict(meta.memory)) if meta.memory else ''}\n"
                       f"  observation {', '.join(spec.observation) or '(anything)'}\n"
                       f"  batching {json.dumps(dict(meta.batching))}")
+                try:  # replicas: what a client's pick compares
+                    h = decode_message(transport.request(keys, "health", b"", args.timeout), Health,
+                                       DEFAULT_LIMITS)
+                    print(f"  health {h.status}  episodes {h.episodes}  queue {h.queue_depth}  "
+                          f"served {h.served}  up {h.uptime_s:.0f} s")
+                except DynamemError as exc:
+                    print(f"  health: no reply ({exc})")
     finally:
         transport.close()
     return 0

@@ -30,6 +30,8 @@ class EmbeddedServer:
         for k, v in spec.args.items():
             extra += ["--arg", f"{k}={v}"]
         extra += list(spec.flags)
+        if "--drain-timeout" not in extra:  # it lives as long as the run: when that is gone (the kernel's
+            extra += ["--drain-timeout", "0"]  # SIGTERM), no episode is left worth finishing
         self._sp = ServerProcess(spec.backbone, *extra, port=port, namespace=namespace, name=spec.policy,
                                  env={"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")},
                                  log_path=self.log_path, preexec_fn=die_with_parent)
