@@ -53,6 +53,7 @@ from dynamem.protocol import (
     Overloaded,
     PolicySpec,
     RemoteError,
+    RequestTimeout,
     ResetReply,
     ResetRequest,
     ServerGone,
@@ -74,6 +75,7 @@ if TYPE_CHECKING:
 __all__ = ["ClientConfig", "PolicyClient", "discover_servers"]
 
 log = logging.getLogger("dynamem.client")
+SUSPECT_S = 15.0  # a replica whose health timed out is picked only if no other is there, for this long
 _M = TypeVar("_M")
 
 
@@ -84,7 +86,7 @@ class ClientConfig:
     ``request_options``: sent with every act (e.g. ``{"zero_memory": True}`` for the zeroed arm).
     ``pick_seed``: seed of the tie-break between equally loaded replicas (None: random).
     ``health_timeout_s``: how long a replica's ``health`` may take when a ``begin`` compares replicas (one that
-    does not answer in time is picked only if no other is there)."""
+    does not answer in time is picked only if no other is there, for the next ``SUSPECT_S`` seconds)."""
 
     policy: str
     namespace: str = "default"
@@ -148,6 +150,7 @@ class PolicyClient(BasePolicy):
                                   else uuid.uuid4().int)
         self._metas: dict[str, Meta] = {}   # by server token: a replica's meta is read once
         self._avoid: set[str] = set()       # server ids the next pick avoids if it can (switch_server)
+        self._suspect: dict[str, float] = {}  # server id -> until when: its health did not answer in time
         self.episode_server_id: str | None = None
         """The server the current (or last) episode began on; kept after it is gone (for failure reports)."""
 
@@ -184,6 +187,9 @@ class PolicyClient(BasePolicy):
                                self.config.limits)
         except (TransportError, RemoteError) as exc:
             log.debug("health of %s failed: %s", keys.server_id, exc)
+            # a replica that does not answer (frozen, or cut off until Zenoh's lease expires) would cost every
+            # begin its health timeout: leave it out of the picks for a while
+            self._suspect[keys.server_id] = time.monotonic() + SUSPECT_S
             return (math.inf, math.inf)
         if h.status != "ok":
             return (math.inf, math.inf)
@@ -192,8 +198,10 @@ class PolicyClient(BasePolicy):
     def _pick(self, servers: list[ServerKeys], avoid: set[str], refused: AbstractSet[str] = frozenset()) -> ServerKeys:
         """The replica for the next episode: the shortest health queue, then the fewest live episodes, then the
         seeded tie-break; never one in ``refused``, one in ``avoid`` only if no other is there."""
+        now = time.monotonic()
         left = [k for k in servers if k.server_id not in refused] or servers
         pool = [k for k in left if k.server_id not in avoid] or left
+        pool = [k for k in pool if self._suspect.get(k.server_id, 0.0) <= now] or pool
         if len(pool) == 1:
             return pool[0]
         ranked = sorted((self._load(k), self._rng.random(), k.token, k) for k in pool)
@@ -220,8 +228,7 @@ class PolicyClient(BasePolicy):
     def connect(self, timeout_s: float | None = None) -> Meta:
         """Wait for a server of the policy that takes new episodes, pick one (the least loaded replica), read
         and check its meta. Returns the meta."""
-        avoid, self._avoid = self._avoid, set()
-        return self._use(self._pick(self._discover(timeout_s), avoid))
+        return self._use(self._pick(self._discover(timeout_s), self._avoid))  # the next begin clears avoid
 
     def switch_server(self) -> None:
         """Make the next ``begin`` pick a replica other than the current one if another is there (e.g. to retry
@@ -272,6 +279,9 @@ class PolicyClient(BasePolicy):
         except ServerGone:
             self._metas.pop(keys.token, None)
             self._keys, self._meta = None, None
+            raise
+        except RequestTimeout:
+            self._suspect[keys.server_id] = time.monotonic() + SUSPECT_S  # see _load
             raise
         msg: _M = decode_message(raw, cls, self.config.limits)
         return msg

@@ -195,14 +195,17 @@ class ZenohTransport:
             self._poll()
             if self._known(keys) is False:
                 return True
-            try:  # either token: a draining server lists only its live one
-                listed = any(r.ok is not None for r in self.session.liveliness().get(f"{keys.token}/**",
-                                                                                      timeout=1.0))
-            except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
-                return False
-            if not listed:
-                self._alive[keys.token] = self._alive[keys.live_token] = False
-                return True
+            if not {keys.token, keys.live_token} & self._watched:  # not watched: ask the network (either token: a draining server lists its live one)
+                # (a watched server is not asked: Zenoh 1.10's liveliness get sometimes yields nothing on a
+                # session holding a matching liveliness subscriber, which would make a hung server "gone")
+                try:
+                    listed = any(r.ok is not None for r in self.session.liveliness().get(f"{keys.token}/**",
+                                                                                          timeout=1.0))
+                except Exception:  # noqa: BLE001 - cannot tell: not known to be gone
+                    return False
+                if not listed:
+                    self._alive[keys.token] = self._alive[keys.live_token] = False
+                    return True
             if time.monotonic() >= deadline:
                 return False
             tick.wait(0.05)

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -280,6 +281,46 @@ def test_kill_9_a_replica_under_load(server_factory, router):
     print(f"\nkill -9 under load: {len(failures)} episode(s) retried; ServerGone "
           f"{1e3 * min(latency):.0f}-{1e3 * max(latency):.0f} ms after the kill")
     for lp in (*reference, *loops):
+        lp.c.close()
+
+
+def test_a_frozen_replica_times_out_and_its_episode_moves_to_the_other(server_factory, router):
+    """SIGSTOP a replica mid-episode (a hung process: its links stay open, nothing answers): the act ends with
+    ``RequestTimeout`` after the client's timeout (not a hang), the episode is run again on the other replica
+    with the same results, and the next episodes skip the frozen one without waiting for its health."""
+    a, b = replicas(server_factory, router, 2, "--max-batch", "1")
+    ns = a.namespace
+    ref = EpisodeLoop(client(router, ns, pick_seed=1), range(4), steps=6)
+    run_loops([ref])
+    done = [0]
+
+    def tick() -> None:
+        done[0] += 1
+
+    loop = EpisodeLoop(client(router, ns, pick_seed=1, timeout_s=2.0), range(4), steps=6, sleep_ms=20.0,
+                       progress=tick)
+    frozen: dict[str, object] = {}
+
+    def freeze() -> None:
+        until(lambda: done[0] >= 2, "the first episode under way")
+        victim = a if loop.c.episode_server_id == a.server_id else b
+        frozen["sp"], frozen["at"] = victim, time.monotonic()
+        victim.send_signal(signal.SIGSTOP)
+
+    try:
+        t0 = time.monotonic()
+        run_loops([loop], during=freeze)
+        took = time.monotonic() - t0
+    finally:
+        if "sp" in frozen:
+            frozen["sp"].send_signal(signal.SIGCONT)
+    victim = frozen["sp"]
+    assert same_results(loop.results, ref.results)
+    assert [(f[0], f[1], f[3]) for f in loop.failures] == [(0, "RequestTimeout", victim.server_id)], loop.failures
+    assert 1.9 < loop.failures[0][2] - frozen["at"] < 6.0, "failed after the 2 s timeout (+ the gone check)"
+    assert set(loop.servers.values()) == {a.server_id, b.server_id} - {victim.server_id}
+    assert took < 15.0, f"later begins do not wait for the frozen replica's health: {took:.1f} s"
+    for lp in (ref, loop):
         lp.c.close()
 
 
