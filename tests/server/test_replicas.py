@@ -320,6 +320,8 @@ def test_a_frozen_replica_times_out_and_its_episode_moves_to_the_other(server_fa
     assert 1.9 < loop.failures[0][2] - frozen["at"] < 6.0, "failed after the 2 s timeout (+ the gone check)"
     assert set(loop.servers.values()) == {a.server_id, b.server_id} - {victim.server_id}
     assert took < 15.0, f"later begins do not wait for the frozen replica's health: {took:.1f} s"
+    print(f"\nSIGSTOP: RequestTimeout {loop.failures[0][2] - frozen['at']:.2f} s after the freeze (timeout 2 s); "
+          f"4 episodes in {took:.1f} s")
     for lp in (ref, loop):
         lp.c.close()
 
