@@ -24,7 +24,15 @@ import numpy as np
 import pytest
 from dynamem.client import PolicyClient
 from dynamem.client.launch import RouterProcess
-from dynamem.protocol import EpisodeLost, NoServerFound, Overloaded, RequestTimeout, ServerGone
+from dynamem.protocol import (
+    EpisodeLost,
+    NoServerFound,
+    Overloaded,
+    RequestTimeout,
+    ResetRequest,
+    ServerGone,
+    packb,
+)
 from dynamem.protocol.transport import ZenohOptions
 
 INFRA = (ServerGone, RequestTimeout, EpisodeLost, NoServerFound, Overloaded)
@@ -378,3 +386,29 @@ def test_server_process_kinds_of_stop(server_factory):
     assert sp.stop() == 0
     assert time.monotonic() - t0 < 10.0 and "draining" not in sp.output()
     c.close()
+
+
+def test_drain_in_process_serves_live_episodes_and_hides_the_server(inproc_factory):
+    """The same drain without Zenoh (PolicyServer.drain + InProcessTransport): discovery stops listing the
+    server, a begin that still reaches it is refused with ``overloaded``, the live episode is served to its end,
+    then drain returns."""
+    server, transport = inproc_factory()
+    c = PolicyClient("builtin", namespace="inproc", transport=transport)
+    c.begin()
+    c.act(obs_for(0, 0))
+    left: list[int] = []
+    t = threading.Thread(target=lambda: left.append(server.drain(timeout_s=30)), daemon=True)
+    t.start()
+    until(lambda: not server.advertised, "the drain to start")
+    assert transport.discover("inproc", "builtin", 0.1) == [] and server.accepting
+    other = PolicyClient("builtin", namespace="inproc", transport=transport, server_id=server.keys.server_id,
+                         discover_timeout_s=0.2)
+    with pytest.raises(NoServerFound):
+        other.begin()
+    with pytest.raises(Overloaded, match="draining"):  # a begin that still reaches it (raced the withdrawal)
+        transport.request(server.keys, "reset", packb(ResetRequest("late", "begin").to_wire()), 5.0)
+    assert c.act(obs_for(0, 1)).actions.shape == (10, 7) and c.health().status == "draining"
+    assert t.is_alive()
+    assert c.end()["steps"] == 2
+    t.join(10)
+    assert left == [0]
