@@ -240,5 +240,7 @@ def test_two_replicas_and_a_client_on_veth_links_through_a_router_then_a_link_is
     assert took < TIMEOUT_S + 2.0, f"the cut episode failed {took:.1f} s after the cut: that is a hang"
     assert run["digests"] == ref["digests"], "every episode, with the actions of the run before the cut"
     assert servers["ids"] == ["s1", "s2"], f"the cut replica reconnects once its link is back: {servers}"
+    router_log = (tmp_path / "router.log").read_text()
+    assert router_log.count("non-loopback endpoint") == 3, router_log  # each link address is logged as exposed
     print(f"\nnetns link cut: {failure['error']} {took:.2f} s after the cut (lease 2 s, client timeout "
           f"{TIMEOUT_S:g} s); the cut replica discovered again {servers['after_s']} s after the link came back")
