@@ -187,6 +187,11 @@ class EvalConfig:
     timeout: float = _PLAN_TIMEOUT
     progress: str | None = None
     max_episodes: int | None = None
+    # --ray [ADDRESS|auto|local]: the work items as Ray tasks (sim_eval/ray_eval.py); None: local processes
+    ray: str | None = None
+    ray_cpus: int | None = None
+    ray_connect: tuple[str, ...] = ()
+    ray_retries: int = 3
 
     def __post_init__(self):
         if self.shards < 1:
@@ -202,6 +207,15 @@ class EvalConfig:
         if self.shard is not None and self.serve:
             raise ValueError("--shard runs one share against running servers; start them with `dynamem serve` "
                              "(--serve is for the whole run: use --shards N)")
+        if self.ray is not None and self.shards != 1:
+            raise ValueError("--ray runs each work item as a Ray task (the cluster's CPUs set the parallelism); "
+                             "--shards N is for local worker processes: give one of them")
+        if self.ray is None and (self.ray_cpus is not None or self.ray_connect):
+            raise ValueError("--ray-cpus and --ray-connect go with --ray")
+        if self.ray_retries < 0:
+            raise ValueError(f"ray_retries must be >= 0, got {self.ray_retries}")
+        if self.ray_cpus is not None and self.ray_cpus < 1:
+            raise ValueError(f"ray_cpus must be >= 1, got {self.ray_cpus}")
         RolloutConfig(image_size=self.image_size, cameras=self.cameras, replan=self.replan, video=self.video)
 
     def rollout(self) -> RolloutConfig:
@@ -214,7 +228,8 @@ class EvalConfig:
 _EVAL_KEYS = {k: k for k in ("policy", "tasks", "episodes_per_task", "seeds", "shards", "shard", "output",
                              "resume", "arms", "serve", "serve_arg", "serve_flags", "connect", "namespace",
                              "image_size", "cameras", "replan", "horizon", "task_option", "video", "timeout",
-                             "report", "progress", "max_episodes")}
+                             "report", "progress", "max_episodes", "ray", "ray_cpus", "ray_connect",
+                             "ray_retries")}
 _EVAL_TABLES = ("horizons", "task_options")
 _SERVE_KEYS = ("backbone", "name", "args", "flags")
 
@@ -247,13 +262,15 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
     per.update({k: int(v) for k, v in (table.get("horizons") or {}).items()})
     values = {k: raw[k] for k in ("policy", "episodes_per_task", "seeds", "shards", "shard", "output", "resume",
                                   "report", "namespace", "image_size", "replan", "video", "timeout", "progress",
-                                  "max_episodes") if raw.get(k) is not None}
+                                  "max_episodes", "ray", "ray_cpus", "ray_retries") if raw.get(k) is not None}
     if isinstance(values.get("seeds"), list):
         values["seeds"] = tuple(values["seeds"])
     if "cameras" in raw:
         values["cameras"] = _words(raw["cameras"], "cameras")
     if raw.get("connect"):
         values["connect"] = _words(raw["connect"], "connect")
+    if raw.get("ray_connect"):
+        values["ray_connect"] = _words(raw["ray_connect"], "ray_connect")
     try:
         return EvalConfig(tasks=_tasks(raw.get("tasks")), arms=_words(raw.get("arms"), "arms"), horizon=horizon,
                           horizons=per, task_options=_task_options(table.get("task_options"),
@@ -297,6 +314,8 @@ def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
     from .summary import format_summary, summarize
 
     i, n = parse_shard(cfg.shard)
+    if cfg.ray is not None:
+        return _run_ray(cfg, plan, out, shard=(i, n))
     write_or_check_plan(out, plan, cfg.resume, shard=(i, n))
     try:
         errors = run_shard(plan, out, i, n, progress=cfg.progress or "bar", max_episodes=cfg.max_episodes)
@@ -305,6 +324,15 @@ def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
         return 3
     print(format_summary(summarize([r for _, r in read_run(out)])))
     return 1 if errors else 0
+
+
+def _run_ray(cfg: EvalConfig, plan: EvalPlan, out: Path, shard: tuple[int, int] | None = None) -> int:
+    """``--ray``: the run (or share ``shard``) as Ray tasks; the driver writes results and videos."""
+    from .ray_eval import run_ray_eval
+
+    return run_ray_eval(plan, out, address=cfg.ray, serve=cfg.serve, resume=cfg.resume,
+                        progress=(cfg.progress or "bar") == "bar", shard=shard, num_cpus=cfg.ray_cpus,
+                        max_retries=cfg.ray_retries, ray_connect=cfg.ray_connect, max_episodes=cfg.max_episodes)
 
 
 def run_eval_cmd(args) -> int:
@@ -321,10 +349,13 @@ def run_eval_cmd(args) -> int:
     out = Path(cfg.output)
     if cfg.shard:
         return _run_one_shard(cfg, plan, out)
-    from .evaluate import run_eval
+    if cfg.ray is not None:
+        rc = _run_ray(cfg, plan, out)
+    else:
+        from .evaluate import run_eval
 
-    rc = run_eval(plan, out, cfg.shards, serve=cfg.serve, resume=cfg.resume,
-                  progress=(cfg.progress or "bar") == "bar")
+        rc = run_eval(plan, out, cfg.shards, serve=cfg.serve, resume=cfg.resume,
+                      progress=(cfg.progress or "bar") == "bar")
     if cfg.report:
         from .report import write_report
 
@@ -370,6 +401,17 @@ def add_eval_parser(sub) -> None:
                    f"task's first {PAIRED_SEEDS} seeds, the ones report.html shows side by side)")
     p.add_argument("--timeout", type=float, help=f"per-request timeout in s (default {d.timeout:g})")
     p.add_argument("--report", action="store_true", default=None, help="write the report at the end")
+    p.add_argument("--ray", nargs="?", const="default", metavar="ADDRESS|auto|local",
+                   help="run each work item as a Ray task; the driver writes results and videos (no shared "
+                   "filesystem). ADDRESS: a cluster (host:6379, ray://host:10001); auto: the cluster started "
+                   "here with `ray start`; local: a new local instance; no value: ray.init()'s choice "
+                   "(RAY_ADDRESS, else a running cluster, else local). Needs the ray extra")
+    p.add_argument("--ray-cpus", type=int, metavar="N", help="CPUs of a --ray local instance (default: all)")
+    p.add_argument("--ray-connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint the Ray workers dial instead of --connect / the embedded servers' "
+                   "loopback ports, e.g. the head node's `dynamem router` (tcp/HEAD:7447) on a multi-node cluster")
+    p.add_argument("--ray-retries", type=int, metavar="N",
+                   help=f"retries of a work item whose Ray worker died (default {d.ray_retries})")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help=argparse.SUPPRESS)
     p.add_argument("--max-episodes", type=int, help=argparse.SUPPRESS)
