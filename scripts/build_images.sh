@@ -34,7 +34,7 @@ if ! podman image exists "$BASE"; then
     > /tmp/dynamem-debootstrap.log 2>&1 || { tail -20 /tmp/dynamem-debootstrap.log >&2; exit 1; }
   rm -rf "$ROOTFS"/var/cache/apt/archives/*.deb "$ROOTFS"/var/lib/apt/lists/*
   say "podman import -> $BASE ($(du -sh "$ROOTFS" | cut -f1))"
-  tar -C "$ROOTFS" -c . | podman import --change 'CMD ["/bin/bash"]' - "$BASE" >/dev/null
+  tar -C "$ROOTFS" -c . | podman import -q --change 'CMD ["/bin/bash"]' - "$BASE" >/dev/null
   rm -rf "$ROOTFS"
 else
   say "base $BASE exists (podman rmi $BASE to rebuild it)"

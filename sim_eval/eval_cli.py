@@ -192,6 +192,7 @@ class EvalConfig:
     ray_cpus: int | None = None
     ray_connect: tuple[str, ...] = ()
     ray_retries: int = 3
+    ray_serve: float | None = None  # --ray-serve [GPUS]: the --serve servers as Ray actors
 
     def __post_init__(self):
         if self.shards < 1:
@@ -212,6 +213,10 @@ class EvalConfig:
                              "--shards N is for local worker processes: give one of them")
         if self.ray is None and (self.ray_cpus is not None or self.ray_connect):
             raise ValueError("--ray-cpus and --ray-connect go with --ray")
+        if self.ray_serve is not None and (self.ray is None or not self.serve):
+            raise ValueError("--ray-serve starts the --serve servers as Ray actors: give --ray and --serve")
+        if self.ray_serve is not None and self.ray_serve < 0:
+            raise ValueError(f"ray_serve (GPUs per server) must be >= 0, got {self.ray_serve}")
         if self.ray_retries < 0:
             raise ValueError(f"ray_retries must be >= 0, got {self.ray_retries}")
         if self.ray_cpus is not None and self.ray_cpus < 1:
@@ -229,7 +234,7 @@ _EVAL_KEYS = {k: k for k in ("policy", "tasks", "episodes_per_task", "seeds", "s
                              "resume", "arms", "serve", "serve_arg", "serve_flags", "connect", "namespace",
                              "image_size", "cameras", "replan", "horizon", "task_option", "video", "timeout",
                              "report", "progress", "max_episodes", "ray", "ray_cpus", "ray_connect",
-                             "ray_retries")}
+                             "ray_retries", "ray_serve")}
 _EVAL_TABLES = ("horizons", "task_options")
 _SERVE_KEYS = ("backbone", "name", "args", "flags")
 
@@ -262,7 +267,8 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
     per.update({k: int(v) for k, v in (table.get("horizons") or {}).items()})
     values = {k: raw[k] for k in ("policy", "episodes_per_task", "seeds", "shards", "shard", "output", "resume",
                                   "report", "namespace", "image_size", "replan", "video", "timeout", "progress",
-                                  "max_episodes", "ray", "ray_cpus", "ray_retries") if raw.get(k) is not None}
+                                  "max_episodes", "ray", "ray_cpus", "ray_retries", "ray_serve")
+              if raw.get(k) is not None}
     if isinstance(values.get("seeds"), list):
         values["seeds"] = tuple(values["seeds"])
     if "cameras" in raw:
@@ -332,7 +338,8 @@ def _run_ray(cfg: EvalConfig, plan: EvalPlan, out: Path, shard: tuple[int, int] 
 
     return run_ray_eval(plan, out, address=cfg.ray, serve=cfg.serve, resume=cfg.resume,
                         progress=(cfg.progress or "bar") == "bar", shard=shard, num_cpus=cfg.ray_cpus,
-                        max_retries=cfg.ray_retries, ray_connect=cfg.ray_connect, max_episodes=cfg.max_episodes)
+                        max_retries=cfg.ray_retries, ray_connect=cfg.ray_connect, max_episodes=cfg.max_episodes,
+                        serve_gpus=cfg.ray_serve)
 
 
 def run_eval_cmd(args) -> int:
@@ -412,6 +419,10 @@ def add_eval_parser(sub) -> None:
                    "loopback ports, e.g. the head node's `dynamem router` (tcp/HEAD:7447) on a multi-node cluster")
     p.add_argument("--ray-retries", type=int, metavar="N",
                    help=f"retries of a work item whose Ray worker died (default {d.ray_retries})")
+    p.add_argument("--ray-serve", nargs="?", type=float, const=0.0, metavar="GPUS",
+                   help="with --ray and --serve: start the servers as Ray actors (GPUS GPUs each, default 0) on "
+                   "the node Ray picks, instead of on the driver; on several nodes give --ray-connect ROUTER too "
+                   "(the servers join it)")
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help=argparse.SUPPRESS)
     p.add_argument("--max-episodes", type=int, help=argparse.SUPPRESS)

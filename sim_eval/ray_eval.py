@@ -131,6 +131,40 @@ def run_item(plan_json: str, task: str, seed: int, arm_name: str, record_frames:
     return {"record": rec, "video": _encode_video(frames) if frames else None}
 
 
+class ServerActor:
+    """``--ray-serve [GPUS]``: one ``[[serve]]`` server as a Ray actor (``num_gpus`` GPUS): ``dynamem serve`` in a
+    child of the actor's process on the node Ray places it (stopped by the kernel if the actor dies), listening on
+    that node's loopback and, with ``--ray-connect``, joined to the router so workers on other nodes reach it."""
+
+    def __init__(self, spec: dict, namespace: str, connect: Sequence[str] = ()):
+        from dynamem.client.launch import ServerProcess
+
+        from .supervise import die_with_parent
+
+        extra: list[str] = []
+        for k, v in spec["args"].items():
+            extra += ["--arg", f"{k}={v}"]
+        extra += list(spec["flags"])
+        for ep in connect:
+            extra += ["--connect", ep]
+        self.log = Path(tempfile.mkdtemp(prefix="dynamem-ray-serve-")) / "server.log"
+        self.sp = ServerProcess(spec["backbone"], *extra, namespace=namespace, name=spec["name"],
+                                env={"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}, log_path=self.log,
+                                preexec_fn=die_with_parent)
+        self.sp.start(wait=False)
+
+    def ready(self, timeout_s: float = 60.0) -> dict:
+        """``{"endpoint", "host", "pid"}`` once the server answers its meta, else ``{"error", "log"}``."""
+        try:
+            self.sp.wait_ready(timeout_s)
+        except (RuntimeError, TimeoutError) as exc:
+            return {"error": f"{type(exc).__name__}: {str(exc)[:300]}", "log": self.sp.output()[-3000:]}
+        return {"endpoint": self.sp.endpoint, "host": os.uname().nodename, "pid": self.sp.proc.pid}
+
+    def stop(self) -> int | None:
+        return self.sp.stop(timeout_s=20.0)
+
+
 # ------------------------------------------------------------------------------------------------ driver side
 def _ray():
     try:
@@ -164,6 +198,37 @@ def _worker_plan(plan: EvalPlan, ray_connect: Sequence[str]) -> EvalPlan:
         return plan
     return EvalPlan(plan.tasks, plan.seeds, plan.arms, plan.rollout, plan.namespace, {"*": tuple(ray_connect)},
                     plan.timeout_s)
+
+
+def _start_actors(ray, plan: EvalPlan, serve: Sequence[ServeSpec], num_gpus: float, ray_connect: Sequence[str],
+                  actors: list) -> EvalPlan:
+    """Start one :class:`ServerActor` per spec (appended to ``actors`` as they start), wait until each answers,
+    and return the plan with their endpoints (the router's, with ``--ray-connect``)."""
+    cls = ray.remote(ServerActor)
+    for spec in serve:
+        actors.append(cls.options(num_gpus=num_gpus, num_cpus=0, max_restarts=0).remote(
+            spec.to_json(), plan.namespace, tuple(ray_connect)))
+    connect = dict(plan.connect)
+    for spec, info in zip(serve, ray.get([a.ready.remote() for a in actors]), strict=True):
+        if "error" in info:
+            raise SystemExit(f"ray server {spec.policy!r} did not start ({info['error']}); its output:\n"
+                             f"{info['log']}")
+        print(f"ray server {spec.policy!r} ({spec.backbone}) on {info['endpoint']} (node {info['host']}, "
+              f"pid {info['pid']}, {num_gpus:g} GPU)", flush=True)
+        connect[spec.policy] = (info["endpoint"],)
+    missing = sorted({a.policy for a in plan.arms} - {s.policy for s in serve})
+    if missing and "*" not in plan.connect:
+        raise SystemExit(f"arms use policies {missing} that no --serve starts and no --connect reaches")
+    return EvalPlan(plan.tasks, plan.seeds, plan.arms, plan.rollout, plan.namespace, connect, plan.timeout_s)
+
+
+def _stop_actors(ray, actors: list) -> None:
+    for a in actors:
+        try:
+            ray.get(a.stop.remote(), timeout=30)
+        except Exception as exc:  # noqa: BLE001 - killed below either way
+            log.debug("stopping a server actor failed: %s", exc)
+        ray.kill(a)
 
 
 class _Videos:
@@ -291,9 +356,12 @@ class _Driver:
 def run_ray_eval(plan: EvalPlan, run_dir: str | Path, *, address: str = RAY_DEFAULT, serve: Sequence[ServeSpec] = (),
                  resume: bool = False, progress: bool = True, shard: tuple[int, int] | None = None,
                  num_cpus: int | None = None, max_retries: int = 3, ray_connect: Sequence[str] = (),
-                 max_episodes: int | None = None) -> int:
+                 max_episodes: int | None = None, serve_gpus: float | None = None) -> int:
     """The run (or its share ``shard``) on Ray: embedded servers, the tasks, the summary. Exit code as
-    :func:`~dynamem.sim_eval.evaluate.run_eval` (0: every item of the share recorded)."""
+    :func:`~dynamem.sim_eval.evaluate.run_eval` (0: every item of the share recorded).
+
+    ``serve_gpus``: start the ``serve`` servers as Ray actors with that many GPUs each (:class:`ServerActor`)
+    instead of as the driver's subprocesses."""
     from .embedded import EmbeddedServer
     from .evaluate import _sigterm_raises, start_embedded
     from .summary import format_summary, summarize
@@ -302,13 +370,17 @@ def run_ray_eval(plan: EvalPlan, run_dir: str | Path, *, address: str = RAY_DEFA
     run_dir = Path(run_dir)
     i, n = shard or (0, 1)
     servers: list[EmbeddedServer] = []
+    actors: list = []
     drv: _Driver | None = None
     started = False
     t0 = time.perf_counter()
     with _sigterm_raises():
         try:
-            if serve:
+            if serve and serve_gpus is None:
                 plan = start_embedded(plan, serve, run_dir, servers)
+            elif serve:
+                started = _init(ray, address, num_cpus)
+                plan = _start_actors(ray, plan, serve, serve_gpus, ray_connect, actors)
             plan = _worker_plan(plan, ray_connect)
             write_or_check_plan(run_dir, plan, resume, shard=shard)
             mine = shard_items(work_items(plan), i, n)
@@ -319,13 +391,15 @@ def run_ray_eval(plan: EvalPlan, run_dir: str | Path, *, address: str = RAY_DEFA
             print(f"ray: {len(mine)} items in share {i}/{n}, {len(mine) - len(todo)} already recorded, "
                   f"{len(todo)} to run", flush=True)
             if todo:
-                started = _init(ray, address, num_cpus)
+                started = _init(ray, address, num_cpus) or started
                 cpus = int(ray.cluster_resources().get("CPU", 1))
                 drv = _Driver(ray, plan, run_dir, (i, n), max_retries, progress, embedded=shard is None)
                 drv.run(todo, window=max(2, 2 * cpus))
         finally:
             if drv is not None:
                 drv.close()
+            if actors:
+                _stop_actors(ray, actors)
             if started:
                 ray.shutdown()
             for s in servers:

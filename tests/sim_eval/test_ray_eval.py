@@ -1,11 +1,12 @@
 """`dynamem eval --ray`: work items as Ray tasks on a real local Ray instance (``--ray local --ray-cpus 2``), real
 embedded `dynamem serve scripted` servers over Zenoh on 127.0.0.1, real robosuite (64 px, one camera, 30 steps).
 
-- the same plan gives the same results as the local-process run (``--shards 2``): every deterministic field of
-  every record, and the same videos (written by the driver from the bytes the workers return); ``--resume``
-  then has nothing to do;
+- the same plan gives the same results as the local-process run (``--shards 2``, the server embedded in the
+  driver) with the server as a Ray actor (``--ray-serve``): every deterministic field of every record, and the
+  same videos (written by the driver from the bytes the workers return); ``--resume`` then has nothing to do;
 - a Ray worker that is SIGKILLed mid-episode (by itself, on the first attempt of one item: ``DYNAMEM_RAY_FAULT``)
-  is retried by Ray: every item is recorded exactly once, the killed one by another process;
+  is retried by Ray: every item is recorded exactly once, the killed one by another process (the server embedded
+  in the driver, reached by the workers on loopback);
 - the fast checks: the flags' rules, the fault hook's once-only marker, ``--ray-connect``.
 """
 
@@ -66,8 +67,8 @@ def test_ray_run_equals_the_local_process_run(tmp_path):
     _ray_or_skip()
     local, ray = tmp_path / "local", tmp_path / "ray"
     _eval("--shards", "2", "--video", "all", run=local)
-    res = _eval("--ray", "local", "--ray-cpus", "2", "--video", "all", run=ray)
-    assert "3 to run" in res.stdout
+    res = _eval("--ray", "local", "--ray-cpus", "2", "--ray-serve", "--video", "all", run=ray)
+    assert "3 to run" in res.stdout and "ray server 'scripted' (scripted) on tcp/127.0.0.1:" in res.stdout
     a, b = _records(local), _records(ray)
     assert len(a) == len(b) == 3
     assert _by_key(a) == _by_key(b)
@@ -115,6 +116,8 @@ def test_fault_hook_fires_once_and_only_for_its_item(tmp_path, monkeypatch):
 def test_ray_flags(tmp_path):
     with pytest.raises(ValueError, match="--shards N is for local worker processes"):
         EvalConfig(tasks=("PickPlace",), policy="p", ray="local", shards=2)
+    with pytest.raises(ValueError, match="give --ray and --serve"):
+        EvalConfig(tasks=("PickPlace",), policy="p", ray="local", ray_serve=1.0)
     with pytest.raises(ValueError, match="go with --ray"):
         EvalConfig(tasks=("PickPlace",), policy="p", ray_connect=("tcp/10.0.0.1:7447",))
     cfg = EvalConfig(tasks=("PickPlace",), policy="p", seeds="0-3", ray="auto", connect=("tcp/127.0.0.1:7000",),
@@ -135,5 +138,6 @@ def test_ray_flags(tmp_path):
     add_eval_parser(ap.add_subparsers())
     got = eval_config(ap.parse_args(["eval", "--config", str(conf)]))
     assert (got.ray, got.ray_cpus, got.ray_retries) == ("local", 2, 1)
-    bare = eval_config(ap.parse_args(["eval", "--config", str(conf), "--ray"]))
+    bare = eval_config(ap.parse_args(["eval", "--config", str(conf), "--ray", "--serve", "scripted", "--ray-serve"]))
     assert bare.ray == "default"  # --ray without a value: ray.init()'s own choice
+    assert bare.ray_serve == 0.0 and bare.serve[0].backbone == "scripted"
