@@ -3,7 +3,7 @@
 # Debian's packages, and run the image's smoke stage (its RUN steps run dynamem inside the build).
 #
 #   bash scripts/build_images.sh            # base (debootstrap, cached) + runtime image + smoke stage
-#   EXTRAS=sim bash scripts/build_images.sh # extras installed in the image (default: sim; torch needs the
+#   EXTRAS=sim bash scripts/build_images.sh # extras installed in the image (default: sim,ray; torch needs the
 #                                           # CPU wheel index, not reachable from every machine)
 #
 # Not part of the test suite (minutes, and it needs root for debootstrap). Where no registry is reachable,
@@ -13,7 +13,7 @@
 # (sandboxes that refuse it still build). Images: localhost/dynamem:latest (runtime), localhost/dynamem:smoke.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS=${EXTRAS:-sim}
+EXTRAS=${EXTRAS:-sim,ray}
 MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
 ROOTFS=${ROOTFS:-/var/tmp/dynamem-rootfs}
 BASE=localhost/dynamem-base:bookworm
@@ -49,7 +49,7 @@ if [ -f "$CA" ]; then common+=(-v "$CA:/run/dynamem-ca.crt:ro" --build-arg EXTRA
 say "podman build --target runtime (EXTRAS=$EXTRAS)"
 $NICE podman build "${common[@]}" --target runtime -t localhost/dynamem:latest . > /tmp/dynamem-build-runtime.log 2>&1 \
   || { tail -30 /tmp/dynamem-build-runtime.log >&2; exit 1; }
-say "podman build --target smoke (dynamem --help, import, serve builtin + client round trip)"
+say "podman build --target smoke (dynamem --help, import, serve builtin + client round trip, eval, eval --ray)"
 $NICE podman build "${common[@]}" --target smoke -t localhost/dynamem:smoke . > /tmp/dynamem-build-smoke.log 2>&1 \
   || { tail -30 /tmp/dynamem-build-smoke.log >&2; exit 1; }
 grep '^smoke:' /tmp/dynamem-build-smoke.log

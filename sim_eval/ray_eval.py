@@ -70,6 +70,12 @@ class _Worker:
         self.privileged = {name: wants_privileged(c.spec) for name, c in self.clients.items()}
         self.runner = EpisodeRunner(plan.rollout)
 
+    def close(self) -> None:
+        from .shard import _close
+
+        self.runner.close()
+        _close(self.clients, self.sessions)
+
 
 def _fault_step(task: str, seed: int, arm: str) -> int | None:
     """The env step at which this item's first attempt kills its worker (FAULT_ENV), or None."""
@@ -102,6 +108,8 @@ def run_item(plan_json: str, task: str, seed: int, arm_name: str, record_frames:
 
     w = _WORKERS.get(plan_json)
     if w is None:
+        while _WORKERS:  # a long-lived cluster's worker moving on to another run keeps only the new one's state
+            _WORKERS.popitem()[1].close()
         try:
             w = _WORKERS[plan_json] = _Worker(EvalPlan.from_json(json.loads(plan_json)))
         except ServerUnreachable as exc:
