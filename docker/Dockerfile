@@ -16,7 +16,7 @@
 #                    serving core only)
 #   TORCH_INDEX_URL  where the torch wheel comes from when EXTRAS has torch (default: the CPU wheels; for a GPU
 #                    server base the image on an nvidia/cuda runtime image and use a CUDA wheel index)
-#   APT_PACKAGES     system libraries (EGL/Mesa for headless MuJoCo rendering)
+#   APT_PACKAGES     system libraries (EGL/Mesa for headless MuJoCo rendering, what robosuite's wheels link)
 #   BUILD_PACKAGES   what the pip step needs to compile source-only dependencies (removed after it)
 #   EXTRA_CA_CERT    a CA bundle for pip inside the build, for networks behind a TLS-inspecting proxy (mount it
 #                    for the build only: podman/buildah build -v /etc/ssl/certs/ca-certificates.crt:/run/ca.crt:ro
@@ -25,7 +25,8 @@ ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE} AS runtime
 ARG EXTRAS=sim,torch
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
-ARG APT_PACKAGES="libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglvnd0"
+# libglib2.0-0: opencv (robosuite's) needs libgthread-2.0 to import; libgomp1: numba's OpenMP pool
+ARG APT_PACKAGES="libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglvnd0 libglib2.0-0 libgomp1"
 ARG EXTRA_CA_CERT=
 ARG BUILD_PACKAGES="gcc libc6-dev linux-libc-dev"
 
@@ -72,4 +73,4 @@ RUN dynamem --help > /dev/null && dynamem serve --help > /dev/null && dynamem ev
     && echo "smoke: dynamem --help ok"
 RUN python -c "import dynamem.client, dynamem.protocol, dynamem.server; print('smoke: import dynamem.client ok')" \
     && cd / && python -c "import dynamem.client"
-RUN python /opt/dynamem/smoke.py
+RUN python /opt/dynamem/smoke.py && rm -rf /tmp/ray
