@@ -32,8 +32,9 @@ DETERMINISTIC = ("arm", "policy", "task", "seed", "instruction", "stage_names", 
                  "steps", "horizon", "queries", "options", "memory")
 
 
-def _eval(*args: str, run: Path, env: dict | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
-    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", *PLAN, "--namespace", f"r{os.getpid()}",
+def _eval(*args: str, run: Path, env: dict | None = None, timeout: int = 300,
+          plan: list[str] = PLAN) -> subprocess.CompletedProcess:
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", *plan, "--namespace", f"r{os.getpid()}",
                           *args, "-o", str(run)], capture_output=True, text=True, env=env or ENV, timeout=timeout,
                          check=False)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
@@ -55,6 +56,19 @@ def _frames(path: Path) -> int:
 
     with imageio.get_reader(path) as r:
         return sum(1 for _ in r)
+
+
+def _procs_mentioning(text: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
+            except OSError:
+                continue
+            if text in cmd:
+                out.append(int(d.name))
+    return out
 
 
 def _ray_or_skip():
@@ -141,3 +155,39 @@ def test_ray_flags(tmp_path):
     bare = eval_config(ap.parse_args(["eval", "--config", str(conf), "--ray", "--serve", "scripted", "--ray-serve"]))
     assert bare.ray == "default"  # --ray without a value: ray.init()'s own choice
     assert bare.ray_serve == 0.0 and bare.serve[0].backbone == "scripted"
+
+
+@pytest.mark.slow
+def test_kill9_of_the_ray_driver_then_resume_loses_and_redoes_nothing(tmp_path):
+    """The driver is the only writer: killed (-9) after its first recorded episode, a ``--resume`` (here with local
+    shards: the same plan and results) finishes the plan; nothing recorded before is rewritten or repeated. The
+    embedded server goes with the driver (the kernel stops it)."""
+    import time
+
+    _ray_or_skip()
+    run = tmp_path / "run"
+    results = run / "results" / "shard-0-of-1.jsonl"
+    plan = [a if a != SEEDS else "0-3" for a in PLAN]
+    proc = subprocess.Popen([sys.executable, "-m", "dynamem.cli", "eval", *plan, "--namespace", f"k{os.getpid()}",
+                             "--ray", "local", "--ray-cpus", "2", "--video", "none", "-o", str(run)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    try:
+        deadline = time.monotonic() + 180
+        while not (results.exists() and results.read_bytes().count(b"\n") >= 1):
+            assert proc.poll() is None and time.monotonic() < deadline, "no episode recorded in time"
+            time.sleep(0.2)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    ns = f"--namespace k{os.getpid()}"
+    deadline = time.monotonic() + 15
+    while _procs_mentioning(ns) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _procs_mentioning(ns), "the embedded server outlived its driver"
+    before = results.read_bytes()
+    done = [(r["task"], r["seed"]) for r in _records(run)]
+    assert 1 <= len(done) < 4
+    _eval("--shards", "2", "--video", "none", "--resume", run=run, plan=plan)
+    assert results.read_bytes().startswith(before)
+    keys = sorted((r["task"], r["seed"]) for r in _records(run))
+    assert keys == [("PickPlace", s) for s in range(4)]  # nothing lost, nothing doubled
