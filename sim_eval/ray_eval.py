@@ -114,9 +114,14 @@ def run_item(plan_json: str, task: str, seed: int, arm_name: str, record_frames:
             w = _WORKERS[plan_json] = _Worker(EvalPlan.from_json(json.loads(plan_json)))
         except ServerUnreachable as exc:
             return {"unreachable": {"policy": exc.policy, "endpoints": list(exc.endpoints), "cause": exc.cause}}
+        except Exception as exc:  # noqa: BLE001 - one line to the driver, not a remote traceback
+            return {"error": f"{type(exc).__name__}: {exc}"[:500]}
     eid = f"{arm_name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
+    try:
+        env = w.runner.env(task)
+    except Exception as exc:  # noqa: BLE001 - e.g. robosuite missing on this node
+        return {"error": f"{type(exc).__name__}: {exc}"[:500]}
     kill_at = _fault_step(task, seed, arm_name)
-    env = w.runner.env(task)
     if kill_at is not None:
         real_step, count = env.step, [0]
 
@@ -321,6 +326,8 @@ class _Driver:
         try:
             out = self.ray.get(ref)
         except self.ray.exceptions.RayError as exc:  # the worker died more than max_retries times
+            # (a task's own exception is returned as data; should one escape, report its cause, not the trace)
+            exc = getattr(exc, "cause", None) or exc
             out = {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:500]}
         if "unreachable" in out:
             u = out["unreachable"]

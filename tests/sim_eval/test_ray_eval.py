@@ -191,3 +191,22 @@ def test_kill9_of_the_ray_driver_then_resume_loses_and_redoes_nothing(tmp_path):
     assert results.read_bytes().startswith(before)
     keys = sorted((r["task"], r["seed"]) for r in _records(run))
     assert keys == [("PickPlace", s) for s in range(4)]  # nothing lost, nothing doubled
+
+
+def test_no_server_ends_the_ray_run_with_the_one_line_fix(tmp_path):
+    """No server at --connect: the first Ray task says so, the driver prints the shard's one-line reason and fix
+    (no remote traceback) and exits 3 without recording anything (about 9 s: a real local Ray instance)."""
+    _ray_or_skip()
+    from dynamem.client.launch import free_port
+
+    port = free_port()
+    res = subprocess.run([sys.executable, "-m", "dynamem.cli", "eval", "--policy", "scripted", "--tasks", "PickPlace",
+                          "--seeds", "0-1", "--horizon", "10", "--image-size", "32", "--cameras", "agentview",
+                          "--video", "none", "--progress", "none", "--ray", "local", "--ray-cpus", "1", "--connect",
+                          f"tcp/127.0.0.1:{port}", "-o", str(tmp_path / "run")],
+                         capture_output=True, text=True, env=ENV, timeout=120, check=False)
+    assert res.returncode == 3, res.stdout[-2000:] + res.stderr[-2000:]
+    line = f"no server for policy 'scripted' at tcp/127.0.0.1:{port}"
+    assert line in res.stderr and "`dynamem serve scripted --listen" in res.stderr and "--serve scripted" in res.stderr
+    assert "Traceback" not in res.stderr + res.stdout
+    assert _records(tmp_path / "run") == []
