@@ -71,6 +71,24 @@ def _procs_mentioning(text: str) -> list[int]:
     return out
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (children, their children, ...)."""
+    parent: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = [], [pid]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        frontier += kids
+    return out
+
+
 def _ray_or_skip():
     pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
     pytest.importorskip("ray", reason="needs the ray extra: pip install 'dynamem[ray]'")
@@ -176,6 +194,7 @@ def test_kill9_of_the_ray_driver_then_resume_loses_and_redoes_nothing(tmp_path):
         while not (results.exists() and results.read_bytes().count(b"\n") >= 1):
             assert proc.poll() is None and time.monotonic() < deadline, "no episode recorded in time"
             time.sleep(0.2)
+        ours = _descendants(proc.pid)
     finally:
         proc.kill()
         proc.wait(10)
@@ -187,7 +206,14 @@ def test_kill9_of_the_ray_driver_then_resume_loses_and_redoes_nothing(tmp_path):
     before = results.read_bytes()
     done = [(r["task"], r["seed"]) for r in _records(run)]
     assert 1 <= len(done) < 4
-    _eval("--shards", "2", "--video", "none", "--resume", run=run, plan=plan)
+    try:
+        _eval("--shards", "2", "--video", "none", "--resume", run=run, plan=plan)
+    finally:  # Ray's dashboard and runtime-env agents outlive a SIGKILLed driver by ~100 s: stop ours now
+        for pid in ours:
+            try:
+                os.kill(pid, 9)
+            except ProcessLookupError:
+                pass
     assert results.read_bytes().startswith(before)
     keys = sorted((r["task"], r["seed"]) for r in _records(run))
     assert keys == [("PickPlace", s) for s in range(4)]  # nothing lost, nothing doubled
