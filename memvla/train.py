@@ -189,7 +189,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 raise ValueError(f"{e.name}: {k!r} is {v.shape[1:]} per step, other demos have {shapes[k]}")
     layout = scene_layout(shapes)
     for e in episodes:
-        e.scene = scene_matrix(e.scene_raw, layout, len(e.actions)) if layout else None
+        e.scene = scene_matrix(e.scene_raw, layout, len(e.actions), e.states) if layout else None
         e.scene_raw = {}
     prompts = tuple(sorted({e.prompt for e in episodes}))
     index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)

@@ -14,12 +14,15 @@ def test_scene_matrix_rows_equal_scene_vector():
     arrays = {"privileged/block_pos": g.standard_normal((5, 3)), "privileged/mat_pos": g.standard_normal((5, 4, 3))}
     layout = scene_layout({"privileged/block_pos": (3,), "privileged/mat_pos": (4, 3), "privileged/drawer_q": (3,)})
     assert layout == (("privileged/block_pos", 3), ("privileged/drawer_q", 3), ("privileged/mat_pos", 12))
-    m = scene_matrix(arrays, layout, 5)
-    assert m.shape == (5, scene_dim(layout)) == (5, 21) and m.dtype == np.float32
+    states = g.standard_normal((5, 8)).astype(np.float32)
+    m = scene_matrix(arrays, layout, 5, states)
+    assert m.shape == (5, scene_dim(layout)) == (5, 7 + 4 + 25) and m.dtype == np.float32
     for t in range(5):
-        v = scene_vector({k: a[t] for k, a in arrays.items()}, layout)
+        v = scene_vector({**{k: a[t] for k, a in arrays.items()}, "observation/state": states[t]}, layout)
         assert np.array_equal(v, m[t])
-    assert m[0, 3] == 1.0 and not m[0, 4:8].any()        # block_pos present; drawer_q absent: zeros + flag 0
+    # block_pos, then block_pos - eef, then its flag; drawer_q absent (not a position): zeros + flag 0
+    assert np.allclose(m[0, 3:6], arrays["privileged/block_pos"][0] - states[0, :3]) and m[0, 6] == 1.0
+    assert not m[0, 7:11].any()
     with pytest.raises(ValueError, match="trained with 3"):
         scene_vector({"privileged/block_pos": np.zeros(4)}, layout)
     with pytest.raises(ValueError, match="start with"):
@@ -33,6 +36,6 @@ def test_prepare_batch_builds_or_refuses_the_scene():
     base = {"observation/image": np.zeros((16, 16, 3), np.uint8), "observation/state": np.zeros(8, np.float32),
             "prompt": "p"}
     b = prepare_batch([{**base, "privileged/block_pos": np.ones(3, np.float32)}], cfg, use_memory=False)
-    assert b.scene.tolist() == [[1.0, 1.0, 1.0, 1.0]]
+    assert b.scene.tolist() == [[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]]
     with pytest.raises(ValueError, match="privileged"):
         prepare_batch([base], cfg, use_memory=False)
