@@ -42,6 +42,9 @@ def register(sub) -> None:
     p.add_argument("--aux-progress", type=float, default=0.0, help="weight of the progress-bin loss")
     p.add_argument("--aux-past", type=float, default=0.0, help="weight of the past-action (PTP) loss")
     p.add_argument("--progress-bins", type=int, default=10)
+    p.add_argument("--no-prev-action", action="store_true",
+                   help="do not read observation/prev_action (the previously executed action)")
+    p.add_argument("--no-scene", action="store_true", help="do not read the scene vector (privileged/* keys)")
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -59,6 +62,7 @@ def _run(args) -> int:
                           history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
                           upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
                           aux_past=args.aux_past, progress_bins=args.progress_bins,
+                          prev_action=not args.no_prev_action, scene=not args.no_scene,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                           progress=not args.no_progress)
         train(cfg)

@@ -57,7 +57,7 @@ class StudyConfig:
     eval_shards: int = 2
     image_size: int = 128
     replan: int = 5
-    steps: int = 3000
+    steps: int = 5000
     batch_size: int = 64
     dim: int = 128
     lr: float = 1e-3
@@ -69,6 +69,7 @@ class StudyConfig:
     slot_dropout: float = 0.0
     threads: int = 1
     video: str = "first"
+    horizon: int = 0          # 0: each task's own horizon; N: every episode stops after N steps (smoke runs)
     stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "eval", "report")
 
     def __post_init__(self):
@@ -198,6 +199,8 @@ class Study:
             "resume = true",
             "report = false",
         ]
+        if c.horizon:
+            lines.append(f"horizon = {int(c.horizon)}")
         for name, arm in (("memvla", "memory"), ("memvla-control", "control")):
             ckpt = (self.run_dir(bank, arm) / "model.safetensors").resolve()
             lines += ["", "[[serve]]", 'backbone = "memvla"', f"name = {json.dumps(name)}",

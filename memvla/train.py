@@ -62,6 +62,7 @@ class TrainConfig:
     image_size: int = 64
     mem_pool: int = 4
     trunk_blocks: int = 3
+    prev_action: bool = True
     checkpoint_every: int = 500
     log_every: int = 10
     threads: int = 0
@@ -374,7 +375,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
                         entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
-                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks)
+                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action)
     torch.manual_seed(cfg.seed)
     net = MemVLANet(mcfg)
     all_states = np.concatenate([e.states for e in data.episodes])

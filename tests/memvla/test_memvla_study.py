@@ -1,0 +1,76 @@
+"""``dynamem study``: the config is typed and refuses what would make the study wrong (evaluation seeds inside
+the demo seeds, unknown tasks or banks), the eval config it writes is one `dynamem eval` accepts as is, and
+(slow) the whole chain runs on real robosuite demos through real servers and writes the study table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("torch")
+
+
+def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
+    from dynamem.memvla.study import StudyConfig, load_study_config
+
+    from dynamem.config import ConfigError
+
+    with pytest.raises(ValueError, match="overlap the demo seeds"):
+        StudyConfig(eval_seeds="0-49", demo_seed_start=40)
+    with pytest.raises(ValueError, match="unknown task"):
+        StudyConfig(tasks=("PickPlase",))
+    with pytest.raises(ValueError, match="unknown bank"):
+        StudyConfig(banks=("ring",))
+    f = tmp_path / "s.toml"
+    f.write_text('[study]\nsteps = 7\ntasks = ["PickPlace", "BinFill"]\nstpes = 3\n')
+    with pytest.raises(ConfigError, match="did you mean 'steps'"):
+        load_study_config(f)
+    f.write_text('[study]\nsteps = 7\ntasks = ["PickPlace", "BinFill"]\n')
+    ns = argparse.Namespace(steps=9, tasks=None)
+    cfg = load_study_config(f, ns)
+    assert cfg.steps == 9 and cfg.tasks == ("PickPlace", "BinFill")      # a flag wins over the file
+
+
+def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
+    from dynamem.memvla.study import Study, StudyConfig
+    from dynamem.sim_eval.eval_cli import eval_config
+
+    st = Study(StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace", "ReopenDrawer"), eval_seeds="0-4"))
+    path = st.eval_config("dynamem")
+    cfg = eval_config(argparse.Namespace(config=path))
+    assert cfg.tasks == ("PickPlace", "ReopenDrawer") and cfg.episodes_per_task == 5
+    assert cfg.arms == ("memory", "zeroed", "control=memvla-control") and cfg.policy == "memvla"
+    names = {s.name: s for s in cfg.serve}
+    assert set(names) == {"memvla", "memvla-control"}
+    assert names["memvla"].args["checkpoint"].endswith("train/dynamem/memory/model.safetensors")
+    assert names["memvla-control"].args["checkpoint"].endswith("train/dynamem/control/model.safetensors")
+    assert "--memory" in names["memvla"].flags and "dynamem" in names["memvla"].flags
+
+
+@pytest.mark.slow
+def test_study_end_to_end_on_real_demos(tmp_path):
+    out = tmp_path / "study"
+    cmd = [sys.executable, "-m", "dynamem.cli", "study", "--out", str(out), "--tasks", "PickPlace",
+           "--demos-per-task", "2", "--steps", "4", "--batch-size", "4", "--dim", "32", "--eval-seeds", "0-1",
+           "--eval-shards", "1", "--collect-workers", "1", "--image-size", "64", "--video", "none",
+           "--horizon", "40"]
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = json.loads((out / "study.json").read_text())
+    rows = table["banks"]["dynamem"]
+    assert set(rows) == {"memory", "zeroed", "control"}
+    assert all(rows[a]["PickPlace"]["n"] == 2 for a in rows)
+    plan = json.loads((out / "eval" / "dynamem" / "run.json").read_text())
+    assert plan["rollout"]["image_size"] == 64
+    assert "| dynamem | memory |" in (out / "study.md").read_text()
+    assert (out / "eval" / "dynamem" / "report" / "report.md").exists()
+    # re-running resumes: nothing is collected, trained or evaluated again
+    r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert json.loads((out / "study.json").read_text()) == table
