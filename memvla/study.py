@@ -11,14 +11,18 @@ what is already done, so re-running the command continues an interrupted study):
 2. relabel (:mod:`dynamem.memvla.relabel`): the ``memory_critical`` steps the up-weighting samples more;
 3. ``dynamem memory cache`` per bank and task;
 4. ``dynamem train`` per bank: the memory arm and the control arm (same network, data, seed and steps, memory
-   zeroed throughout training);
+   zeroed throughout training); with ``dagger_episodes`` > 0 this trains round 0's memory arm, and
+   4b. (``dagger``) rolls it out on ``dagger_episodes`` new seeds per task with the scripted expert labelling every
+   visited state (:mod:`dynamem.memvla.dagger`), caches those episodes, and trains the final memory and control
+   arms on demos + DAgger episodes;
 5. ``dynamem eval`` per bank: arms ``memory`` (the memory checkpoint), ``zeroed`` (the same server, memory zeroed
    per request) and ``control`` (the control checkpoint), through real embedded ``dynamem serve memvla``
    processes, on every task and evaluation seed;
 6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
    per bank, arm and task, beside the targets.
 
-Layout of ``out``: ``demos/TASK.h5``, ``cache/BANK/TASK.h5``, ``train/BANK/{memory,control}/``,
+Layout of ``out``: ``demos/TASK.h5``, ``dagger/TASK.h5``, ``cache/BANK/[dagger-]TASK.h5``,
+``train/BANK/{round0,memory,control}/``,
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
 """
 
@@ -70,7 +74,10 @@ class StudyConfig:
     threads: int = 1
     video: str = "first"
     horizon: int = 0          # 0: each task's own horizon; N: every episode stops after N steps (smoke runs)
-    stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "eval", "report")
+    dagger_episodes: int = 0  # per task; 0: no DAgger round
+    dagger_beta: float = 0.5
+    dagger_seed_start: int = 2000
+    stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in ALL_TASKS]
@@ -79,7 +86,7 @@ class StudyConfig:
         bad = [b for b in self.banks if b not in BANKS]
         if bad:
             raise ValueError(f"unknown bank(s) {bad}; banks: {list(BANKS)}")
-        known = ("collect", "relabel", "cache", "train", "eval", "report")
+        known = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
         bad = [s for s in self.stages if s not in known]
         if bad:
             raise ValueError(f"unknown stage(s) {bad}; stages: {list(known)}")
@@ -90,6 +97,9 @@ class StudyConfig:
         if ev & demo_range:
             raise ValueError(f"evaluation seeds {self.eval_seeds} overlap the demo seeds from "
                              f"{self.demo_seed_start}: move demo_seed_start past them")
+        dagger_range = set(range(self.dagger_seed_start, self.dagger_seed_start + self.dagger_episodes))
+        if self.dagger_episodes and (ev | demo_range) & dagger_range:
+            raise ValueError(f"DAgger seeds from {self.dagger_seed_start} overlap the evaluation or demo seeds")
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -138,6 +148,12 @@ class Study:
     def run_dir(self, bank: str, arm: str) -> Path:
         return self.out / "train" / bank / arm
 
+    def dagger_demo(self, task: str) -> Path:
+        return self.out / "dagger" / f"{task}.h5"
+
+    def dagger_cache(self, bank: str, task: str) -> Path:
+        return self.out / "cache" / bank / f"dagger-{task}.h5"
+
     # ------------------------------------------------------------------ stages
     def collect(self) -> None:
         c = self.cfg
@@ -161,19 +177,54 @@ class Study:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self._run("memory", "cache", str(self.demo(task)), "-o", str(path), "--memory", bank, "--quiet")
 
-    def train(self) -> None:
+    def _train_arm(self, bank: str, arm: str, out: Path, dagger: bool) -> None:
         c = self.cfg
+        pairs: list[str] = []
+        for task in c.tasks:
+            pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
+            if dagger:
+                pairs += ["--demos", str(self.dagger_demo(task)), "--cache", str(self.dagger_cache(bank, task))]
+        self._run("train", *pairs, "--out", str(out), "--arm", arm,
+                  "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
+                  "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
+                  "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
+                  "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
+                  "--threads", str(c.threads), "--no-progress")
+
+    def train(self) -> None:
+        """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the
+        DAgger rollouts run); the final arms are trained by :meth:`dagger`."""
+        for bank in self.cfg.banks:
+            if self.cfg.dagger_episodes:
+                self._train_arm(bank, "memory", self.out / "train" / bank / "round0", dagger=False)
+            else:
+                for arm in ("memory", "control"):
+                    self._train_arm(bank, arm, self.run_dir(bank, arm), dagger=False)
+
+    def dagger(self) -> None:
+        """One DAgger round per bank: roll round 0's memory checkpoint out on ``dagger_episodes`` new seeds per
+        task with the expert labelling every state (:mod:`dynamem.memvla.dagger`), relabel, cache, then train the
+        final memory and control arms on demos + DAgger episodes (the same data for both arms)."""
+        from .dagger import run_dagger
+        from .relabel import relabel_file
+
+        c = self.cfg
+        if not c.dagger_episodes:
+            return
         for bank in c.banks:
-            pairs: list[str] = []
+            ckpt = self.out / "train" / bank / "round0" / "model.safetensors"
             for task in c.tasks:
-                pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
+                path = self.dagger_demo(task)
+                if not path.exists():
+                    res = run_dagger(str(ckpt), task, c.dagger_episodes, str(path), c.dagger_seed_start,
+                                     c.dagger_beta, c.image_size, c.replan, log=lambda *_: None)
+                    self.log(f"dagger {task}: {json.dumps(res)}")
+                    relabel_file(path)
+                cache = self.dagger_cache(bank, task)
+                if not cache.exists() or cache.stat().st_mtime < path.stat().st_mtime:
+                    self._run("memory", "cache", str(path), "-o", str(cache), "--memory", bank, "--quiet")
             for arm in ("memory", "control"):
-                self._run("train", *pairs, "--out", str(self.run_dir(bank, arm)), "--arm", arm,
-                          "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
-                          "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
-                          "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
-                          "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
-                          "--threads", str(c.threads), "--no-progress")
+                self._train_arm(bank, arm, self.run_dir(bank, arm), dagger=True)
 
     def eval_config(self, bank: str) -> Path:
         """The ``dynamem eval`` TOML of one bank (written into the eval folder, so the run can be repeated)."""
@@ -230,6 +281,7 @@ class Study:
         self._stage("relabel", self.relabel)
         self._stage("cache", self.caches)
         self._stage("train", self.train)
+        self._stage("dagger", self.dagger)
         self._stage("eval", self.evaluate)
         self._stage("report", self.report)
         summary = {"out": str(self.out), "wall_s": round(time.perf_counter() - t0, 1),
