@@ -268,6 +268,11 @@ class Study:
         for bank in self.cfg.banks:
             d = self.out / "eval" / bank
             self._run("report", str(d))
+            try:
+                sheet = contact_sheet(d, self.out / f"contact_sheet_{bank}.png")
+                self.log(f"contact sheet: {sheet}")
+            except (ValueError, OSError) as exc:
+                self.log(f"no contact sheet for {bank}: {exc}")
         table = study_table(self.out, self.cfg)
         (self.out / "study.json").write_text(json.dumps(table, indent=1))
         (self.out / "study.md").write_text(render_study(table))
@@ -311,6 +316,41 @@ def study_table(out: Path, cfg: StudyConfig) -> dict:
                          for t, c in cells.items()}
         table["banks"][bank] = rows
     return table
+
+
+def contact_sheet(run_dir: Path, png: Path, arm: str = "memory", frames: int = 6) -> Path:
+    """One success and one failure of ``arm`` (the recorded videos of an eval run), ``frames`` frames each."""
+    import imageio.v2 as imageio
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from dynamem.sim_eval.results import read_run
+
+    recs = [r for _, r in read_run(run_dir) if r.get("arm") == arm and r.get("video")]
+    picks = [next((r for r in recs if r["success"]), None), next((r for r in recs if not r["success"]), None)]
+    picks = [r for r in picks if r is not None]
+    if not picks:
+        raise ValueError(f"{run_dir}: no recorded videos of arm {arm!r}")
+    fig, axes = plt.subplots(len(picks), frames, figsize=(2.0 * frames, 2.3 * len(picks)), squeeze=False)
+    for row, r in zip(axes, picks):
+        reader = imageio.get_reader(run_dir / r["video"])
+        try:
+            video = [f for f in reader]
+        finally:
+            reader.close()
+        for ax, i in zip(row, np.linspace(0, len(video) - 1, frames).astype(int)):
+            ax.imshow(video[i])
+            ax.axis("off")
+            ax.set_title(f"t={i}", fontsize=7)
+        row[0].set_title(f"{r['task']} seed {r['seed']}: {'success' if r['success'] else 'failure'} "
+                         f"(CSR {r['csr']:.0f})  t=0", fontsize=7, loc="left")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    return png
 
 
 def render_study(table: dict) -> str:
