@@ -58,7 +58,7 @@ def test_study_end_to_end_on_real_demos(tmp_path):
     cmd = [sys.executable, "-m", "dynamem.cli", "study", "--out", str(out), "--tasks", "PickPlace",
            "--demos-per-task", "2", "--steps", "4", "--batch-size", "4", "--dim", "32", "--eval-seeds", "0-1",
            "--eval-shards", "1", "--collect-workers", "1", "--image-size", "64", "--video", "none",
-           "--horizon", "40"]
+           "--horizon", "40", "--dagger-episodes", "1"]
     env = {**os.environ, "MUJOCO_GL": "egl"}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -70,6 +70,11 @@ def test_study_end_to_end_on_real_demos(tmp_path):
     assert plan["rollout"]["image_size"] == 64
     assert "| dynamem | memory |" in (out / "study.md").read_text()
     assert (out / "eval" / "dynamem" / "report" / "report.md").exists()
+    # the DAgger round: round 0's memory arm, one labelled rollout per task, the final arms trained on both
+    assert (out / "train" / "dynamem" / "round0" / "model.safetensors").exists()
+    assert (out / "dagger" / "PickPlace.h5").exists() and (out / "cache" / "dynamem" / "dagger-PickPlace.h5").exists()
+    run = json.loads((out / "train" / "dynamem" / "memory" / "run.json").read_text())
+    assert run["episodes"] == 3                                # 2 demos + 1 DAgger episode
     # re-running resumes: nothing is collected, trained or evaluated again
     r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
     assert r2.returncode == 0, r2.stderr[-3000:]
