@@ -60,6 +60,20 @@ def _unlink(path: str) -> None:
         pass
 
 
+def _signal_then_kill(proc: subprocess.Popen[str] | None, sig: int, timeout_s: float) -> int | None:
+    """Send ``sig`` to a running ``proc``, wait up to ``timeout_s``, then SIGKILL; the exit code (None: no proc)."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    return proc.returncode
+
+
 class ServerProcess:
     """``dynamem serve BACKBONE EXTRA...`` listening on ``<scheme>/127.0.0.1:<port>`` in namespace ``namespace``.
 
@@ -171,16 +185,7 @@ class ServerProcess:
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 15.0) -> int | None:
         """Send ``sig`` (SIGINT: shut down now, answering what was received; SIGTERM: drain the live episodes
         first), wait up to ``timeout_s``, then SIGKILL; the exit code."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        return self.proc.returncode
+        return _signal_then_kill(self.proc, sig, timeout_s)
 
     def drain(self) -> None:
         """SIGTERM without waiting: the server withdraws from discovery, finishes its live episodes (up to its
@@ -255,16 +260,7 @@ class RouterProcess:
 
     def stop(self, timeout_s: float = 15.0) -> int | None:
         """SIGTERM (the router closes its session), SIGKILL past ``timeout_s``; the exit code."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        return self.proc.returncode
+        return _signal_then_kill(self.proc, signal.SIGTERM, timeout_s)
 
     def kill(self) -> None:
         """SIGKILL: the router vanishes (every link through it drops at once)."""

@@ -43,10 +43,7 @@ def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.G
     chunk, k = None, replan
     try:
         for t in range(env.horizon):
-            for key, v in obs.items():
-                if key != "prompt":
-                    ep.obs.setdefault(key, []).append(v)
-            ep.states.append(env.sim_state())
+            ep.add_obs(obs, env.sim_state())
             label = np.clip(np.asarray(expert.act(obs), np.float32), -1, 1)
             ctx.step = t
             out = policy.act(obs, ctx).actions       # every step reaches the memory
@@ -56,11 +53,7 @@ def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.G
             k += 1
             obs, reward, terminated, truncated, info = env.step(a)
             ep.steps += 1
-            ep.actions.append(label)
-            ep.rewards.append(reward)
-            ep.stage_flags.append(np.asarray(info["stage_flags"], dtype=bool))
-            ep.stage.append(info["stage"])
-            ep.fail.append(bool(info["fail"]))
+            ep.add_step(label, reward, info)
             if terminated or truncated:
                 break
     finally:

@@ -80,6 +80,21 @@ class ExpertEpisode:
     stage: list = field(default_factory=list)
     fail: list = field(default_factory=list)
 
+    def add_obs(self, obs: dict, sim_state) -> None:
+        """Record the observation (all keys but the prompt) and the MuJoCo state seen before the next action."""
+        for k, v in obs.items():
+            if k != "prompt":
+                self.obs.setdefault(k, []).append(v)
+        self.states.append(sim_state)
+
+    def add_step(self, action, reward, info) -> None:
+        """Record the action taken (the label) and what the step returned."""
+        self.actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
+        self.rewards.append(reward)
+        self.stage_flags.append(np.asarray(info["stage_flags"], dtype=bool))
+        self.stage.append(info["stage"])
+        self.fail.append(bool(info["fail"]))
+
 
 def run_expert_episode(env, expert, seed: int, record: bool = False, max_steps: int | None = None) -> ExpertEpisode:
     """Run ``expert`` (``sim_eval.experts.ScriptedExpert``) on ``env`` (a ``TaskEnv``) for one episode."""
@@ -90,19 +105,12 @@ def run_expert_episode(env, expert, seed: int, record: bool = False, max_steps: 
     limit = max_steps or env.horizon
     for _ in range(limit):
         if record:
-            for k, v in obs.items():
-                if k != "prompt":
-                    ep.obs.setdefault(k, []).append(v)
-            ep.states.append(env.sim_state())
+            ep.add_obs(obs, env.sim_state())
         action = np.asarray(expert.act(obs), dtype=np.float32)
         obs, reward, terminated, truncated, info = env.step(action)
         ep.steps += 1
         if record:
-            ep.actions.append(np.clip(action, -1, 1))
-            ep.rewards.append(reward)
-            ep.stage_flags.append(np.asarray(info["stage_flags"], dtype=bool))
-            ep.stage.append(info["stage"])
-            ep.fail.append(bool(info["fail"]))
+            ep.add_step(action, reward, info)
         if terminated or truncated:
             break
     ep.score = env.score()
