@@ -29,7 +29,8 @@ import numpy as np
 __all__ = ["dagger_episode", "run_dagger"]
 
 
-def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.Generator, replan: int = 5):
+def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.Generator, replan: int = 5,
+                   max_steps: int = 0):
     """-> ``sim_eval.collect.ExpertEpisode`` with the policy-visited states and the expert's labels."""
     from dynamem.protocol import EpisodeContext
     from dynamem.sim_eval.collect import ExpertEpisode
@@ -42,7 +43,7 @@ def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.G
                        stage_names=tuple(info["stage_names"]))
     chunk, k = None, replan
     try:
-        for t in range(env.horizon):
+        for t in range(min(max_steps, env.horizon) if max_steps else env.horizon):
             ep.add_obs(obs, env.sim_state())
             label = np.clip(np.asarray(expert.act(obs), np.float32), -1, 1)
             ctx.step = t
@@ -63,7 +64,7 @@ def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.G
 
 
 def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: int = 2000, beta: float = 0.5,
-               image_size: int = 128, replan: int = 5, seed: int = 0, log=print) -> dict:
+               image_size: int = 128, replan: int = 5, seed: int = 0, log=print, max_steps: int = 0) -> dict:
     import h5py
     import torch
     from dynamem.memory.config import MemoryConfig
@@ -89,7 +90,7 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
         data.attrs["task"] = task
         data.attrs["dagger"] = json.dumps({"checkpoint": str(checkpoint), "beta": beta, "replan": replan})
         for i in range(episodes):
-            ep = dagger_episode(env, expert, policy, seed_start + i, beta, rng, replan)
+            ep = dagger_episode(env, expert, policy, seed_start + i, beta, rng, replan, max_steps)
             g = data.create_group(f"demo_{i}")
             _write_demo(g, ep)
             g.attrs["complete"] = True

@@ -217,7 +217,8 @@ class Study:
                 path = self.dagger_demo(task)
                 if not path.exists():
                     res = run_dagger(str(ckpt), task, c.dagger_episodes, str(path), c.dagger_seed_start,
-                                     c.dagger_beta, c.image_size, c.replan, log=lambda *_: None)
+                                     c.dagger_beta, c.image_size, c.replan, log=lambda *_: None,
+                                     max_steps=c.horizon)
                     self.log(f"dagger {task}: {json.dumps(res)}")
                     relabel_file(path)
                 cache = self.dagger_cache(bank, task)
