@@ -78,13 +78,16 @@ def test_every_readme_command_line_parses(argv):
         from dynamem.sim_eval.eval_cli import build_plan, eval_config
 
         plan = build_plan(eval_config(args))
-        assert plan.tasks == ("PickPlace", "PressButtonN") and plan.seeds == tuple(range(100, 110))
+        if "--config" in argv:          # the main job's path with the memvla checkpoints
+            assert len(plan.tasks) == 5 and plan.seeds == (100, 101, 102)
+        else:
+            assert plan.tasks == ("PickPlace", "PressButtonN") and plan.seeds == tuple(range(100, 110))
 
 
 def test_readme_eval_line_is_the_intended_config():
     from dynamem.sim_eval.eval_cli import build_plan, eval_config
 
-    (argv,) = [a for a in _readme_commands() if a[0] == "eval"]
+    (argv,) = [a for a in _readme_commands() if a[0] == "eval" and "--config" not in a]
     cfg = eval_config(build_parser().parse_args(argv))
     assert cfg.tasks == ("PickPlace", "PressButtonN") and cfg.episodes_per_task == 10
     assert cfg.seeds == "100-109" and cfg.shards == 2 and cfg.output == "runs/x"
