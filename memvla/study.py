@@ -341,12 +341,12 @@ def contact_sheet(run_dir: Path, png: Path, arm: str = "memory", frames: int = 6
             video = [f for f in reader]
         finally:
             reader.close()
-        for ax, i in zip(row, np.linspace(0, len(video) - 1, frames).astype(int)):
+        for j, (ax, i) in enumerate(zip(row, np.linspace(0, len(video) - 1, frames).astype(int))):
             ax.imshow(video[i])
             ax.axis("off")
-            ax.set_title(f"t={i}", fontsize=7)
-        row[0].set_title(f"{r['task']} seed {r['seed']}: {'success' if r['success'] else 'failure'} "
-                         f"(CSR {r['csr']:.0f})  t=0", fontsize=7, loc="left")
+            ax.set_title(f"t={i}" if j else f"{r['task']} seed {r['seed']}, "
+                         f"{'success' if r['success'] else 'failure'} (CSR {r['csr']:.0f}); t=0", fontsize=7,
+                         loc="center" if j else "left")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=90)
