@@ -46,7 +46,8 @@ def test_collect_cache_train_serve(tmp_path):
 
     with DemoReader(demos) as r:
         d = r[0]
-    keys = ("observation/image", "observation/state", "observation/prev_action")
+    keys = ("observation/image", "observation/state", "observation/prev_action",
+            *(k for k in d.obs if k.startswith("privileged/")))      # the scene vector's keys
     n = min(60, len(d))
     obs = [{**{k: d.obs[k][t] for k in keys}, "prompt": d.instruction} for t in range(n)]
     sp = start_server("memvla", "--arg", f"checkpoint={ckpt}", "--arg", "threads=1", "--memory", "dynamem",
