@@ -60,6 +60,13 @@ def _unlink(path: str) -> None:
         pass
 
 
+def _read_log(path: str | Path | None) -> str:
+    if path is None:
+        return ""
+    with open(path, errors="replace") as f:
+        return f.read()
+
+
 def _signal_then_kill(proc: subprocess.Popen[str] | None, sig: int, timeout_s: float) -> int | None:
     """Send ``sig`` to a running ``proc``, wait up to ``timeout_s``, then SIGKILL; the exit code (None: no proc)."""
     if proc is None:
@@ -200,10 +207,7 @@ class ServerProcess:
 
     def output(self) -> str:
         """Everything the server printed so far."""
-        if self._log is None:
-            return ""
-        with open(self._log, errors="replace") as f:
-            return f.read()
+        return _read_log(self._log)
 
     def __enter__(self) -> Self:
         return self if self.proc is not None else self.start()
@@ -274,10 +278,8 @@ class RouterProcess:
         return self.start(timeout_s=timeout_s)
 
     def output(self) -> str:
-        if self._log is None:
-            return ""
-        with open(self._log, errors="replace") as f:
-            return f.read()
+        """Everything the router printed so far."""
+        return _read_log(self._log)
 
     def __enter__(self) -> Self:
         return self if self.running() else self.start()

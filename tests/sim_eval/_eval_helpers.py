@@ -2,9 +2,11 @@
 child's output that wait with a deadline."""
 
 import json
+import os
 import queue
 import threading
 import time
+from pathlib import Path
 
 from dynamem.client.launch import free_port
 from serverprocs import make_client, start_server
@@ -54,3 +56,17 @@ class JsonLines:
                     continue
                 if pred(ev):
                     return ev
+
+
+def procs_mentioning(text: str) -> list[int]:
+    """Pids of the other processes whose command line contains ``text``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
+            except OSError:
+                continue
+            if text in cmd:
+                out.append(int(d.name))
+    return out

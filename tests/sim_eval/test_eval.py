@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _eval_helpers import JsonLines, start_server
+from _eval_helpers import JsonLines, procs_mentioning, start_server
 
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 
@@ -106,19 +106,6 @@ def test_kill9_then_resume_loses_and_redoes_nothing(tmp_path):
     assert keys[: len(done_before)] == done_before
 
 
-def _procs_mentioning(text: str) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
-            except OSError:
-                continue
-            if text in cmd:
-                out.append(int(d.name))
-    return out
-
-
 def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp_path):
     """kill -9 of `dynamem eval --shards 2` itself: its workers and embedded server go too (no orphan keeps
     recording behind a resumed run's back), and --resume finishes the plan with every episode exactly once."""
@@ -137,7 +124,7 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
     # SIGTERM from the kernel: the server drains (up to its 10 s drain timeout) and workers exit; on 2 loaded
     # cores that has taken ~20 s, so the bound tells "stopped" from "orphaned", not how fast
     deadline = time.monotonic() + 60
-    while _procs_mentioning(str(run)) or _procs_mentioning(f"--namespace {ns}"):
+    while procs_mentioning(str(run)) or procs_mentioning(f"--namespace {ns}"):
         assert time.monotonic() < deadline, "workers or the embedded server outlived their eval parent"
         time.sleep(0.2)
     before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}

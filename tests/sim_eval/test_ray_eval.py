@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _eval_helpers import procs_mentioning
 from dynamem.sim_eval.eval_cli import EvalConfig, build_plan
 from dynamem.sim_eval.ray_eval import FAULT_ENV, _fault_step, _worker_plan
 
@@ -56,19 +57,6 @@ def _frames(path: Path) -> int:
 
     with imageio.get_reader(path) as r:
         return sum(1 for _ in r)
-
-
-def _procs_mentioning(text: str) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
-            except OSError:
-                continue
-            if text in cmd:
-                out.append(int(d.name))
-    return out
 
 
 def _descendants(pid: int) -> list[int]:
@@ -200,9 +188,9 @@ def test_kill9_of_the_ray_driver_then_resume_loses_and_redoes_nothing(tmp_path):
         proc.wait(10)
     ns = f"--namespace k{os.getpid()}"
     deadline = time.monotonic() + 15
-    while _procs_mentioning(ns) and time.monotonic() < deadline:
+    while procs_mentioning(ns) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _procs_mentioning(ns), "the embedded server outlived its driver"
+    assert not procs_mentioning(ns), "the embedded server outlived its driver"
     before = results.read_bytes()
     done = [(r["task"], r["seed"]) for r in _records(run)]
     assert 1 <= len(done) < 4
