@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["KEY", "memory_critical", "relabel_file"]
+__all__ = ["KEY", "is_relabelled", "memory_critical", "relabel_file"]
 
 KEY = "memory_critical"
 
@@ -52,6 +52,14 @@ def _read_obs(group, h5py) -> dict[str, np.ndarray]:
 
     group.visititems(visit)
     return obs
+
+
+def is_relabelled(path: str | Path) -> bool:
+    """True when every complete demo of ``path`` already has ``memory_critical``."""
+    from dynamem.memory.cache import DemoFile
+
+    with DemoFile(path) as demos:
+        return all(KEY in demos.group(n) for n in demos.names)
 
 
 def relabel_file(path: str | Path, tol: float = 1e-3) -> dict:

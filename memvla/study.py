@@ -163,10 +163,11 @@ class Study:
                       "-o", str(self.demo(task)), "--no-progress")
 
     def relabel(self) -> None:
-        from .relabel import relabel_file
+        from .relabel import is_relabelled, relabel_file
 
-        for task in self.cfg.tasks:
-            self.log(f"relabel {self.demo(task)}: {json.dumps(relabel_file(self.demo(task)))}")
+        for task in self.cfg.tasks:     # a re-run leaves labelled files (and so the caches built after) alone
+            if not is_relabelled(self.demo(task)):
+                self.log(f"relabel {self.demo(task)}: {json.dumps(relabel_file(self.demo(task)))}")
 
     def caches(self) -> None:
         for bank in self.cfg.banks:

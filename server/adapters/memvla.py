@@ -40,7 +40,9 @@ class MemVLAPolicy(BasePolicy):
             observation["observation/prev_action"] = ArraySpec((cfg.action_dim,), "float32")
         if cfg.scene_keys:
             # the scene vector (dynamem.memvla.scene): rollout clients send privileged/* keys to this server
-            observation["privileged/"] = ArraySpec((None,), "float32", required=False)
+            from dynamem.memvla.scene import SCENE_PREFIX
+
+            observation[SCENE_PREFIX] = ArraySpec((None,), "float32", required=False)
         self._spec = PolicySpec(
             observation=observation,
             action_dim=cfg.action_dim, chunk_len=cfg.chunk_len, memory="latents" if self.use_memory else None)
