@@ -346,27 +346,37 @@ def test_router_restart_clients_reconnect_and_continue(server_factory, router):
     def tick() -> None:
         done[0] += 1
 
-    loops = [EpisodeLoop(client(router, ns, pick_seed=i), eps, steps=8, sleep_ms=15.0, progress=tick,
+    total = sum(len(eps) for eps in episodes) * 8
+    loops = [EpisodeLoop(client(router, ns, pick_seed=i), eps, steps=8, sleep_ms=40.0, progress=tick,
                          max_retries=3) for i, eps in enumerate(episodes)]
     timing: dict[str, float] = {}
+    acts_at: dict[str, int] = {}
 
     def restart_router() -> None:
-        until(lambda: done[0] >= 30, "a quarter of the acts done")
+        until(lambda: done[0] >= 20, "some acts done")
         timing["killed"] = time.monotonic()
+        acts_at["killed"] = done[0]
         router.kill()
         time.sleep(0.5)
+        acts_at["down"] = done[0]
         router.restart()
         timing["back"] = time.monotonic()
+        acts_at["back"] = done[0]
 
     run_loops(loops, during=restart_router)
     got = {k: v for lp in loops for k, v in lp.results.items()}
     failures = [f for lp in loops for f in lp.failures]
     assert router.starts == 2
+    # the router died mid-run (so the test tested something) and acts completed after it came back
+    assert acts_at["killed"] < total and done[0] > acts_at["back"], (acts_at, done[0], total)
     assert same_results(got, expect), "every episode recorded, with the actions of the run without the restart"
-    assert failures and all(f[2] >= timing["killed"] for f in failures), (failures, timing)
+    # an act whose query was in flight through the dead router fails and its episode is rerun; whether one was
+    # in flight at the instant of the kill is a matter of timing, so only *when* failures happen is asserted
+    assert all(f[2] >= timing["killed"] for f in failures), (failures, timing)
     assert a.running() and b.running()
     print(f"\nrouter restart: {len(failures)} episode attempt(s) failed and were retried "
-          f"({sorted({f[1] for f in failures})}); router down {timing['back'] - timing['killed']:.2f} s")
+          f"({sorted({f[1] for f in failures})}); router down {timing['back'] - timing['killed']:.2f} s; "
+          f"acts done at kill/restart/end {acts_at['killed']}/{acts_at['back']}/{done[0]} of {total}")
     for lp in (*reference, *loops):
         lp.c.close()
 
