@@ -18,6 +18,14 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   server's receipt-to-reply time from the reply's ``timing.total_ms``) and the rest of the round trip (Zenoh
   transport, wake-ups), each in ms and as a share of the RTT.
 - ``throughput_*``: acts per second with 1, 4, 16 concurrent client processes (noop backbone), Zenoh vs ws.
+  ``throughput_bare_zenoh_16``: the bare floor's own throughput with 16 client processes, so
+  ``bare_throughput_ratio_vs_ws_16`` is the ceiling of ``throughput_ratio_vs_ws_16`` for any server on Zenoh
+  from Python on this machine, and ``throughput_vs_bare_zenoh_16`` = ours / that ceiling.
+- ``cpu_per_act_10k``: CPU microseconds one sequential 10 KB act costs the client process and the server
+  process (every thread: Python and the transport's runtime threads), for ours, the bare Zenoh floor and
+  openpi's websockets; ``zenoh_vs_bare_total`` / ``bare_vs_ws_total`` compare client + server. With 16 client
+  processes on 2 cores this per-request budget, not latency, sets the throughput. It is robust to a busy
+  machine, where latency medians are not.
 - ``batching_speedup_16``: throughput of 16 client processes against a compute-bound small torch network, the
   ``mlp`` backbone 24 layers x 512 wide (6.3 M parameters), one intra-op thread per worker, 2 workers, dynamic
   batching on (max_batch 16) vs off (max_batch 1). Its batch-1 cost is per-layer dispatch, which one batched
@@ -30,6 +38,9 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   processes; ``batched_vs_openpi_16`` = ours batched / it (target >= 3). ``backbone_alone_batch16_per_s``: the
   backbone's own ``act_batch`` of 16 observations in one process, 1 thread, best of 20 (acts/s);
   ``serving_efficiency_16`` = ours batched (2 workers, 1 thread each) / it (target >= 0.8).
+  ``compute_server_cpu_share_*_16`` / ``openpi_compute_server_cpu_share_16``: the server process's part of the
+  machine's busy CPU over the measured window (the rest went to the 16 client processes and anything else):
+  on 2 shared cores the server can only be as efficient as the CPU the clients leave it.
 
 Usage: ``python bench/serving.py [--calls 200] [--duration 4] [--quick] [--skip-compute]``
 """
@@ -39,6 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import socket
 import statistics
 import struct
@@ -249,9 +261,43 @@ def rtt(kind: str, target: str, kb: int, calls: int) -> float:
     return statistics.median(ts)
 
 
-def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int = 10) -> float:
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) a process has used so far (``/proc/<pid>/stat``)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def machine_busy_s() -> float:
+    """CPU seconds every core of this machine spent busy so far (user + nice + system, ``/proc/stat``)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    return (v[0] + v[1] + v[2]) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_per_call(kind: str, target: str, kb: int, calls: int, server_pid: int) -> tuple[float, float]:
+    """(client, server) CPU microseconds per call, sequential calls from this process: what one request costs
+    the two processes in all their threads (Python and the transport's runtime), the budget that limits
+    throughput when clients and server share the cores. Robust to a busy machine where latency is not."""
+    client = make_client(kind, target, kb)
+    obs = make_obs(kb)
+    for _ in range(20):
+        client.infer(obs)
+    r0, s0 = resource.getrusage(resource.RUSAGE_SELF), process_cpu_s(server_pid)
+    for _ in range(calls):
+        client.infer(obs)
+    r1, s1 = resource.getrusage(resource.RUSAGE_SELF), process_cpu_s(server_pid)
+    if hasattr(client, "close"):
+        client.close()
+    mine = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    return mine / calls * 1e6, (s1 - s0) / calls * 1e6
+
+
+def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int = 10,
+               server_pid: int | None = None, share: dict | None = None) -> float:
     """Acts/s of ``n_clients`` processes; the clock starts once every one is connected and warm (on a loaded
-    machine 16 interpreters take many seconds to start)."""
+    machine 16 interpreters take many seconds to start). With ``server_pid`` and ``share``, ``share["server"]``
+    is the server's part of the machine's busy CPU over the measured window (the rest: clients and others)."""
     procs = [subprocess.Popen([sys.executable, __file__, "--role", "load", "--kind", kind, "--target", target,
                                "--kb", str(kb), "--duration", str(duration)],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(n_clients)]
@@ -263,6 +309,12 @@ def throughput(kind: str, target: str, n_clients: int, duration: float, kb: int 
     for p in procs:
         p.stdin.write(f"{start_at}\n")
         p.stdin.flush()
+    if server_pid is not None and share is not None:
+        time.sleep(max(0.0, start_at - time.time()) + 0.1 * duration)
+        c0, m0 = process_cpu_s(server_pid), machine_busy_s()
+        time.sleep(0.8 * duration)
+        c1, m1 = process_cpu_s(server_pid), machine_busy_s()
+        share["server"] = (c1 - c0) / max(m1 - m0, 1e-9)
     total = 0
     for p in procs:
         out, _ = p.communicate(timeout=120)
@@ -412,10 +464,23 @@ def main() -> None:
         out["zenoh_rtt_ms_400k_shm"] = rtt("zenoh", shm_target, 400, calls)
         out["shm_saving_ms_400k"] = out["zenoh_rtt_ms_400k"] - out["zenoh_rtt_ms_400k_shm"]
         out["ratio_vs_ws_400k_shm"] = out["zenoh_rtt_ms_400k_shm"] / out["ws_rtt_ms_400k"]
+        cpu: dict = {}
+        for kind, tgt, pid in (("zenoh", target, zen.pid), ("bare", bare_target, bare.pid),
+                               ("ws", str(ws_port), ws.pid)):
+            cpu[f"{kind}_client_us"], cpu[f"{kind}_server_us"] = cpu_per_call(kind, tgt, 10, 3 * calls, pid)
+        cpu["zenoh_vs_bare_total"] = ((cpu["zenoh_client_us"] + cpu["zenoh_server_us"])
+                                      / (cpu["bare_client_us"] + cpu["bare_server_us"]))
+        cpu["bare_vs_ws_total"] = ((cpu["bare_client_us"] + cpu["bare_server_us"])
+                                   / (cpu["ws_client_us"] + cpu["ws_server_us"]))
+        out["cpu_per_act_10k"] = cpu
         for n in (1, 4, 16):
             out[f"throughput_zenoh_{n}"] = throughput("zenoh", target, n, dur)
             out[f"throughput_ws_{n}"] = throughput("ws", str(ws_port), n, dur)
             out[f"throughput_ratio_vs_ws_{n}"] = out[f"throughput_zenoh_{n}"] / out[f"throughput_ws_{n}"]
+        # the ceiling of that ratio for any server on Zenoh from Python: the bare floor's own throughput
+        out["throughput_bare_zenoh_16"] = throughput("bare", bare_target, 16, dur)
+        out["bare_throughput_ratio_vs_ws_16"] = out["throughput_bare_zenoh_16"] / out["throughput_ws_16"]
+        out["throughput_vs_bare_zenoh_16"] = out["throughput_zenoh_16"] / out["throughput_bare_zenoh_16"]
     finally:
         for p in (ws, tcp, bare, zen, shm):
             stop(p)
@@ -432,7 +497,10 @@ def main() -> None:
         for tag, mb in (("unbatched", "1"), ("batched", "16")):
             srv, target = start_dynamem("mlp", *compute, "--max-batch", mb, "--max-wait-ms", "5")
             try:
-                out[f"compute_throughput{net}_{tag}_16"] = throughput("zenoh", target, 16, dur * 1.5)
+                share: dict = {}
+                out[f"compute_throughput{net}_{tag}_16"] = throughput("zenoh", target, 16, dur * 1.5,
+                                                                      server_pid=srv.pid, share=share)
+                out[f"compute_server_cpu_share{net}_{tag}_16"] = share.get("server")
             finally:
                 stop(srv)
         out[f"batching_speedup_16{net}"] = (out[f"compute_throughput{net}_batched_16"]
@@ -441,7 +509,10 @@ def main() -> None:
     ws = start([sys.executable, __file__, "--role", "ws-mlp-server", "--port", str(port)], ready=None)
     try:
         wait_port(port)
-        out["openpi_compute_throughput_16"] = throughput("ws", str(port), 16, dur * 1.5)
+        share = {}
+        out["openpi_compute_throughput_16"] = throughput("ws", str(port), 16, dur * 1.5, server_pid=ws.pid,
+                                                         share=share)
+        out["openpi_compute_server_cpu_share_16"] = share.get("server")
     finally:
         stop(ws)
     out["batched_vs_openpi_16"] = out["compute_throughput_batched_16"] / out["openpi_compute_throughput_16"]

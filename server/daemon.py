@@ -241,7 +241,7 @@ class PolicyServer:
         self._queue = _ActQueue(b.queue_capacity)
         self._collector = threading.Lock()
         self._act_inbox: queue.SimpleQueue = queue.SimpleQueue()  # act queries, put by Zenoh's callback
-        self._slots = threading.Semaphore(b.workers)  # concurrent backbone calls (act threads, zenoh mode)
+        self._free_slots = b.workers  # backbone calls that may start now (act threads, zenoh mode; _collector)
         self._complete = getattr(policy, "complete_writes", None)
         self._has_pending = getattr(policy, "pending_writes", None)
         if callable(self._complete) and callable(self._has_pending) and hasattr(policy, "defer_writes"):
@@ -479,8 +479,9 @@ class PolicyServer:
         ``None``), serve what is queued, then exit."""
         inbox = self._act_inbox
         key = self.keys.endpoint("act")
+        queued = self._queue
         while True:
-            while self._serve_queued():
+            while len(queued) and self._serve_queued():  # len(): no locks taken when nothing is queued
                 pass
             query = inbox.get()
             if query is None:
@@ -496,17 +497,18 @@ class PolicyServer:
         """Take a batch and run it if a backbone slot is free and a request is eligible; True if one ran."""
         b = self.config.batching
         with self._collector:
-            if not self._slots.acquire(blocking=False):
+            if self._free_slots <= 0:
                 return False  # every slot busy: a thread finishing a batch serves the queue next
             window = min(b.max_wait_ms / 1000.0, self._call_s)
             batch = self._queue.take_batch(b.max_batch, window, self.sessions.__len__, block=False)
             if not batch:
-                self._slots.release()
                 return False
+            self._free_slots -= 1
         try:
             self._run_batch(batch)
         finally:
-            self._slots.release()
+            with self._collector:
+                self._free_slots += 1
         return True
 
     def _reply_error(self, reply: Reply, exc: RemoteError) -> None:
