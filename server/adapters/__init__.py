@@ -7,6 +7,8 @@ hosts the numpy built-in never imports torch, openpi or robosuite.
 - ``builtin``, ``noop`` (builtin.py): numpy, CPU; ``mlp`` (torch_mlp.py): torch
 - ``scripted``, ``scripted-memoryless`` (scripted.py): sim_eval's scripted experts (robosuite, at first episode)
 - ``replay`` (replay.py): the recorded actions of a demo file (h5py)
+- ``pi05`` (pi05.py): LeRobot's π0.5 in process, DynaMem tokens in its prefix (LeRobot 0.4.4, installed with
+  ``--no-deps``: scripts/lerobot-nodeps.txt)
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ _LAZY: dict[str, str] = {
     "noop": "dynamem.server.adapters.builtin",
     "mlp": "dynamem.server.adapters.torch_mlp",
     "memvla": "dynamem.server.adapters.memvla",
+    "pi05": "dynamem.server.adapters.pi05",
     "scripted": "dynamem.server.adapters.scripted",
     "scripted-memoryless": "dynamem.server.adapters.scripted",
     "replay": "dynamem.server.adapters.replay",
