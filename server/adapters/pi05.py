@@ -29,9 +29,10 @@ Noise: flow matching starts from Gaussian noise; each request draws it from a ge
 episode id, step) (:func:`request_noise`), so a retried or replayed request gets the same chunk.
 
 Loading (:func:`from_pretrained`): ``PI05Policy.from_pretrained`` plus the checkpoint's saved pre/post-processors
-(``make_pre_post_processors``). It needs LeRobot's PI0/PI05 ``transformers`` fork (``PI05Pytorch`` refuses to build
-without ``transformers.models.siglip.check``), which is not on PyPI, and the weights; neither is reachable here, so
-that path is not run by the tests (docs/adapters.md, "pi05"). The tests wrap a real ``PI05Policy`` whose
+(``make_pre_post_processors``). It needs the ``transformers`` branch of LeRobot's ``pi`` extra
+(``fix/lerobot_openpi``, from git: ``PI05Pytorch`` refuses to build without ``transformers.models.siglip.check``),
+checked before the 3B-parameter model is built, and the weights; neither is reachable here, so that path is not
+run by the tests (docs/adapters.md, "pi05"). The tests wrap a real ``PI05Policy`` whose
 PaliGemma-with-expert is a small stand-in (tests/adapters/pi05_stub.py).
 
 Arguments: ``checkpoint`` (a directory or hub id, required), ``device`` (cpu), ``cameras`` (the checkpoint's
@@ -74,8 +75,12 @@ def _declare_torchvision_ops_if_missing() -> None:
     fails on its unguarded fake registrations of ``torchvision::nms`` and ``::qnms`` ("operator torchvision::nms
     does not exist"). Declaring those two schemas (no kernels) lets its Python part import; π0.5 calls neither
     (calling one raises torch's "no kernel" error). Nothing is done where the ops load."""
+    import sys
+
     import torch
 
+    if "torchvision" in sys.modules:
+        return
     spec = importlib.util.find_spec("torchvision")
     if spec is None or spec.submodule_search_locations is None:
         return
@@ -317,14 +322,22 @@ def from_pretrained(checkpoint: str, device: str = "cpu", **kw: Any) -> PI05Adap
         raise ValueError(f"pi05 checkpoint {checkpoint} has no model.safetensors")
     from lerobot.policies.factory import make_pre_post_processors
 
+    # PI05Pytorch checks for LeRobot's transformers fork only after building the 3B-parameter model: check first
+    try:
+        from transformers.models.siglip import check  # type: ignore[attr-defined]
+
+        patched = bool(check.check_whether_transformers_replace_is_installed_correctly())
+    except ImportError:
+        patched = False
+    if not patched:
+        raise ValueError("pi05: LeRobot's PI05Pytorch needs the transformers branch its 'pi' extra names "
+                         "(huggingface/transformers, fix/lerobot_openpi, with tokenizers 0.21; it reports itself in "
+                         "transformers.models.siglip.check); this environment has a plain transformers or none. "
+                         "That branch is not on PyPI: install it from git, --no-deps (docs/adapters.md, 'pi05')")
     try:
         policy = modeling.PI05Policy.from_pretrained(checkpoint)
-    except ValueError as exc:
-        if "transformer" in str(exc):
-            raise ValueError(f"pi05: LeRobot's PI05Pytorch refuses this transformers ({exc}): it needs the "
-                             "transformers fork LeRobot's PI0/PI05 ship for (transformers.models.siglip.check), "
-                             "which is not on PyPI") from None
-        raise
+    except (OSError, ValueError, KeyError) as exc:  # a missing/garbled config, an unreachable hub id
+        raise ValueError(f"pi05: cannot load checkpoint {checkpoint!r}: {str(exc).splitlines()[0]}") from None
     policy.to(device).eval()
     pre, post = make_pre_post_processors(policy.config, checkpoint,
                                          preprocessor_overrides={"device_processor": {"device": device}})

@@ -39,12 +39,12 @@ from torch import nn
 
 modeling = import_pi05()
 
-from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.policies.pi05 import processor_pi05  # noqa: E402
-from lerobot.policies.pi05.configuration_pi05 import PI05Config  # noqa: E402
-from lerobot.policies.pretrained import PreTrainedPolicy  # noqa: E402
-from lerobot.processor import tokenizer_processor  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_STATE  # noqa: E402
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.pi05 import processor_pi05
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import tokenizer_processor
+from lerobot.utils.constants import ACTION, OBS_STATE
 
 WIDTH, EXPERT_WIDTH, HEADS, HEAD_DIM, LAYERS, VOCAB = 32, 16, 2, 8, 2, 300
 CAMERAS = ("observation.images.image", "observation.images.wrist_image")

@@ -23,16 +23,15 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("lerobot", reason="LeRobot 0.4.4: pip install --no-deps -r scripts/lerobot-nodeps.txt")
 
-import torch  # noqa: E402
-from dynamem.memory.config import MemoryConfig  # noqa: E402
-from dynamem.memory.encoders import BuiltinCausalEncoder  # noqa: E402
-from dynamem.memory.middleware import DynaMem  # noqa: E402
-from dynamem.memory.synthetic import synthetic_episode  # noqa: E402
-from dynamem.memory.window import SlidingWindowEncoder  # noqa: E402
-from dynamem.protocol import BadRequest, EpisodeContext  # noqa: E402
-from dynamem.server.adapters.pi05 import PI05Adapter, request_noise  # noqa: E402
-
-import pi05_stub as stub  # noqa: E402
+import pi05_stub as stub
+import torch
+from dynamem.memory.config import MemoryConfig
+from dynamem.memory.encoders import BuiltinCausalEncoder
+from dynamem.memory.middleware import DynaMem
+from dynamem.memory.synthetic import synthetic_episode
+from dynamem.memory.window import SlidingWindowEncoder
+from dynamem.protocol import BadRequest, EpisodeContext
+from dynamem.server.adapters.pi05 import PI05Adapter, request_noise
 
 torch.set_num_threads(1)
 IN_DIM = 16 * 8 * 8  # the small encoder's (16, 8, 8) latent of a 64x64 frame
@@ -229,7 +228,7 @@ def test_served_untrained_memory_is_bit_identical_and_an_open_gate_moves_it(part
     assert first < STEPS - 2 and min(moved) > 1e-4
 
 
-def test_the_registry_names_pi05_without_importing_lerobot(monkeypatch):
+def test_the_registry_names_pi05_without_importing_lerobot(monkeypatch, tmp_path):
     code = ("import sys; from dynamem.server import adapters as a; assert 'pi05' in a.available_backbones(); "
             "import dynamem.server.daemon; assert 'lerobot' not in sys.modules and 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
@@ -239,6 +238,9 @@ def test_the_registry_names_pi05_without_importing_lerobot(monkeypatch):
         make_backbone("pi05")
     with pytest.raises(ValueError, match="model.safetensors"):
         make_backbone("pi05", checkpoint=str(__import__("pathlib").Path(__file__).parent))
+    (tmp_path / "model.safetensors").write_bytes(b"")
+    with pytest.raises(ValueError, match="fix/lerobot_openpi"):      # refused before the 3B model is built
+        make_backbone("pi05", checkpoint=str(tmp_path))
     real = pi05.importlib.util.find_spec
     monkeypatch.setattr(pi05.importlib.util, "find_spec", lambda n, *a: None if n == "lerobot" else real(n, *a))
     with pytest.raises(ValueError, match="lerobot-nodeps.txt"):
