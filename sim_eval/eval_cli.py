@@ -181,6 +181,7 @@ class EvalConfig:
     image_size: int = _ROLLOUT.image_size
     cameras: tuple[str, ...] = _ROLLOUT.cameras
     replan: int = _ROLLOUT.replan
+    lead: int = _ROLLOUT.lead
     horizon: int | None = None
     horizons: Mapping[str, int] = field(default_factory=dict)
     task_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
@@ -223,18 +224,20 @@ class EvalConfig:
             raise ValueError(f"ray_retries must be >= 0, got {self.ray_retries}")
         if self.ray_cpus is not None and self.ray_cpus < 1:
             raise ValueError(f"ray_cpus must be >= 1, got {self.ray_cpus}")
-        RolloutConfig(image_size=self.image_size, cameras=self.cameras, replan=self.replan, video=self.video)
+        RolloutConfig(image_size=self.image_size, cameras=self.cameras, replan=self.replan, lead=self.lead,
+                      video=self.video)
 
     def rollout(self) -> RolloutConfig:
         return RolloutConfig(image_size=int(self.image_size), cameras=tuple(self.cameras), replan=int(self.replan),
-                             horizon=self.horizon, horizons=dict(self.horizons),
+                             lead=int(self.lead), horizon=self.horizon, horizons=dict(self.horizons),
                              task_options={k: dict(v) for k, v in self.task_options.items()}, video=self.video)
 
 
 # [eval] key -> argparse dest (the flags with "_"; horizons and task_options are tables only)
 _EVAL_KEYS = {k: k for k in ("policy", "tasks", "episodes_per_task", "seeds", "shards", "shard", "output",
                              "resume", "arms", "serve", "serve_arg", "serve_flags", "connect", "namespace",
-                             "image_size", "cameras", "replan", "horizon", "task_option", "video", "timeout",
+                             "image_size", "cameras", "replan", "lead", "horizon", "task_option", "video",
+                             "timeout",
                              "report", "progress", "max_episodes", "max_retries", "ray", "ray_cpus",
                              "ray_connect", "ray_retries", "ray_serve")}
 _EVAL_TABLES = ("horizons", "task_options")
@@ -268,8 +271,8 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
     horizon, per = _horizons(raw.get("horizon"))
     per.update({k: int(v) for k, v in (table.get("horizons") or {}).items()})
     values = {k: raw[k] for k in ("policy", "episodes_per_task", "seeds", "shards", "shard", "output", "resume",
-                                  "report", "namespace", "image_size", "replan", "video", "timeout", "progress",
-                                  "max_episodes", "max_retries", "ray", "ray_cpus", "ray_retries", "ray_serve")
+                                  "report", "namespace", "image_size", "replan", "lead", "video", "timeout",
+                                  "progress", "max_episodes", "max_retries", "ray", "ray_cpus", "ray_retries", "ray_serve")
               if raw.get(k) is not None}
     if isinstance(values.get("seeds"), list):
         values["seeds"] = tuple(values["seeds"])
@@ -302,14 +305,14 @@ def _run_worker(args) -> int:
     """A worker started by a parent ``dynamem eval --shards N`` (``--plan run.json``)."""
     import json
 
-    from .shard import ServerUnreachable, run_shard
+    from .shard import ShardFatal, run_shard
 
     plan = EvalPlan.from_json(json.loads(Path(args.plan).read_text()))
     out = Path(args.output or Path(args.plan).parent)
     i, n = parse_shard(args.shard or "0/1")
     try:
         errors = run_shard(plan, out, i, n, progress=args.progress or "jsonl", max_episodes=args.max_episodes)
-    except ServerUnreachable:
+    except ShardFatal:
         return 3  # the parent prints the fatal event's line
     return 1 if errors else 0
 
@@ -318,7 +321,7 @@ def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
     """``--shard i/N``: this process is one share, against servers started elsewhere."""
     from .plan import write_or_check_plan
     from .results import read_run
-    from .shard import ServerUnreachable, run_shard
+    from .shard import ShardFatal, run_shard
     from .summary import format_summary, summarize
 
     i, n = parse_shard(cfg.shard)
@@ -327,7 +330,7 @@ def _run_one_shard(cfg: EvalConfig, plan: EvalPlan, out: Path) -> int:
     write_or_check_plan(out, plan, cfg.resume, shard=(i, n))
     try:
         errors = run_shard(plan, out, i, n, progress=cfg.progress or "bar", max_episodes=cfg.max_episodes)
-    except ServerUnreachable as exc:  # --serve does not combine with --shard: only the first fix applies
+    except ShardFatal as exc:  # --serve does not combine with --shard: only the first fix applies
         print(f"dynamem eval: {exc.line(embedded=False)}", file=sys.stderr)
         return 3
     print(format_summary(summarize([r for _, r in read_run(out)])))
@@ -402,6 +405,10 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--cameras", nargs="+", metavar="CAMERA",
                    help=f"robosuite cameras, space- or comma-separated (default {','.join(d.cameras)})")
     p.add_argument("--replan", type=int, help=f"ActionChunkBroker replan period (default {d.replan})")
+    p.add_argument("--lead", type=int, metavar="N", help=f"async broker: ask for the next chunk N steps before it "
+                   f"is due, while the current one executes, so the sim need not wait for the server; 0 <= N < "
+                   f"replan, needs chunks of >= replan + N actions (default {d.lead}: sync, the sim waits for each "
+                   "chunk)")
     p.add_argument("--horizon", help="step budget: N for every task, or TASK=N,TASK=N (default: per task)")
     p.add_argument("--task-option", action="append", metavar="TASK.KEY=VALUE",
                    help="task option, e.g. PressButtonN.n_presses=1 (repeatable)")

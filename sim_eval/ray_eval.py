@@ -103,8 +103,9 @@ def _encode_video(frames: list) -> bytes:
 
 def run_item(plan_json: str, task: str, seed: int, arm_name: str, record_frames: bool) -> dict:
     """One work item inside a Ray worker: ``{"record": ..., "video": bytes | None}``, or ``{"error": line}``
-    (the episode raised), or ``{"unreachable": {...}}`` (a server cannot be reached at all)."""
-    from .shard import ServerUnreachable
+    (the episode raised), or ``{"unreachable": {...}}`` (a server cannot be reached at all), or
+    ``{"fatal": line}`` (no item of the plan can run here, e.g. chunks too short for ``--lead``)."""
+    from .shard import ServerUnreachable, ShardFatal
 
     w = _WORKERS.get(plan_json)
     if w is None:
@@ -114,6 +115,8 @@ def run_item(plan_json: str, task: str, seed: int, arm_name: str, record_frames:
             w = _WORKERS[plan_json] = _Worker(EvalPlan.from_json(json.loads(plan_json)))
         except ServerUnreachable as exc:
             return {"unreachable": {"policy": exc.policy, "endpoints": list(exc.endpoints), "cause": exc.cause}}
+        except ShardFatal as exc:  # e.g. chunks too short for --lead: the same line for every item
+            return {"fatal": str(exc)}
         except Exception as exc:  # noqa: BLE001 - one line to the driver, not a remote traceback
             return {"error": f"{type(exc).__name__}: {exc}"[:500]}
     eid = f"{arm_name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
@@ -329,9 +332,10 @@ class _Driver:
             # (a task's own exception is returned as data; should one escape, report its cause, not the trace)
             exc = getattr(exc, "cause", None) or exc
             out = {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:500]}
-        if "unreachable" in out:
-            u = out["unreachable"]
-            line = ServerUnreachable(u["policy"], tuple(u["endpoints"]), u["cause"]).line(embedded=self.embedded)
+        if "unreachable" in out or "fatal" in out:
+            u = out.get("unreachable")
+            line = out["fatal"] if u is None else ServerUnreachable(u["policy"], tuple(u["endpoints"]),
+                                                                    u["cause"]).line(embedded=self.embedded)
             if line not in self.fatal:
                 self.fatal.append(line)
                 self._say(f"dynamem eval: {line}")

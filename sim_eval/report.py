@@ -204,9 +204,13 @@ def build_summary(records: Sequence[Mapping], task_order: Sequence[str] = (),
         serving = sum((r.get("server", {}).get("serving_s") or 0.0) for r in rs)
         step_s = sum(r["steps"] * (r.get("env_ms_per_step", 0) + r.get("policy_ms_per_step", 0)) / 1e3 for r in rs)
         wall = sum(r["wall_s"] for r in rs)
+        waits = [float(r["sim_wait_share"]) for r in rs if r.get("sim_wait_share") is not None]
+        leads = sorted({int(r.get("lead") or 0) for r in rs})
         overall[arm] = {"episodes": len(rs), "csr": float(np.mean([r["csr"] for r in rs])),
                         "tsr": 100.0 * float(np.mean([r["success"] for r in rs])),
                         "serving_share_of_step": serving / step_s if step_s else None,
+                        # the share of steps on which the sim waited for the server, mean over episodes
+                        "sim_wait_share": float(np.mean(waits)) if waits else None, "lead": leads,
                         "episode_wall_s_mean": wall / len(rs), "steps": steps}
     three = None
     identical = None
@@ -340,11 +344,14 @@ def _md_memory_used(mz: Mapping | None) -> list[str]:
 
 
 def _md_per_arm(overall: Mapping) -> list[str]:
-    out = ["## Per arm", "", "| arm | episodes | CSR % | TSR % | serving share of step | s per episode |",
-           "|---|---:|---:|---:|---:|---:|"]
+    head = ("| arm | episodes | CSR % | TSR % | serving share of step | sim waited (share of steps) | broker lead "
+            "| s per episode |")
+    out = ["## Per arm", "", head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for arm, o in overall.items():
         share = "–" if o["serving_share_of_step"] is None else f"{100 * o['serving_share_of_step']:.1f}%"
-        out.append(f"| {arm} | {o['episodes']} | {o['csr']:.1f} | {o['tsr']:.1f} | {share} | "
+        wait = "–" if o.get("sim_wait_share") is None else f"{100 * o['sim_wait_share']:.1f}%"
+        lead = ", ".join(str(x) for x in o.get("lead") or [0])
+        out.append(f"| {arm} | {o['episodes']} | {o['csr']:.1f} | {o['tsr']:.1f} | {share} | {wait} | {lead} | "
                    f"{o['episode_wall_s_mean']:.1f} |")
     out.append("")
     return out

@@ -228,7 +228,7 @@ def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Map
         "tasks": plan.get("tasks") or summary["tasks"],
         "seeds": _seed_text(plan.get("seeds") or sorted({int(r["seed"]) for r in records})),
         "arms": plan.get("arms") or [{"name": a, "policy": "", "options": {}} for a in summary["arms"]],
-        "rollout": {k: rollout[k] for k in ("image_size", "cameras", "replan", "horizon", "video")
+        "rollout": {k: rollout[k] for k in ("image_size", "cameras", "replan", "lead", "horizon", "video")
                     if k in rollout},
         "shards": sorted({str(r["shard"]).split("/")[1] for r in records if r.get("shard")}),
         "servers": list(servers.values()),
@@ -236,6 +236,7 @@ def run_facts(records: Sequence[Mapping], run_dirs: Sequence[Path], summary: Map
         "episode_s": sum(float(r.get("wall_s") or 0) for r in records),
         "span_s": (max(ends) - min(starts)) if ends and starts else None,
         "serving": {a: o.get("serving_share_of_step") for a, o in summary["overall"].items()},
+        "sim_wait": {a: o.get("sim_wait_share") for a, o in summary["overall"].items()},
         "retried": sorted((k for k in errors if k in done), key=_by_task),
         "lost": [(k, errors.get(k, "")) for k in lost],
     }

@@ -60,6 +60,9 @@ class RolloutConfig:
 
     - ``image_size``, ``cameras``: the env's rendering (64 px in tests; 128 px default).
     - ``replan``: ActionChunkBroker replan period (the inner policy is asked every ``min(replan, H)`` steps).
+    - ``lead``: 0 (sync: the sim waits for each chunk) or 1..replan-1 (async: the next chunk is asked for
+      ``lead`` steps before it is due, while the current one executes; needs chunks of >= replan + lead
+      actions). Episodes, step numbering and what the memory sees are the same either way.
     - ``horizon``: one step budget for every task (None: each task's own ``default_horizon``);
       ``horizons``: per-task overrides (win over ``horizon``).
     - ``task_options``: per-task options of ``make_task`` (e.g. ``{"PressButtonN": {"n_presses": 1}}``).
@@ -71,6 +74,7 @@ class RolloutConfig:
     image_size: int = 128
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
     replan: int = 5
+    lead: int = 0
     horizon: int | None = None
     horizons: Mapping[str, int] = field(default_factory=dict)
     task_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
@@ -81,19 +85,22 @@ class RolloutConfig:
             raise ValueError(f"video must be one of {', '.join(VIDEO_MODES)}; got {self.video!r}")
         if self.replan < 1:
             raise ValueError(f"replan must be >= 1, got {self.replan}")
+        if not 0 <= self.lead < self.replan:
+            raise ValueError(f"lead must be 0 (sync) or 1..replan-1 (async: the next chunk is asked for lead steps "
+                             f"before it is due), got lead {self.lead} with replan {self.replan}")
 
     def horizon_of(self, task: str) -> int | None:
         return int(self.horizons[task]) if task in self.horizons else self.horizon
 
     def to_json(self) -> dict:
         return {"image_size": self.image_size, "cameras": list(self.cameras), "replan": self.replan,
-                "horizon": self.horizon, "horizons": dict(self.horizons),
+                "lead": self.lead, "horizon": self.horizon, "horizons": dict(self.horizons),
                 "task_options": {k: dict(v) for k, v in self.task_options.items()}, "video": self.video}
 
     @classmethod
     def from_json(cls, m: Mapping) -> RolloutConfig:
         return cls(image_size=int(m["image_size"]), cameras=tuple(m["cameras"]), replan=int(m["replan"]),
-                   horizon=m.get("horizon"), horizons=dict(m.get("horizons", {})),
+                   lead=int(m.get("lead", 0)), horizon=m.get("horizon"), horizons=dict(m.get("horizons", {})),
                    task_options={k: dict(v) for k, v in m.get("task_options", {}).items()},
                    video=str(m.get("video", "first")))
 
@@ -179,7 +186,7 @@ class EpisodeRunner:
         eid = episode_id or f"{arm.name}-{task}-{seed}-{uuid.uuid4().hex[:8]}"
         t_start = time.perf_counter()
         obs, info = env.reset(seed=int(seed))
-        broker = ActionChunkBroker(client, replan=self.config.replan)
+        broker = ActionChunkBroker(client, replan=self.config.replan, lead=self.config.lead)
         broker.begin(eid, task=task, seed=int(seed), options={"arm": arm.name})
         frame_key = next((k for k in IMAGE_KEYS if k in obs), None)
         loop = _Loop(env, broker, frame_key if record_frames else None, privileged)
@@ -209,6 +216,9 @@ class _Loop:
         self.anchors = self.steps = 0
         self.anchor_steps: list[int] = []
         self.memory_last: dict = {}
+        self.memory_seen = 0
+        """Control steps the server's memory consumed in the replies received (each reply's observed ones plus
+        its own step): the steps 0..memory step, each once, when nothing was lost or doubled."""
         self.terminated = self.truncated = False
 
     def _observe_chunk(self, chunk) -> None:
@@ -220,6 +230,8 @@ class _Loop:
         mem = chunk.info.get("memory") or {}
         if isinstance(mem, Mapping) and mem:
             self.memory_last = _scalar_items(mem)
+            if "observed" in mem:
+                self.memory_seen += int(mem["observed"]) + 1
             if "anchor_steps" in mem:        # anchors at this step and at the observed ones
                 fired = [int(s) for s in mem["anchor_steps"]]
                 self.anchors += len(fired)
@@ -269,6 +281,8 @@ def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Map
     memory = {"anchors": loop.anchors, **loop.memory_last} if loop.memory_last else {}
     if memory:
         memory["anchor_steps"] = sorted(set(loop.anchor_steps))
+        if "observed" in loop.memory_last:
+            memory["steps_seen"] = loop.memory_seen
     return {
         "arm": arm.name, "policy": arm.policy, "task": task, "seed": int(seed), "episode_id": eid,
         "instruction": info.get("instruction"), "stage_names": list(info.get("stage_names", ())),
@@ -279,8 +293,10 @@ def _record(env, client, arm: ArmSpec, task: str, seed: int, eid: str, info: Map
         "steps": steps, "horizon": int(env.horizon), "wall_s": round(wall, 4),
         "env_ms_per_step": round(1e3 * loop.env_s / max(steps, 1), 3),
         "policy_ms_per_step": round(1e3 * loop.policy_s / max(steps, 1), 3),
-        "queries": queries,
+        "queries": queries, "replan": int(getattr(loop.broker, "replan", 1)),
+        "lead": int(getattr(loop.broker, "lead", 0)),
         "sim_wait_share": round(getattr(loop.broker, "waits", 0) / max(steps, 1), 4),
+        "sim_wait_ms_per_step": round(1e3 * getattr(loop.broker, "wait_s", 0.0) / max(steps, 1), 3),
         "server": {"server_id": client.server_id, "rtt_ms": st["rtt_ms"].mean(), "rtt_ms_p95": st["rtt_ms"].p95(),
                    "queue_ms": st["queue_ms"].mean(), "infer_ms": st["infer_ms"].mean(),
                    "memory_ms": st["memory_ms"].mean(), "total_ms": st["total_ms"].mean(),

@@ -35,7 +35,7 @@ from .plan import EvalPlan, shard_file, shard_items, work_items
 from .results import ResultsWriter, episode_key, read_run
 from .rollout import ArmSpec, EpisodeRunner, paired_seeds, video_dir, write_video
 
-__all__ = ["INFRA_ERRORS", "ServerUnreachable", "is_infra_failure", "run_shard"]
+__all__ = ["INFRA_ERRORS", "ChunksTooShort", "ServerUnreachable", "ShardFatal", "is_infra_failure", "run_shard"]
 
 log = logging.getLogger("dynamem.sim_eval")
 
@@ -67,7 +67,26 @@ class _Progress:
             self.bar.close()
 
 
-class ServerUnreachable(RuntimeError):
+class ShardFatal(RuntimeError):
+    """Nothing of this shard can run, for one reason whose fix applies to every episode (a ``fatal`` progress
+    event, exit code 3). ``str()`` and :meth:`line` are one line with the fix."""
+
+    def line(self, embedded: bool = True) -> str:
+        return str(self)
+
+
+class ChunksTooShort(ShardFatal):
+    """``--lead`` (async broker) needs chunks of at least replan + lead actions; this arm's server sends fewer."""
+
+    def __init__(self, policy: str, chunk_len: int, replan: int, lead: int):
+        self.policy, self.chunk_len, self.replan, self.lead = policy, chunk_len, replan, lead
+        super().__init__(
+            f"--lead {lead} (async) needs chunks of >= replan + lead = {replan + lead} actions, but policy "
+            f"{policy!r} sends chunks of {chunk_len}; use --lead 0 (sync), or a smaller --replan / --lead "
+            f"(replan + lead <= {chunk_len})")
+
+
+class ServerUnreachable(ShardFatal):
     """A shard cannot reach the server of one of its arms. ``str()`` is one line with both fixes (start a
     server, or let ``dynamem eval`` start one); :meth:`line` leaves the second out where it cannot apply."""
 
@@ -96,7 +115,8 @@ def _unreachable(arm: ArmSpec, endpoints: tuple[str, ...], exc: Exception) -> Se
 def _clients(plan: EvalPlan, arms: Iterable[ArmSpec]):
     """One connected PolicyClient per arm; arms reaching the same endpoints share one Zenoh session.
 
-    Raises :class:`ServerUnreachable` (after closing what it opened) when a server cannot be reached.
+    Raises :class:`ServerUnreachable` (after closing what it opened) when a server cannot be reached, and
+    :class:`ChunksTooShort` when the plan's async broker (``rollout.lead``) needs longer chunks than a server's.
     """
     from dynamem.client import ClientConfig, PolicyClient
     from dynamem.protocol import TransportError
@@ -119,6 +139,9 @@ def _clients(plan: EvalPlan, arms: Iterable[ArmSpec]):
                 c.connect()
             except (RuntimeError, TransportError) as exc:
                 raise _unreachable(arm, eps, exc) from exc
+            r = plan.rollout
+            if r.lead and c.spec.chunk_len < r.replan + r.lead:
+                raise ChunksTooShort(arm.policy, int(c.spec.chunk_len), r.replan, r.lead)
     except BaseException:
         _close(clients, list(sessions.values()))
         raise
@@ -242,7 +265,8 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
 
     ``max_episodes``: stop after that many (benchmarks, tests). Errored episodes are not recorded (so a
     ``--resume`` retries them) and are reported; the shard goes on with its next item. A server that cannot be
-    reached at all ends the shard with :class:`ServerUnreachable` (a ``fatal`` progress event first).
+    reached at all ends the shard with :class:`ServerUnreachable` (a ``fatal`` progress event first); so does a
+    server whose chunks are too short for the plan's ``lead`` (:class:`ChunksTooShort`).
     """
     run_dir = Path(run_dir)
     mine, todo = _todo(plan, run_dir, shard, num_shards, max_episodes)
@@ -253,7 +277,7 @@ def run_shard(plan: EvalPlan, run_dir: str | Path, shard: int = 0, num_shards: i
     try:
         if todo:
             errors, ran = _run_items(plan, run_dir, shard, num_shards, todo, prog, progress)
-    except ServerUnreachable as exc:
+    except ShardFatal as exc:
         prog.event(event="fatal", shard=shard, error=str(exc))
         prog.close()
         raise
