@@ -76,6 +76,13 @@ def test_lead_2_streams_every_step_and_waits_less_than_sync(server_factory, tmp_
     assert res.returncode == 3, res.stdout[-2000:] + res.stderr[-2000:]
     assert "needs chunks of >= replan + lead = 11 actions" in res.stderr and "--lead 0" in res.stderr
     assert "Traceback" not in res.stderr and not (tmp_path / "short" / "results" / "shard-0-of-1.jsonl").exists()
+    # a Ray worker (the same code in-process, no Ray needed) answers with that line as a fatal outcome
+    from dynamem.sim_eval.ray_eval import _WORKERS, run_item
+
+    plan = json.loads((tmp_path / "short" / "run.json").read_text())
+    plan["connect"] = {"*": [sp.endpoint]}
+    out = run_item(json.dumps(plan), "PressButtonN", 3, "async", False)
+    assert set(out) == {"fatal"} and "replan + lead = 11" in out["fatal"] and not _WORKERS
 
 
 @pytest.mark.parametrize("lead", ["5", "-1"])
