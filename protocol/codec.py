@@ -89,9 +89,13 @@ class _Decoder:
 
     def __init__(self, limits: Limits):
         self.limits = limits
+        self.containers = 0  # maps and lists decoded: fewer than max_depth cannot nest deeper than it
 
     def hook(self, m: dict[Any, Any]) -> Any:
-        if _ND in m or "__ndarray__" in m:
+        self.containers += 1
+        if _ND in m:  # our and openpi's encoders write bytes keys: no re-keying
+            return self.array(m if (b"data" in m and b"dtype" in m and b"shape" in m) else _bytes_keys(m))
+        if "__ndarray__" in m:
             return self.array(_bytes_keys(m))
         if _NG in m or "__npgeneric__" in m:
             return self.generic(_bytes_keys(m))
@@ -99,6 +103,10 @@ class _Decoder:
             if type(k) is not str:
                 return _str_keys(m)
         return m
+
+    def list_hook(self, v: list[Any]) -> list[Any]:
+        self.containers += 1
+        return v
 
     def array(self, m: dict[Any, Any]) -> np.ndarray[Any, np.dtype[Any]]:
         try:
@@ -171,10 +179,12 @@ def _depth(obj: Any, limit: int, depth: int = 0) -> None:
 def unpackb(data: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMITS) -> Any:
     """Decode msgpack bytes under ``limits``. Map keys sent as bytes (openpi style) come back as str."""
     limits.check_payload(len(data))
+    dec = _Decoder(limits)
     try:
         obj = msgpack.unpackb(
             data,
-            object_hook=_Decoder(limits).hook,
+            object_hook=dec.hook,
+            list_hook=dec.list_hook,
             raw=False,
             strict_map_key=False,
             max_bin_len=limits.max_payload_bytes,
@@ -193,5 +203,6 @@ def unpackb(data: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMIT
         raise BadRequest(f"payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
     except RecursionError:
         raise TooLarge("payload nesting is too deep") from None
-    _depth(obj, limits.max_depth)
+    if dec.containers > limits.max_depth:  # else no chain of containers can be deeper than the limit
+        _depth(obj, limits.max_depth)
     return obj

@@ -92,6 +92,22 @@ def test_limits():
         unpackb(packb(deep), lim)
 
 
+def test_depth_limit_boundary_with_lists_and_wide_payloads():
+    """The depth walk is skipped when fewer containers than the limit were decoded (no chain can be deeper);
+    the limit itself holds either way: lists count as levels, a wide shallow payload passes."""
+    lim = Limits(max_depth=3)
+    at_limit = {"a": [{"b": [1]}]}  # depth 3: map > list > map > list
+    assert unpackb(packb(at_limit), lim) == at_limit
+    with pytest.raises(TooLarge, match="nesting"):
+        unpackb(packb({"a": [{"b": [[1]]}]}), lim)  # depth 4, only 5 containers
+    with pytest.raises(TooLarge, match="nesting"):
+        unpackb(packb([[[[[1]]]]]), lim)  # lists alone
+    wide = {f"k{i}": {"x": [i]} for i in range(50)}  # 101 containers, depth 2
+    assert unpackb(packb(wide), lim) == wide
+    arrays = {f"a{i}": np.zeros(2, np.float32) for i in range(10)}  # array maps and their shape lists count
+    assert all(np.array_equal(v, arrays[k]) for k, v in unpackb(packb(arrays), lim).items())
+
+
 @pytest.mark.parametrize("raw", [b"\xc1", b"not msgpack at all \xff\xfe", b"\x92\x01", packb({"a": 1}) + b"\x01"])
 def test_garbage_is_bad_request(raw):
     with pytest.raises(BadRequest):
