@@ -40,6 +40,21 @@ _LAZY: dict[str, str] = {
 }
 
 
+def flag_arg(v, name: str = "flag") -> bool:
+    """A backbone's boolean ``--arg NAME=VALUE``: a bool as is, or 1/true/yes/on, 0/false/no/off (any case);
+    any other value is refused with a message that names the argument."""
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, int) and v in (0, 1):
+        return bool(v)
+    t = str(v).strip().lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{name}={v!r}: use true or false (1/0, yes/no, on/off)")
+
+
 def register_backbone(name: str, module: str | None = None):
     """Decorator: ``@register_backbone("builtin")`` on a factory ``(**kwargs) -> BasePolicy``."""
 

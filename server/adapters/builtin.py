@@ -17,7 +17,7 @@ import numpy as np
 from dynamem.protocol import ActionChunk, ArraySpec, BasePolicy, EpisodeContext, PolicySpec
 from dynamem.protocol.observation import IMAGE_KEYS, PROMPT_KEY, STATE_KEY
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 
 SLEEP_KEY = "debug/sleep_ms"
 _N_STATE = 8
@@ -118,13 +118,11 @@ class NoopPolicy(BasePolicy):
         return ActionChunk(self._zeros)
 
 
-def _as_bool(v) -> bool:
-    return v if isinstance(v, bool) else str(v).lower() in ("1", "true", "yes", "on")
 
 
 @register_backbone("builtin")
 def make_builtin(chunk_len=10, action_dim=7, width=64, depth=2, seed=0, allow_sleep=False):
-    return BuiltinPolicy(int(chunk_len), int(action_dim), int(width), int(depth), int(seed), _as_bool(allow_sleep))
+    return BuiltinPolicy(int(chunk_len), int(action_dim), int(width), int(depth), int(seed), flag_arg(allow_sleep, "allow_sleep"))
 
 
 @register_backbone("noop")

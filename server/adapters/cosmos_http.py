@@ -23,9 +23,8 @@ from typing import Any
 
 from dynamem.protocol import EpisodeContext
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 from .obsmap import ObsMap, StateField, default_images
-from .openpi_remote import _as_bool
 from .upstream import RemotePolicy, UpstreamError, json_numpy_dumps, json_numpy_loads, split_urls
 
 __all__ = ["COSMOS_MAP", "CosmosHttpPolicy", "make_cosmos_http"]
@@ -131,7 +130,7 @@ def make_cosmos_http(url: str = "", timeout_s: float = 10.0, connect_timeout_s: 
     ``state_dim``."""
     obs_map = COSMOS_MAP.with_overrides(image_size=image_size, chunk_len=chunk_len, action_dim=action_dim,
                                         control_hz=control_hz, upstream_hz=upstream_hz, state_dim=state_dim)
-    return CosmosHttpPolicy(split_urls(url, "http", "https"), obs_map, encoded=_as_bool(encoded),
+    return CosmosHttpPolicy(split_urls(url, "http", "https"), obs_map, encoded=flag_arg(encoded, "encoded"),
                             timeout_s=float(timeout_s),
                             connect_timeout_s=float(connect_timeout_s), max_reply_mb=float(max_reply_mb),
                             max_parallel=int(max_parallel))

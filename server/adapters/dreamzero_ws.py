@@ -20,9 +20,9 @@ from typing import Any
 from dynamem.protocol import EpisodeContext
 from dynamem.protocol.observation import IMAGE_KEY, JOINT_POS_KEY, WRIST_IMAGE_KEY
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 from .obsmap import ImageField, ObsMap, StateField
-from .openpi_remote import OpenpiRemotePolicy, _as_bool
+from .openpi_remote import OpenpiRemotePolicy
 from .upstream import (
     UpstreamError,
     msgpack_numpy_packb,
@@ -112,7 +112,7 @@ def make_dreamzero_ws(url: str = "", timeout_s: float = 30.0, connect_timeout_s:
 
         obs_map = replace(obs_map, images=(imgs[0], imgs[1], replace(imgs[2], frames=1)))
     try:
-        return DreamZeroPolicy(split_urls(url, "ws", "wss"), obs_map, probe=_as_bool(probe),
+        return DreamZeroPolicy(split_urls(url, "ws", "wss"), obs_map, probe=flag_arg(probe, "probe"),
                                timeout_s=float(timeout_s), connect_timeout_s=float(connect_timeout_s),
                                max_reply_mb=float(max_reply_mb), max_parallel=int(max_parallel))
     except UpstreamError as exc:

@@ -23,9 +23,8 @@ import numpy as np
 from dynamem.protocol import EpisodeContext
 from dynamem.protocol.observation import IMAGE_KEY, WRIST_IMAGE_KEY
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 from .obsmap import ImageField, ObsMap, StateField
-from .openpi_remote import _as_bool
 from .upstream import RemotePolicy, UpstreamError, msgpack_numpy_packed, msgpack_numpy_unpackb, split_urls
 
 __all__ = ["ACTION_PARTS", "GR00T_MAP", "Gr00tZmqPolicy", "make_gr00t_zmq"]
@@ -182,7 +181,7 @@ def make_gr00t_zmq(url: str = "", timeout_s: float = 10.0, connect_timeout_s: fl
     obs_map = GR00T_MAP.with_overrides(image_size=image_size, chunk_len=chunk_len, action_dim=action_dim,
                                        control_hz=control_hz)
     try:
-        return Gr00tZmqPolicy(split_urls(url, "tcp"), obs_map, probe=_as_bool(probe), timeout_s=float(timeout_s),
+        return Gr00tZmqPolicy(split_urls(url, "tcp"), obs_map, probe=flag_arg(probe, "probe"), timeout_s=float(timeout_s),
                               connect_timeout_s=float(connect_timeout_s), max_reply_mb=float(max_reply_mb),
                               max_parallel=int(max_parallel))
     except UpstreamError as exc:

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 
 
 class MemVLAPolicy(BasePolicy):
@@ -93,14 +93,6 @@ class MemVLAPolicy(BasePolicy):
         return [ActionChunk(a.copy()) for a in acts]
 
 
-def _flag(v) -> bool:
-    if isinstance(v, str):
-        if v.lower() in ("1", "true", "yes", "on"):
-            return True
-        if v.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"memory={v!r}: use 1 or 0")
-    return bool(v)
 
 
 @register_backbone("memvla")
@@ -108,6 +100,6 @@ def make_memvla(checkpoint: str = "", device: str = "cpu", threads: int = 1, mem
     if not checkpoint:
         raise ValueError("backbone 'memvla' needs --arg checkpoint=PATH (a .safetensors file from `dynamem train`)")
     try:
-        return MemVLAPolicy(str(checkpoint), str(device), int(threads), _flag(memory))
+        return MemVLAPolicy(str(checkpoint), str(device), int(threads), flag_arg(memory, "memory"))
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from None

@@ -22,7 +22,7 @@ from typing import Any
 from dynamem.protocol import EpisodeContext
 from dynamem.protocol.observation import STATE_KEY
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 from .obsmap import ObsMap, StateField, default_images
 from .upstream import (
     RemotePolicy,
@@ -131,8 +131,6 @@ class OpenpiRemotePolicy(RemotePolicy):
             ws.close()
 
 
-def _as_bool(v: Any) -> bool:
-    return v if isinstance(v, bool) else str(v).lower() in ("1", "true", "yes", "on")
 
 
 @register_backbone("openpi-remote")
@@ -146,7 +144,7 @@ def make_openpi_remote(url: str = "", timeout_s: float = 10.0, connect_timeout_s
     obs_map = OPENPI_MAP.with_overrides(image_size=image_size, chunk_len=chunk_len, action_dim=action_dim,
                                         control_hz=control_hz, frames=frames, state_dim=state_dim)
     try:
-        return OpenpiRemotePolicy(split_urls(url, "ws", "wss"), obs_map, probe=_as_bool(probe),
+        return OpenpiRemotePolicy(split_urls(url, "ws", "wss"), obs_map, probe=flag_arg(probe, "probe"),
                                   timeout_s=float(timeout_s), connect_timeout_s=float(connect_timeout_s),
                                   max_reply_mb=float(max_reply_mb), max_parallel=int(max_parallel))
     except UpstreamError as exc:

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 from dynamem.protocol import ActionChunk, ArraySpec, BadRequest, BasePolicy, EpisodeContext, PolicySpec
 
-from . import register_backbone
+from . import flag_arg, register_backbone
 
 __all__ = ["PI05Adapter", "from_pretrained", "import_pi05", "install_memory_injection", "request_noise"]
 
@@ -344,14 +344,6 @@ def from_pretrained(checkpoint: str, device: str = "cpu", **kw: Any) -> PI05Adap
     return PI05Adapter(policy, pre, post, checkpoint=checkpoint, **kw)
 
 
-def _flag(v) -> bool:
-    if isinstance(v, str):
-        if v.lower() in ("1", "true", "yes", "on"):
-            return True
-        if v.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"memory={v!r}: use 1 or 0")
-    return bool(v)
 
 
 @register_backbone("pi05")
@@ -367,4 +359,4 @@ def make_pi05(checkpoint: str = "", device: str = "cpu", cameras: str = "", chun
         torch.set_num_threads(int(threads))
     cams = [c for c in str(cameras).split(",") if c] or None
     return from_pretrained(str(checkpoint), str(device), cameras=cams, chunk_len=int(chunk_len) or None,
-                           seed=int(seed), num_steps=int(num_steps) or None, memory=_flag(memory))
+                           seed=int(seed), num_steps=int(num_steps) or None, memory=flag_arg(memory, "memory"))
