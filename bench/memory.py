@@ -21,6 +21,10 @@
   (a backbone that reads no memory) until after the reply, so the encode leaves the act's latency as long as
   the client's slack covers it. ``anchor_p99_ratio_inline``: the same run with ``debug_memory`` (every write
   in the request, the exact bank returned), the cost without deferral. Target: ``anchor_p99_ratio`` <= 1.5.
+  Ten episodes give ~80 anchor requests, so their p99 is their slowest one (one scheduler hiccup on a shared
+  machine); ``anchor_p95_ratio`` and ``anchor_share_over_non_anchor_p99`` (the share of anchor requests slower
+  than the non-anchor p99: ~0.01 when anchor steps cost nothing extra) are the statistics that one outlier does
+  not move.
 - ``session_bytes_128`` / ``session_bytes_256``: a live DynaMem session (frame buffer + full K=32 bank + cached
   detector; a latents backbone) at 128^2 / 256^2; ``session_bytes_256_<bank>`` for the other banks, full. Target: <= 8 MB
   at 256^2 for the default.
@@ -247,7 +251,11 @@ def bench_anchor_latency(episodes: int, step_ms: float) -> dict:
                         f"anchor_p99_ratio{tag}": round(p99a / p99q, 3),
                         f"anchor_server_p50_ms{tag}": round(float(np.median(srv_a)), 3),
                         f"non_anchor_server_p50_ms{tag}": round(float(np.median(srv_q)), 3),
-                        f"anchor_requests{tag}": len(anchor), f"non_anchor_requests{tag}": len(quiet)})
+                        f"anchor_requests{tag}": len(anchor), f"non_anchor_requests{tag}": len(quiet),
+                        # p99 over ~80 anchor requests is their slowest one: two statistics that are not
+                        f"anchor_p95_ratio{tag}": round(float(np.percentile(anchor, 95))
+                                                        / float(np.percentile(quiet, 95)), 3),
+                        f"anchor_share_over_non_anchor_p99{tag}": round(float(np.mean(np.array(anchor) > p99q)), 4)})
         client.close()
     out["anchor_bench_step_ms"] = step_ms
     return out

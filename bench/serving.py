@@ -9,6 +9,9 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   driven by openpi-client's ``WebsocketClientPolicy``. The TCP baseline is a length-prefixed msgpack socket
   with a thread per connection (the floor for a TCP request/response). ``zenoh_rtt_ms_400k_shm``: ours with the
   server started with ``--zenoh-shm`` (same-host shared memory; off by default), ``shm_saving_ms_400k``.
+- The four paths' round trips are measured in 5 rounds with the order rotating each round (load that comes and
+  goes on a shared machine falls on all alike); ``ratio_vs_ws_*_rounds`` / ``overhead_vs_bare_zenoh_*_rounds``
+  are the per-round ratios, whose spread is the run's noise.
 - ``bare_zenoh_rtt_ms_*``: the Zenoh floor from Python, same sessions config as ours: a queryable whose
   callback only enqueues the query for ONE worker thread, which replies a fixed payload of our reply's size;
   the requester a plain ``session.get`` of pre-encoded bytes of the same size as our request. No codec, no
@@ -62,6 +65,7 @@ import uuid
 
 import numpy as np
 from dynamem.client.launch import free_port
+from dynamem.protocol.errors import DynamemError
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -244,6 +248,36 @@ def run_load(kind: str, target: str, kb: int, duration: float) -> None:
         client.infer(obs)
         n += 1
     print(json.dumps({"calls": n}), flush=True)
+
+
+def rtt_rounds(paths: dict[str, tuple[str, str]], kb: int, calls: int, rounds: int = 5) -> dict[str, dict]:
+    """Median round trip of each path (name -> (kind, target)), measured in ``rounds`` rounds of
+    ``calls / rounds`` calls per path, the order rotating every round, so load that comes and goes on a shared
+    machine falls on every path alike. Returns name -> {"median_ms", "rounds_ms": [per-round medians]}."""
+    clients = {name: make_client(kind, target, kb) for name, (kind, target) in paths.items()}
+    obs = make_obs(kb)
+    samples: dict[str, list[float]] = {name: [] for name in paths}
+    per_round: dict[str, list[float]] = {name: [] for name in paths}
+    names = list(paths)
+    per = max(10, calls // rounds)
+    try:
+        for c in clients.values():
+            for _ in range(10):
+                c.infer(obs)
+        for r in range(rounds):
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                c, ts = clients[name], []
+                for _ in range(per):
+                    t = time.perf_counter()
+                    c.infer(obs)
+                    ts.append((time.perf_counter() - t) * 1e3)
+                samples[name] += ts
+                per_round[name].append(statistics.median(ts))
+    finally:
+        for c in clients.values():
+            if hasattr(c, "close"):
+                c.close()
+    return {name: {"median_ms": statistics.median(samples[name]), "rounds_ms": per_round[name]} for name in paths}
 
 
 def rtt(kind: str, target: str, kb: int, calls: int) -> float:
@@ -453,17 +487,26 @@ def main() -> None:
     try:
         wait_port(ws_port)
         for kb, tag in ((400, "400k"), (10, "10k")):
-            out[f"zenoh_rtt_ms_{tag}"] = rtt("zenoh", target, kb, calls)
-            out[f"bare_zenoh_rtt_ms_{tag}"] = rtt("bare", bare_target, kb, calls)
-            out[f"ws_rtt_ms_{tag}"] = rtt("ws", str(ws_port), kb, calls)
-            out[f"tcp_rtt_ms_{tag}"] = rtt("tcp", str(tcp_port), kb, calls)
+            got = rtt_rounds({"zenoh": ("zenoh", target), "bare_zenoh": ("bare", bare_target),
+                              "ws": ("ws", str(ws_port)), "tcp": ("tcp", str(tcp_port))}, kb, calls)
+            for name, r in got.items():
+                out[f"{name}_rtt_ms_{tag}"] = r["median_ms"]
+            # the ratio in each round (same minute, rotating order): its spread is the run's noise
+            out[f"ratio_vs_ws_{tag}_rounds"] = [round(a / b, 3) for a, b in zip(got["zenoh"]["rounds_ms"],
+                                                                                 got["ws"]["rounds_ms"])]
+            out[f"overhead_vs_bare_zenoh_{tag}_rounds"] = [
+                round(a / b, 3) for a, b in zip(got["zenoh"]["rounds_ms"], got["bare_zenoh"]["rounds_ms"])]
             out[f"ratio_vs_ws_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"ws_rtt_ms_{tag}"]
             out[f"ratio_vs_tcp_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"tcp_rtt_ms_{tag}"]
             out[f"overhead_vs_bare_zenoh_{tag}"] = out[f"zenoh_rtt_ms_{tag}"] / out[f"bare_zenoh_rtt_ms_{tag}"]
             out[f"breakdown_{tag}"] = breakdown(target, kb, calls)
-        out["zenoh_rtt_ms_400k_shm"] = rtt("zenoh", shm_target, 400, calls)
-        out["shm_saving_ms_400k"] = out["zenoh_rtt_ms_400k"] - out["zenoh_rtt_ms_400k_shm"]
-        out["ratio_vs_ws_400k_shm"] = out["zenoh_rtt_ms_400k_shm"] / out["ws_rtt_ms_400k"]
+        try:  # SHM is off by default (docs/operations.md); a lost reply here is reported, not fatal
+            out["zenoh_rtt_ms_400k_shm"] = rtt("zenoh", shm_target, 400, calls)
+            out["shm_saving_ms_400k"] = out["zenoh_rtt_ms_400k"] - out["zenoh_rtt_ms_400k_shm"]
+            out["ratio_vs_ws_400k_shm"] = out["zenoh_rtt_ms_400k_shm"] / out["ws_rtt_ms_400k"]
+        except DynamemError as exc:
+            out["zenoh_rtt_ms_400k_shm"] = None
+            out["shm_error"] = f"{type(exc).__name__}: {exc}"
         cpu: dict = {}
         for kind, tgt, pid in (("zenoh", target, zen.pid), ("bare", bare_target, bare.pid),
                                ("ws", str(ws_port), ws.pid)):
