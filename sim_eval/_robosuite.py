@@ -36,6 +36,17 @@ class _DropImportNoise(logging.Filter):
         return not str(record.getMessage()).startswith(_IMPORT_NOISE)
 
 
+def missing_sim_message(exc: ImportError, what: str) -> str:
+    """The message for an ImportError met while importing the simulator: "install the extra" only when a
+    package of the extra itself is missing, else the real cause (e.g. a system library that mujoco or opencv
+    cannot load), so a user does not reinstall what is already there."""
+    missing = getattr(exc, "name", None) or ""
+    if missing.split(".")[0] in ("robosuite", "mujoco", "gymnasium"):
+        return f"{what} needs {missing.split('.')[0]}: pip install 'dynamem[sim]'"
+    return (f"{what}: importing robosuite failed ({type(exc).__name__}: {exc}); the sim extra is installed but "
+            "something it loads is not (a system library such as libGL/libEGL/libgthread, or a Python package)")
+
+
 def import_robosuite() -> ModuleType:
     """Import robosuite without its import-time warnings; returns the module.
 
@@ -49,6 +60,6 @@ def import_robosuite() -> ModuleType:
     try:
         import robosuite
     except ImportError as exc:
-        raise ImportError("dynamem.sim_eval needs robosuite: pip install 'dynamem[sim]'") from exc
+        raise ImportError(missing_sim_message(exc, "dynamem.sim_eval")) from exc
     logger.setLevel(logging.ERROR)             # robosuite set INFO while importing
     return robosuite

@@ -86,13 +86,13 @@ from dynamem.protocol.observation import (
     WRIST_IMAGE_KEY,
 )
 
-from .._robosuite import import_robosuite
+from .._robosuite import import_robosuite, missing_sim_message
 
+import_robosuite()  # quietly (its import-time warnings are not about our tasks); ImportError says what is missing
 try:
-    import_robosuite()  # quietly: robosuite's import-time warnings are not about our tasks
     from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
-except ImportError as exc:  # pragma: no cover - the sim extra is missing
-    raise ImportError("dynamem.sim_eval.tasks needs robosuite: pip install 'dynamem[sim]'") from exc
+except ImportError as exc:  # pragma: no cover - the sim extra cannot load
+    raise ImportError(missing_sim_message(exc, "dynamem.sim_eval.tasks")) from exc
 
 __all__ = [
     "CAMERA_KEYS",

@@ -157,3 +157,17 @@ def test_fast_render_turns_off_shadows_and_reflections():
         assert m.vis.quality.offsamples == 0  # antialias off by default
     finally:
         env.close()
+
+
+def test_missing_sim_message_names_the_extra_only_when_a_sim_package_is_missing():
+    """An ImportError while importing robosuite says "install the extra" only when robosuite, mujoco or
+    gymnasium itself is missing; any other cause (a system library, another package) is shown as it is."""
+    from dynamem.sim_eval._robosuite import missing_sim_message
+
+    gone = ModuleNotFoundError("No module named 'mujoco'", name="mujoco")
+    assert "pip install 'dynamem[sim]'" in missing_sim_message(gone, "x") and "needs mujoco" in missing_sim_message(gone, "x")
+    lib = ImportError("libgthread-2.0.so.0: cannot open shared object file")
+    msg = missing_sim_message(lib, "dynamem.sim_eval")
+    assert "libgthread-2.0.so.0" in msg and "pip install" not in msg
+    other = ModuleNotFoundError("No module named 'cv2'", name="cv2")
+    assert "cv2" in missing_sim_message(other, "x") and "pip install 'dynamem[sim]'" not in missing_sim_message(other, "x")
