@@ -30,6 +30,10 @@ capacity, and the p99 is a queue that grows with the run's length). The 1-episod
 last and its figures pool both runs (``p99_ms_1_first`` / ``p99_ms_1_last``: each alone), so load that comes and
 goes on the machine falls on the baseline as on the rest.
 
+``bare_*`` (1 and 64 episodes): the same clients (threads, shared sessions, period) against the Zenoh floor of
+bench/serving.py (a queryable whose callback only enqueues, one thread replying 400 bytes; the request our act
+request's bytes): ``p99_vs_bare_64`` = our p99 at 64 / the floor's at 64 says how much of the tail is ours.
+
 ``*_64_per_process`` (noop only): the same 64 episodes, one client process (and Zenoh session) each, the other
 way the issue asks about. On a 2-core machine 64 Python processes mostly measure the CPU scheduler (64 runnable
 interpreters with their Zenoh runtimes fight for 2 cores, each wake-up waits for a time slice), not the server;
@@ -46,27 +50,34 @@ the target is bench/soak.py's (<= 5 MB per 1k DynaMem episodes).
 
 ``targets``: the bounds; ``meets_targets``: whether each holds in this run. ``load_avg_start`` / ``load_avg_end``:
 this machine is shared; read the figures with them. ``--quick`` (< 2 min): 2 s per point and >= 100 acts, a
-per-process point of 2 s, RSS capped at 15 s per server. The full run takes about 7-9 minutes on 2 busy cores.
+per-process point of 2 s, RSS capped at 15 s per server. The full run takes about 6 minutes on 2 busy cores.
+``--skip compute|per-process|bare|rss`` leaves a part out.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import threading
 import time
+import uuid
 
 import numpy as np
-from dynamem.client.launch import ServerProcess
+from dynamem.client.launch import ServerProcess, free_port
+from serving import make_act_wire
+from serving import start as start_role
+from serving import stop as stop_role
 from soak import TARGETS as SOAK_TARGETS
 from soak import Server, obs_for
 
 COUNTS = (1, 4, 16, 64)
 COMPUTE_ARGS = ("--arg", "width=512", "--arg", "depth=24", "--arg", "threads=1", "--workers", "2",
                 "--max-batch", "16", "--max-wait-ms", "5")
+HERE = os.path.dirname(os.path.abspath(__file__))
 TARGETS = {"p99_ratio_64": 3.0, "rss_growth_mb_per_1k_episodes": SOAK_TARGETS["rss_growth_mb_per_1k_episodes"]}
 
 
@@ -78,15 +89,47 @@ def make_obs() -> dict:
 
 
 # ------------------------------------------------------------------ the client process role
-def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: float, period_s: float) -> None:
-    """One client process: ``episodes`` PolicyClients on one shared Zenoh session, one thread each. Prints
-    ``ready`` once every episode has begun and warmed up, reads the start time (epoch s) from stdin, runs."""
+class BareEpisode:
+    """The Zenoh floor's client side, an episode of ``bench/serving.py``'s bare server: a plain ``session.get``
+    of our act request's bytes (same size, no codec, no episode on the server)."""
+
+    def __init__(self, session, key: str):
+        from dynamem.protocol import packb
+
+        self.session, self.key, self.payload = session, key, packb(make_act_wire(10))
+
+    def begin(self) -> None:
+        pass
+
+    def end(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> tuple[float, float, int]:
+        for r in self.session.get(self.key, payload=self.payload, timeout=30):
+            r.ok.payload.to_bytes()
+            return float("nan"), float("nan"), 1
+        raise RuntimeError("the bare Zenoh server did not reply")
+
+
+def timed_act(c, obs: dict) -> tuple[float, float, int]:
+    """One act: the server's total and queue time (ms) and the batch it ran in."""
+    if isinstance(c, BareEpisode):
+        return c.act(obs)
+    ch = c.act(obs)
+    return ch.info["timing"]["total_ms"], ch.info["timing"]["queue_ms"], ch.info["batch_size"]
+
+
+def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: float, period_s: float,
+             bare: bool = False) -> None:
+    """One client process: ``episodes`` PolicyClients on one shared Zenoh session, one thread each (``bare``:
+    :class:`BareEpisode` on key ``name``). Prints ``ready`` once every episode has begun and warmed up, reads the
+    start time (epoch s) from stdin, runs."""
     from dynamem.client import PolicyClient
     from dynamem.protocol.transport import ZenohOptions, open_session
 
     session = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
     obs = make_obs()
-    rows: list[list[tuple[float, float, float, int]]] = [[] for _ in range(episodes)]
+    rows: list[list[tuple[float, ...]]] = [[] for _ in range(episodes)]
     errors: list[str] = []
     warmed = threading.Semaphore(0)
     go = threading.Event()
@@ -96,7 +139,8 @@ def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: 
         rng = np.random.default_rng(os.getpid() * 1000 + i)
         c = None
         try:
-            c = PolicyClient(name, namespace=namespace, session=session, timeout_s=30, discover_timeout_s=60)
+            c = (BareEpisode(session, name) if bare else
+                 PolicyClient(name, namespace=namespace, session=session, timeout_s=30, discover_timeout_s=60))
             c.begin()
             for _ in range(3):
                 c.act(obs)
@@ -115,10 +159,10 @@ def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: 
             end = start_at[0] + duration
             nxt = time.perf_counter()
             while time.time() < end:
-                t = time.perf_counter()
-                ch = c.act(obs)
-                tm = ch.info["timing"]
-                rows[i].append(((time.perf_counter() - t) * 1e3, tm["total_ms"], tm["queue_ms"], ch.info["batch_size"]))
+                t, t_wall = time.perf_counter(), time.time()
+                server_ms, queue_ms, batch = timed_act(c, obs)
+                rows[i].append(((time.perf_counter() - t) * 1e3, server_ms, queue_ms, batch, t_wall - start_at[0],
+                                os.getpid() * 1000 + i))
                 nxt += period_s
                 pause = nxt - time.perf_counter()
                 if pause > 0:
@@ -144,13 +188,14 @@ def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: 
     print(json.dumps({"rows": [r for rs in rows for r in rs], "errors": errors}), flush=True)
 
 
-def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, period_s: float) -> dict:
+def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, period_s: float,
+            bare: bool = False) -> dict:
     """Act latency of ``n`` episodes spread over ``procs`` client processes: ``rows`` (one per act: round trip,
     server total, server queue (ms), batch size) and the run's facts."""
     procs = max(1, min(procs, n))
     per = [n // procs + (1 if i < n % procs else 0) for i in range(procs)]
     cmd = [sys.executable, os.path.abspath(__file__), "--role", "load", "--target", ",".join(target),
-           "--duration", str(duration), "--period-ms", str(period_s * 1e3)]
+           "--duration", str(duration), "--period-ms", str(period_s * 1e3), *(["--bare"] if bare else [])]
     ps = [subprocess.Popen([*cmd, "--episodes", str(e)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
           for e in per]
     try:
@@ -177,7 +222,7 @@ def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, p
                 p.wait(10)
     if errors:
         raise SystemExit(f"{n} episodes: {len(errors)} failed: {errors[:3]}")
-    return {"rows": np.asarray(rows, dtype=np.float64).reshape(-1, 4), "client_procs": procs,
+    return {"rows": np.asarray(rows, dtype=np.float64).reshape(-1, 6), "client_procs": procs,
             "duration_s": round(duration, 1), "client_start_up_s": round(start_up_s, 1)}
 
 
@@ -192,18 +237,34 @@ def summary(rows: np.ndarray) -> dict:
             "outside_server_p99_ms": p99(rows[:, 0] - rows[:, 1]), "mean_batch": round(float(rows[:, 3].mean()), 2)}
 
 
-def latency(backbone: str, extra: tuple[str, ...], prefix: str, a, per_process: bool) -> dict:
+@contextlib.contextmanager
+def dynamem_server(backbone: str, *extra: str):
+    with ServerProcess(backbone, *extra) as srv:
+        yield (srv.endpoint, srv.namespace, srv.name)
+
+
+@contextlib.contextmanager
+def bare_server():
+    """``bench/serving.py``'s bare Zenoh server (one worker thread replying 400 bytes) on a free port."""
+    endpoint, key = f"tcp/127.0.0.1:{free_port()}", f"bench/bare/{uuid.uuid4().hex[:6]}"
+    p = start_role([sys.executable, os.path.join(HERE, "serving.py"), "--role", "bare-server",
+                    "--target", f"{endpoint},{key}"])
+    try:
+        yield (endpoint, "", key)
+    finally:
+        stop_role(p)
+
+
+def latency(server, prefix: str, a, counts=COUNTS, per_process: bool = False, bare: bool = False) -> dict:
     """The sweep against one server. The 1-episode baseline runs first and again last (its figures pool both,
     ``p99_ms_1_first`` / ``_last`` each), so load that comes and goes on the machine falls on it as on the rest."""
     out: dict = {}
-    with ServerProcess(backbone, *extra) as srv:
-        target = (srv.endpoint, srv.namespace, srv.name)
+    with server as target:
         runs: dict[str, dict] = {}
-        for key, n, procs in [*((str(n), n, a.procs) for n in (*COUNTS, 1)), ("64_per_process", 64, 64)]:
-            if key == "64_per_process" and not per_process:
-                continue
+        points = [*((str(n), n, a.procs) for n in (*counts, 1)), *([("64_per_process", 64, 64)] if per_process else [])]
+        for key, n, procs in points:
             d = min(40.0, max(a.duration, a.min_acts * a.period_ms / 1e3 / n))
-            r = measure(target, n, procs, d, a.period_ms / 1e3)
+            r = measure(target, n, procs, d, a.period_ms / 1e3, bare)
             if key in runs:  # the baseline's second run
                 out[f"{prefix}p99_ms_1_first"] = summary(runs[key]["rows"])["p99_ms"]
                 out[f"{prefix}p99_ms_1_last"] = summary(r["rows"])["p99_ms"]
@@ -213,6 +274,9 @@ def latency(backbone: str, extra: tuple[str, ...], prefix: str, a, per_process: 
         for key, r in runs.items():
             r = {**summary(r.pop("rows")), **r}
             r["served_vs_offered"] = round(r["acts"] / (r["duration_s"] * int(key.split("_")[0]) / a.period_ms * 1e3), 3)
+            if bare:  # no server timing on the floor
+                r = {k: v for k, v in r.items() if k not in ("server_p99_ms", "queue_p99_ms", "outside_server_p99_ms",
+                                                             "mean_batch")}
             out.update({f"{prefix}{k}_{key}": v for k, v in r.items()})
     for key in ("64", "64_per_process"):
         if f"{prefix}p99_ms_{key}" in out:
@@ -270,12 +334,13 @@ def main() -> int:
     ap.add_argument("--rss-cap-s", type=float, default=120.0, help="seconds per RSS run at most (120)")
     ap.add_argument("--rss-every", type=int, default=1000, help="episodes between RSS samples (1000)")
     ap.add_argument("--rss-acts", type=int, default=4, help="acts per RSS episode (4)")
-    ap.add_argument("--skip", action="append", default=[], choices=("compute", "per-process", "rss"))
+    ap.add_argument("--skip", action="append", default=[], choices=("compute", "per-process", "bare", "rss"))
+    ap.add_argument("--bare", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="about 2 minutes: 2 s per point, RSS capped at 15 s")
     a = ap.parse_args()
     if a.role == "load":
         endpoint, ns, name = a.target.split(",")
-        run_load(endpoint, ns, name, a.episodes, a.duration, a.period_ms / 1e3)
+        run_load(endpoint, ns, name, a.episodes, a.duration, a.period_ms / 1e3, a.bare)
         return 0
     if a.quick:
         a.duration, a.min_acts, a.rss_cap_s, a.rss_every = 2.0, 100, 15.0, 200
@@ -283,9 +348,13 @@ def main() -> int:
     t0 = time.monotonic()
     out: dict = {"load_avg_start": list(os.getloadavg()), "cpus": os.cpu_count(), "period_ms": a.period_ms,
                  "quick": a.quick}
-    out.update(latency("noop", (), "", a, "per-process" not in a.skip))
+    out.update(latency(dynamem_server("noop"), "", a, per_process="per-process" not in a.skip))
+    if "bare" not in a.skip:
+        out.update(latency(bare_server(), "bare_", a, counts=(1, 64), bare=True))
+        out["p99_vs_bare_64"] = round(out["p99_ms_64"] / out["bare_p99_ms_64"], 3)
+        out["p99_vs_bare_1"] = round(out["p99_ms_1"] / out["bare_p99_ms_1"], 3)
     if "compute" not in a.skip:
-        out.update(latency("mlp", COMPUTE_ARGS, "compute_", a, False))
+        out.update(latency(dynamem_server("mlp", *COMPUTE_ARGS), "compute_", a))
     if "rss" not in a.skip:
         on, off = churn(True, a), churn(False, a)
         out["rss_series"] = {"memory_on": on.pop("series"), "memory_off": off.pop("series")}
