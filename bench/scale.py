@@ -50,7 +50,7 @@ the target is bench/soak.py's (<= 5 MB per 1k DynaMem episodes).
 
 ``targets``: the bounds; ``meets_targets``: whether each holds in this run. ``load_avg_start`` / ``load_avg_end``:
 this machine is shared; read the figures with them. ``--quick`` (< 2 min): 2 s per point and >= 100 acts, a
-per-process point of 2 s, RSS capped at 15 s per server. The full run takes about 6 minutes on 2 busy cores.
+per-process point of 2 s, RSS capped at 10 s per server. The full run takes about 6 minutes on 2 busy cores.
 ``--skip compute|per-process|bare|rss`` leaves a part out.
 """
 
@@ -336,14 +336,14 @@ def main() -> int:
     ap.add_argument("--rss-acts", type=int, default=4, help="acts per RSS episode (4)")
     ap.add_argument("--skip", action="append", default=[], choices=("compute", "per-process", "bare", "rss"))
     ap.add_argument("--bare", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--quick", action="store_true", help="about 2 minutes: 2 s per point, RSS capped at 15 s")
+    ap.add_argument("--quick", action="store_true", help="about 2 minutes: 2 s per point, RSS capped at 10 s")
     a = ap.parse_args()
     if a.role == "load":
         endpoint, ns, name = a.target.split(",")
         run_load(endpoint, ns, name, a.episodes, a.duration, a.period_ms / 1e3, a.bare)
         return 0
     if a.quick:
-        a.duration, a.min_acts, a.rss_cap_s, a.rss_every = 2.0, 100, 15.0, 200
+        a.duration, a.min_acts, a.rss_cap_s, a.rss_every = 2.0, 100, 10.0, 200
 
     t0 = time.monotonic()
     out: dict = {"load_avg_start": list(os.getloadavg()), "cpus": os.cpu_count(), "period_ms": a.period_ms,
