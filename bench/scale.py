@@ -26,7 +26,9 @@ reply's ``timing.total_ms``: from its act thread taking the query off Zenoh's ch
 round trip minus server time: codec, Zenoh both ways, the server's channel, wake-ups, the GIL among a client's
 ``n / procs`` threads), ``mean_batch_<n>``, and ``served_vs_offered_<n>`` (acts served / the
 ``n * 1000 / period_ms`` per second the episodes ask for: well below 1 the server or the machine is past its
-capacity, and the p99 is a queue that grows with the run's length). The 1-episode baseline runs first and again
+capacity, and the p99 is a queue that grows with the run's length), ``server_cpu_ms_per_act_<n>`` and
+``server_cores_<n>`` (the server process's CPU time, ``/proc/PID/stat``, per act and per wall second: one
+Python process runs every request's decode, validation and reply under one GIL). The 1-episode baseline runs first and again
 last and its figures pool both runs (``p99_ms_1_first`` / ``p99_ms_1_last``: each alone), so load that comes and
 goes on the machine falls on the baseline as on the rest.
 
@@ -188,10 +190,18 @@ def run_load(endpoint: str, namespace: str, name: str, episodes: int, duration: 
     print(json.dumps({"rows": [r for rs in rows for r in rs], "errors": errors}), flush=True)
 
 
-def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, period_s: float,
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process so far (Linux ``/proc/PID/stat``)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def measure(target: tuple[str, str, str], pid: int, n: int, procs: int, duration: float, period_s: float,
             bare: bool = False) -> dict:
-    """Act latency of ``n`` episodes spread over ``procs`` client processes: ``rows`` (one per act: round trip,
-    server total, server queue (ms), batch size) and the run's facts."""
+    """Act latency of ``n`` episodes spread over ``procs`` client processes against the server ``target``
+    (process ``pid``): ``rows`` (one per act: round trip, server total, server queue (ms), batch size, start
+    time, episode) and the run's facts, with the server's CPU seconds and the wall seconds they were spent in."""
     procs = max(1, min(procs, n))
     per = [n // procs + (1 if i < n % procs else 0) for i in range(procs)]
     cmd = [sys.executable, os.path.abspath(__file__), "--role", "load", "--target", ",".join(target),
@@ -208,6 +218,7 @@ def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, p
         for p in ps:
             p.stdin.write(f"{start_at}\n")
             p.stdin.flush()
+        cpu0, wall0 = cpu_s(pid), time.monotonic()
         rows: list[list[float]] = []
         errors: list[str] = []
         for p in ps:
@@ -215,6 +226,7 @@ def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, p
             res = json.loads(out.strip().splitlines()[-1])
             rows += res["rows"]
             errors += res["errors"]
+        cpu, wall = cpu_s(pid) - cpu0, time.monotonic() - wall0
     finally:
         for p in ps:
             if p.poll() is None:
@@ -223,7 +235,7 @@ def measure(target: tuple[str, str, str], n: int, procs: int, duration: float, p
     if errors:
         raise SystemExit(f"{n} episodes: {len(errors)} failed: {errors[:3]}")
     return {"rows": np.asarray(rows, dtype=np.float64).reshape(-1, 6), "client_procs": procs,
-            "duration_s": round(duration, 1), "client_start_up_s": round(start_up_s, 1)}
+            "duration_s": round(duration, 1), "client_start_up_s": round(start_up_s, 1), "cpu": cpu, "wall": wall}
 
 
 def _p99(x: np.ndarray) -> float:
@@ -240,7 +252,7 @@ def summary(rows: np.ndarray) -> dict:
 @contextlib.contextmanager
 def dynamem_server(backbone: str, *extra: str):
     with ServerProcess(backbone, *extra) as srv:
-        yield (srv.endpoint, srv.namespace, srv.name)
+        yield (srv.endpoint, srv.namespace, srv.name), srv.proc.pid
 
 
 @contextlib.contextmanager
@@ -250,7 +262,7 @@ def bare_server():
     p = start_role([sys.executable, os.path.join(HERE, "serving.py"), "--role", "bare-server",
                     "--target", f"{endpoint},{key}"])
     try:
-        yield (endpoint, "", key)
+        yield (endpoint, "", key), p.pid
     finally:
         stop_role(p)
 
@@ -259,20 +271,24 @@ def latency(server, prefix: str, a, counts=COUNTS, per_process: bool = False, ba
     """The sweep against one server. The 1-episode baseline runs first and again last (its figures pool both,
     ``p99_ms_1_first`` / ``_last`` each), so load that comes and goes on the machine falls on it as on the rest."""
     out: dict = {}
-    with server as target:
+    with server as (target, pid):
         runs: dict[str, dict] = {}
         points = [*((str(n), n, a.procs) for n in (*counts, 1)), *([("64_per_process", 64, 64)] if per_process else [])]
         for key, n, procs in points:
             d = min(40.0, max(a.duration, a.min_acts * a.period_ms / 1e3 / n))
-            r = measure(target, n, procs, d, a.period_ms / 1e3, bare)
+            r = measure(target, pid, n, procs, d, a.period_ms / 1e3, bare)
             if key in runs:  # the baseline's second run
                 out[f"{prefix}p99_ms_1_first"] = summary(runs[key]["rows"])["p99_ms"]
                 out[f"{prefix}p99_ms_1_last"] = summary(r["rows"])["p99_ms"]
                 r["rows"] = np.concatenate([runs[key]["rows"], r["rows"]])
-                r["duration_s"] += runs[key]["duration_s"]
+                for k in ("duration_s", "cpu", "wall"):
+                    r[k] += runs[key][k]
             runs[key] = r
         for key, r in runs.items():
             r = {**summary(r.pop("rows")), **r}
+            cpu, wall = r.pop("cpu"), r.pop("wall")
+            r["server_cpu_ms_per_act"] = round(cpu * 1e3 / max(1, r["acts"]), 3)
+            r["server_cores"] = round(cpu / wall, 3)
             r["served_vs_offered"] = round(r["acts"] / (r["duration_s"] * int(key.split("_")[0]) / a.period_ms * 1e3), 3)
             if bare:  # no server timing on the floor
                 r = {k: v for k, v in r.items() if k not in ("server_p99_ms", "queue_p99_ms", "outside_server_p99_ms",
