@@ -21,16 +21,17 @@ machine. Two backbones, each its own server:
   observations (read it against ``compute_mean_batch_<n>``), not only the serving path.
 
 For each point also (where the growth is): ``server_p99_ms_<n>`` (the server's receipt-to-reply time, the
-reply's ``timing.total_ms``: from its act thread taking the query off Zenoh's channel to handing Zenoh the reply),
-``queue_p99_ms_<n>`` (its ``queue_ms``: waiting for a batch and a worker), ``outside_server_p99_ms_<n>`` (p99 of
-round trip minus server time: codec, Zenoh both ways, the server's channel, wake-ups, the GIL among a client's
-``n / procs`` threads), ``mean_batch_<n>``, and ``served_vs_offered_<n>`` (acts served / the
-``n * 1000 / period_ms`` per second the episodes ask for: well below 1 the server or the machine is past its
-capacity, and the p99 is a queue that grows with the run's length), ``server_cpu_ms_per_act_<n>`` and
-``server_cores_<n>`` (the server process's CPU time, ``/proc/PID/stat``, per act and per wall second: one
-Python process runs every request's decode, validation and reply under one GIL). The 1-episode baseline runs first and again
-last and its figures pool both runs (``p99_ms_1_first`` / ``p99_ms_1_last``: each alone), so load that comes and
-goes on the machine falls on the baseline as on the rest.
+reply's ``timing.total_ms``: from an act thread taking the query off the server's act inbox to handing Zenoh the
+reply; the wait in that inbox, behind other queries, is NOT in it), ``queue_p99_ms_<n>`` (its ``queue_ms``:
+waiting for a batch and a worker), ``outside_server_p99_ms_<n>`` (p99 of round trip minus server time: codec,
+Zenoh both ways, the server's inbox, wake-ups, the GIL among a client's ``n / procs`` threads),
+``mean_batch_<n>``, ``served_vs_offered_<n>`` (acts served / the ``n * 1000 / period_ms`` per second the
+episodes ask for: well below 1 the server or the machine is past its capacity, and the p99 is a queue that grows
+with the run's length), ``server_cpu_ms_per_act_<n>`` and ``server_cores_<n>`` (the server process's CPU time,
+``/proc/PID/stat``, per act and per wall second: one Python process runs every request's decode, validation and
+reply under one GIL). The 1-episode baseline runs first and again last and its figures pool both runs
+(``p99_ms_1_first`` / ``p99_ms_1_last``: each alone), so load that comes and goes on the machine falls on the
+baseline as on the rest.
 
 ``bare_*`` (1 and 64 episodes): the same clients (threads, shared sessions, period) against the Zenoh floor of
 bench/serving.py (a queryable whose callback only enqueues, one thread replying 400 bytes; the request our act
@@ -289,7 +290,8 @@ def latency(server, prefix: str, a, counts=COUNTS, per_process: bool = False, ba
             cpu, wall = r.pop("cpu"), r.pop("wall")
             r["server_cpu_ms_per_act"] = round(cpu * 1e3 / max(1, r["acts"]), 3)
             r["server_cores"] = round(cpu / wall, 3)
-            r["served_vs_offered"] = round(r["acts"] / (r["duration_s"] * int(key.split("_")[0]) / a.period_ms * 1e3), 3)
+            offered = r["duration_s"] * int(key.split("_")[0]) * 1e3 / a.period_ms
+            r["served_vs_offered"] = round(r["acts"] / offered, 3)
             if bare:  # no server timing on the floor
                 r = {k: v for k, v in r.items() if k not in ("server_p99_ms", "queue_p99_ms", "outside_server_p99_ms",
                                                              "mean_batch")}
