@@ -9,7 +9,7 @@ Threads::
     janitor ── evicts sessions idle past the TTL
 
 A Zenoh callback queryable runs every handler on ONE Python thread, so no handler does work in a callback: the
-act queryable's callback only puts the query on a FIFO (``queue.SimpleQueue``, measured ~0.1 ms cheaper per
+act queryable's callback only puts the query, with its arrival time, on a FIFO (``queue.SimpleQueue``, measured ~0.1 ms cheaper per
 request at 10 KB than a Zenoh FIFO channel read by a Python thread), read by ``workers + 1`` act threads. The thread that receives a request queues
 it and then, when one of the ``workers`` backbone slots is free, becomes the batch collector itself and runs the
 batch: no thread hand-off between receipt and inference (a wake-up of another Python thread costs ~0.05-0.1 ms
@@ -313,7 +313,12 @@ class PolicyServer:
         for name in self._handlers:
             if name == "act":
                 n = self.config.batching.workers + 1
-                q = z.declare_queryable(self.keys.endpoint(name), self._act_inbox.put, complete=True)
+                put, clock = self._act_inbox.put, time.perf_counter
+
+                def on_act(query, put=put, clock=clock) -> None:  # stamped here: timing covers the inbox wait
+                    put((query, clock()))
+
+                q = z.declare_queryable(self.keys.endpoint(name), on_act, complete=True)
                 for i in range(n):
                     self._spawn(f"worker-act-{i}", self._act_thread)
             else:
@@ -483,12 +488,12 @@ class PolicyServer:
         while True:
             while len(queued) and self._serve_queued():  # len(): no locks taken when nothing is queued
                 pass
-            query = inbox.get()
-            if query is None:
+            item = inbox.get()
+            if item is None:
                 break
-            if query is _KICK:  # the writer made a queued request eligible: serve it
+            if item is _KICK:  # the writer made a queued request eligible: serve it
                 continue
-            t = time.perf_counter()
+            query, t = item  # t: when Zenoh's callback received it (queue_ms includes the wait for a thread)
             p = query.payload
             self.handle("act", p.to_bytes() if p is not None else b"", _ZenohReply(query, key), t)
         self._worker()
