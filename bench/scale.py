@@ -21,10 +21,10 @@ machine. Two backbones, each its own server:
   observations (read it against ``compute_mean_batch_<n>``), not only the serving path.
 
 For each point also (where the growth is): ``server_p99_ms_<n>`` (the server's receipt-to-reply time, the
-reply's ``timing.total_ms``: from an act thread taking the query off the server's act inbox to handing Zenoh the
-reply; the wait in that inbox, behind other queries, is NOT in it), ``queue_p99_ms_<n>`` (its ``queue_ms``:
-waiting for a batch and a worker), ``outside_server_p99_ms_<n>`` (p99 of round trip minus server time: codec,
-Zenoh both ways, the server's inbox, wake-ups, the GIL among a client's ``n / procs`` threads),
+reply's ``timing.total_ms``: from Zenoh's callback putting the query on the server's act inbox to handing Zenoh
+the reply, so the wait in that inbox behind other queries is in it), ``queue_p99_ms_<n>`` (its ``queue_ms``:
+waiting for an act thread, a batch and a worker), ``outside_server_p99_ms_<n>`` (p99 of round trip minus server
+time: codec, Zenoh both ways, wake-ups, the GIL among a client's ``n / procs`` threads),
 ``mean_batch_<n>``, ``served_vs_offered_<n>`` (acts served / the ``n * 1000 / period_ms`` per second the
 episodes ask for: well below 1 the server or the machine is past its capacity, and the p99 is a queue that grows
 with the run's length), ``server_cpu_ms_per_act_<n>`` and ``server_cores_<n>`` (the server process's CPU time,
