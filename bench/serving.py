@@ -296,10 +296,17 @@ def rtt(kind: str, target: str, kb: int, calls: int) -> float:
 
 
 def process_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system, every thread) a process has used so far (``/proc/<pid>/stat``)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """CPU seconds a process's live threads have run so far, in nanoseconds' resolution (the first field of each
+    ``/proc/<pid>/task/<tid>/schedstat``; ``/proc/<pid>/stat`` counts 10 ms ticks, too coarse for a few hundred
+    sub-millisecond requests). The servers' threads live as long as the process, so none is missed."""
+    total = 0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (FileNotFoundError, ProcessLookupError):  # a thread that ended meanwhile
+            continue
+    return total / 1e9
 
 
 def machine_busy_s() -> float:
