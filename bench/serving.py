@@ -37,8 +37,9 @@ Prints ONE JSON object. Every ratio compares figures measured in this same run o
   where batch 1 streams the weights once per observation; on this CPU MKL's batch-1 path is already within ~5x of
   its batch-16 efficiency per request and two unbatched workers use both cores, so the ceiling is lower.
 - ``openpi_compute_throughput_16``: the same deep ``mlp`` backbone behind openpi's ``WebsocketPolicyServer``
-  (one ``infer`` at a time on its event loop, torch with 2 intra-op threads: both cores), 16 client
-  processes; ``batched_vs_openpi_16`` = ours batched / it (target >= 3). ``backbone_alone_batch16_per_s``: the
+  (one ``infer`` at a time on its event loop), 16 client processes, the better of torch with 1 and with 2
+  intra-op threads (``*_threads1`` / ``*_threads2``: 2 threads use both cores on a quiet machine and thrash on
+  a loaded one); ``batched_vs_openpi_16`` = ours batched / it (target >= 3). ``backbone_alone_batch16_per_s``: the
   backbone's own ``act_batch`` of 16 observations in one process, 1 thread, best of 20 (acts/s);
   ``serving_efficiency_16`` = ours batched (2 workers, 1 thread each) / it (target >= 0.8).
   ``compute_server_cpu_share_*_16`` / ``openpi_compute_server_cpu_share_16``: the server process's part of the
@@ -93,13 +94,13 @@ def run_ws_server(port: int) -> None:
     WebsocketPolicyServer(Noop(), host="127.0.0.1", port=port, metadata={"backbone": "noop"}).serve_forever()
 
 
-def run_ws_mlp_server(port: int, width: int, depth: int) -> None:
-    """openpi's server hosting the same torch backbone ours serves (``mlp``), 2 intra-op threads."""
+def run_ws_mlp_server(port: int, width: int, depth: int, threads: int = 2) -> None:
+    """openpi's server hosting the same torch backbone ours serves (``mlp``), ``threads`` intra-op threads."""
     from dynamem.server.adapters import make_backbone
     from openpi_client.base_policy import BasePolicy as OpenpiPolicy
     from openpi_server import WebsocketPolicyServer
 
-    policy = make_backbone("mlp", width=width, depth=depth, threads=2)
+    policy = make_backbone("mlp", width=width, depth=depth, threads=threads)
 
     class Wrapped(OpenpiPolicy):
         def infer(self, obs):
@@ -463,13 +464,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer calls and shorter load phases")
     ap.add_argument("--skip-compute", action="store_true", help="skip the compute-bound batching section")
     ap.add_argument("--reply-bytes", type=int, default=400)
+    ap.add_argument("--threads", type=int, default=2, help="(ws-mlp-server) torch intra-op threads")
     a = ap.parse_args()
     if a.role == "ws-server":
         return run_ws_server(a.port)
     if a.role == "tcp-server":
         return run_tcp_server(a.port)
     if a.role == "ws-mlp-server":
-        return run_ws_mlp_server(a.port, 512, 24)
+        return run_ws_mlp_server(a.port, 512, 24, a.threads)
     if a.role == "bare-server":
         endpoint, key = a.target.split(",")
         return run_bare_zenoh_server(endpoint, key, a.reply_bytes)
@@ -555,16 +557,20 @@ def main() -> None:
                 stop(srv)
         out[f"batching_speedup_16{net}"] = (out[f"compute_throughput{net}_batched_16"]
                                             / out[f"compute_throughput{net}_unbatched_16"])
-    port = free_port()
-    ws = start([sys.executable, __file__, "--role", "ws-mlp-server", "--port", str(port)], ready=None)
-    try:
-        wait_port(port)
-        share = {}
-        out["openpi_compute_throughput_16"] = throughput("ws", str(port), 16, dur * 1.5, server_pid=ws.pid,
-                                                         share=share)
-        out["openpi_compute_server_cpu_share_16"] = share.get("server")
-    finally:
-        stop(ws)
+    for threads in (1, 2):  # the baseline gets its better thread count (2 threads thrash on a loaded machine)
+        port = free_port()
+        ws = start([sys.executable, __file__, "--role", "ws-mlp-server", "--port", str(port),
+                    "--threads", str(threads)], ready=None)
+        try:
+            wait_port(port)
+            share = {}
+            out[f"openpi_compute_throughput_16_threads{threads}"] = throughput("ws", str(port), 16, dur * 1.5,
+                                                                               server_pid=ws.pid, share=share)
+            out[f"openpi_compute_server_cpu_share_16_threads{threads}"] = share.get("server")
+        finally:
+            stop(ws)
+    out["openpi_compute_throughput_16"] = max(out["openpi_compute_throughput_16_threads1"],
+                                              out["openpi_compute_throughput_16_threads2"])
     out["batched_vs_openpi_16"] = out["compute_throughput_batched_16"] / out["openpi_compute_throughput_16"]
     out["backbone_alone_batch16_per_s"] = backbone_alone_batch16(512, 24)
     out["serving_efficiency_16"] = out["compute_throughput_batched_16"] / out["backbone_alone_batch16_per_s"]
