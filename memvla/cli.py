@@ -45,6 +45,16 @@ def register(sub) -> None:
     p.add_argument("--no-prev-action", action="store_true",
                    help="do not read observation/prev_action (the previously executed action)")
     p.add_argument("--no-scene", action="store_true", help="do not read the scene vector (privileged/* keys)")
+    p.add_argument("--inject", choices=("trunk", "decision"), default="trunk",
+                   help="trunk: the memory readout is added to the trunk features (gated); decision: memory only "
+                        "feeds a label-supervised decision vector and a gated action residual (docs/memvla.md)")
+    p.add_argument("--aux-task", type=float, default=0.0,
+                   help="--inject decision: weight of the hidden-variable (stage-name list) loss from memory")
+    p.add_argument("--aux-stage", type=float, default=0.0,
+                   help="--inject decision: weight of the stages-completed loss from memory")
+    p.add_argument("--init-from", default="", help="start from this memvla checkpoint's weights (shared names)")
+    p.add_argument("--freeze-trunk", action="store_true",
+                   help="keep the trunk and action head of --init-from fixed (train the memory path only)")
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -62,7 +72,9 @@ def _run(args) -> int:
                           history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
                           upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
                           aux_past=args.aux_past, progress_bins=args.progress_bins,
-                          prev_action=not args.no_prev_action, scene=not args.no_scene,
+                          prev_action=not args.no_prev_action, scene=not args.no_scene, inject=args.inject,
+                          aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
+                          freeze_trunk=args.freeze_trunk,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                           progress=not args.no_progress)
         train(cfg)

@@ -14,6 +14,11 @@ Architecture::
     h'      =  h + tanh(gate) * W_o r   where some slot is valid,   h' = h   where none is
     actions =  MLP(h') -> (H, 7), de-normalised with the training set's statistics
 
+    inject="decision" (the memory never reaches h):
+    s       =  masked attention(query = learned + prompt embedding, keys/values = M) + count embedding
+    z       =  [softmax(task_head(s)), softmax(stage_head(s))], detached (trained by the label losses only)
+    actions =  MLP(h) + tanh(res_gate) * res_head([h detached, z])   where some slot is valid
+
 The memory path is exactly inert until trained: ``gate`` starts at zero, so ``tanh(gate) * x == 0`` and
 ``h' == h`` bit for bit (``W_o`` is a normal init so that the gate receives gradient). Masked slots are excluded
 from both attentions with -inf scores, and a bank with no valid slot (empty, or zeroed by the middleware) skips
@@ -60,7 +65,15 @@ class MemVLAConfig:
     this side inside the network (0 = as given); ``mem_pool``: each memory latent is average-pooled to
     ``mem_pool`` x ``mem_pool`` before its MLP encoder; ``trunk_blocks``: residual MLP blocks of the trunk; ``prev_action``: also read ``observation/prev_action`` (the
     previously executed action, part of every observation: it tells a rising arm from a descending one at the
-    same pose, which the state alone cannot)."""
+    same pose, which the state alone cannot).
+
+    ``inject``: where the memory enters. ``"trunk"``: the readout is added to the trunk features ``h`` (gated).
+    ``"decision"``: the memory never touches ``h``; a learned query (plus the prompt embedding) reads the memory
+    tokens into a summary ``s`` whose two heads predict the task's hidden variable (``task_classes``: the
+    episode's stage-name list, e.g. which drawer) and the stages completed so far (``stage_classes``). Their
+    softmaxes, detached, form the decision vector ``z``; a small head maps (``h`` detached, ``z``) to an action
+    residual, added through a zero-initialised gate: ``actions = head(h) + tanh(res_gate) * res_head(h, z)``. The
+    action loss cannot push episode identity through ``z`` (it is detached); only the labels shape it."""
 
     prompts: tuple[str, ...] = ()
     state_dim: int = 8
@@ -77,8 +90,16 @@ class MemVLAConfig:
     mem_pool: int = 4
     trunk_blocks: int = 3
     prev_action: bool = True
+    inject: str = "trunk"
+    task_classes: int = 0
+    stage_classes: int = 0
 
     def __post_init__(self):
+        if self.inject not in ("trunk", "decision"):
+            raise ValueError(f"inject must be 'trunk' or 'decision', got {self.inject!r}")
+        if self.inject == "decision" and (self.task_classes < 1 or self.stage_classes < 1):
+            raise ValueError("inject='decision' needs task_classes >= 1 and stage_classes >= 1 (the labels its "
+                             "decision vector is trained on)")
         if self.dim % self.heads:
             raise ValueError(f"dim {self.dim} must be a multiple of heads {self.heads}")
         if len(set(self.prompts)) != len(self.prompts):
@@ -176,6 +197,15 @@ class MemVLANet(nn.Module):
                                   nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
         self.progress_head = nn.Linear(d, cfg.progress_bins)
         self.past_head = nn.Linear(d, cfg.chunk_len * cfg.action_dim)
+        if cfg.inject == "decision":
+            zdim = cfg.task_classes + cfg.stage_classes
+            self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
+            self.dec_attn = _Attention(d, cfg.heads)
+            self.task_head = nn.Linear(d, cfg.task_classes)
+            self.stage_head = nn.Linear(d, cfg.stage_classes)
+            self.res_head = nn.Sequential(nn.LayerNorm(d + zdim), nn.Linear(d + zdim, 2 * d), nn.GELU(),
+                                          nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
+            self.res_gate = nn.Parameter(torch.zeros(cfg.chunk_len * cfg.action_dim))
         # data statistics (set by training, saved with the weights)
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
@@ -229,6 +259,14 @@ class MemVLANet(nn.Module):
         """-> (readout r (B, D), any_valid (B,) bool). Rows without a valid slot give r computed over slot 0
         (finite, never used for actions: the caller selects h for them). ``pooled`` (B, S, F): the entries
         already through :meth:`pool_entries` (then ``latents`` may be None)."""
+        m, safe, any_valid = self.memory_tokens(latents, mask, times, pooled)
+        r = self.read_attn(self.read_norm(h)[:, None, :], self.mem_norm2(m), safe)[:, 0]
+        r = r + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))   # how many entries: counting tasks
+        return r, any_valid
+
+    def memory_tokens(self, latents: torch.Tensor | None, mask: torch.Tensor, times: torch.Tensor | None = None,
+                      pooled: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (memory tokens M (B, S, D), the attendable-slot mask (B, S), any_valid (B,))."""
         B, S = mask.shape
         if S > self.cfg.max_slots:
             raise ValueError(f"the bank has {S} slots; this model reads at most {self.cfg.max_slots}")
@@ -249,9 +287,17 @@ class MemVLANet(nn.Module):
         m = m + self.mem_self(self.mem_norm1(m), self.mem_norm1(m), safe)
         mf = m.reshape(B * S, -1)       # the MLP on live slots only (the others are never read)
         m = mf.index_copy(0, live, self.mem_mlp(mf[live])).view(B, S, -1)
-        r = self.read_attn(self.read_norm(h)[:, None, :], self.mem_norm2(m), safe)[:, 0]
-        r = r + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))   # how many entries: counting tasks
-        return r, any_valid
+        return m, safe, any_valid
+
+    def decision(self, prompt: torch.Tensor, latents: torch.Tensor | None, mask: torch.Tensor,
+                 times: torch.Tensor | None = None, pooled: torch.Tensor | None = None):
+        """``inject='decision'``: -> (task logits, stage logits, any_valid), from the memory tokens and the
+        prompt only (never the current frame)."""
+        m, safe, any_valid = self.memory_tokens(latents, mask, times, pooled)
+        q = (self.dec_query + self.prompt_emb(prompt).detach())[:, None, :]
+        s = self.dec_attn(q, self.mem_norm2(m), safe)[:, 0]
+        s = s + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))
+        return self.task_head(s), self.stage_head(s), any_valid
 
     def forward(self, image, state, prompt, latents=None, mask=None, times=None, scene=None,
                 pooled=None, image_prepped=None, prev_action=None) -> dict[str, torch.Tensor]:
@@ -261,6 +307,18 @@ class MemVLANet(nn.Module):
         cfg = self.cfg
         h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         out: dict[str, torch.Tensor] = {}
+        if cfg.inject == "decision":
+            a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+            if latents is not None or pooled is not None:
+                task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled)
+                z = torch.cat([torch.softmax(task_logits, -1), torch.softmax(stage_logits, -1)], -1).detach()
+                res = self.res_head(torch.cat([h.detach(), z], -1))
+                delta = (torch.tanh(self.res_gate) * res).view(-1, cfg.chunk_len, cfg.action_dim)
+                a = torch.where(any_valid[:, None, None], a + delta, a)
+                out["task_logits"], out["stage_logits"], out["memory_valid"] = task_logits, stage_logits, any_valid
+            out["actions_norm"] = a
+            out["actions"] = a * self.action_std + self.action_mean
+            return out
         if latents is not None or pooled is not None:
             r, any_valid = self.memory_readout(h, latents, mask, times, pooled)
             delta = torch.tanh(self.gate) * self.read_out(r)
@@ -277,6 +335,12 @@ class MemVLANet(nn.Module):
         """Make the memory path inert again (the untrained state): gate = 0."""
         with torch.no_grad():
             self.gate.zero_()
+            if self.cfg.inject == "decision":
+                self.res_gate.zero_()
+
+    def memory_gate(self) -> torch.Tensor:
+        """The gate the memory enters through (``gate`` or, for ``inject='decision'``, ``res_gate``)."""
+        return self.res_gate if self.cfg.inject == "decision" else self.gate
 
 
 def _time_features(times: torch.Tensor) -> torch.Tensor:

@@ -63,6 +63,11 @@ class TrainConfig:
     mem_pool: int = 4
     trunk_blocks: int = 3
     prev_action: bool = True
+    inject: str = "trunk"
+    aux_task: float = 0.0
+    aux_stage: float = 0.0
+    init_from: str = ""
+    freeze_trunk: bool = False
     checkpoint_every: int = 500
     log_every: int = 10
     threads: int = 0
@@ -77,6 +82,13 @@ class TrainConfig:
         for name in ("history_dropout", "slot_dropout"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.inject not in ("trunk", "decision"):
+            raise ValueError(f"inject must be 'trunk' or 'decision', got {self.inject!r}")
+        if self.freeze_trunk and not self.init_from:
+            raise ValueError("freeze_trunk keeps the trunk and action head of --init-from fixed; give --init-from")
+        if self.inject == "decision" and self.arm == "control":
+            raise ValueError("inject='decision' only changes how memory enters; train the control arm with the "
+                             "default inject='trunk' (its memory is zeroed throughout)")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
             raise ValueError("steps, batch_size, checkpoint_every and log_every must be >= 1")
 
@@ -104,6 +116,7 @@ class Episode:
     n_stages: int
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
+    variant: str = ""         # the demo's stage-name list (JSON): its hidden variable, e.g. which drawer
     prev_actions: np.ndarray | None = None           # (T, A) float32 observation/prev_action
     scene_raw: dict = field(default_factory=dict)   # privileged/<key> -> (T, ...) as recorded
     scene: np.ndarray | None = None                  # (T, Dc) float32 (dynamem.memvla.scene.scene_matrix)
@@ -179,6 +192,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
                     n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene,
+                    variant=json.dumps([demo.instruction, list(demo.stage_names)]),
                     prev_actions=_prev_actions(demo.obs, demo.actions)))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
@@ -371,11 +385,16 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     if data is None:
         data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene)
     ep0 = data.episodes[0]
+    variants = sorted({e.variant for e in data.episodes})
+    variant_id = {v: i for i, v in enumerate(variants)}
+    n_stage_cls = max(e.n_stages for e in data.episodes) + 1
+    dec = {"inject": "decision", "task_classes": len(variants), "stage_classes": n_stage_cls} \
+        if cfg.inject == "decision" else {}
     mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
                         entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
-                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action)
+                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action, **dec)
     torch.manual_seed(cfg.seed)
     net = MemVLANet(mcfg)
     all_states = np.concatenate([e.states for e in data.episodes])
@@ -398,8 +417,15 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         if len(entries):
             net.entry_mean.copy_(entries.mean(0))
             net.entry_std.copy_(entries.std(0, unbiased=False).clamp(min=1e-3))
+    if cfg.init_from:
+        _init_from(net, cfg.init_from)
+    if cfg.freeze_trunk:
+        for name, prm in net.named_parameters():
+            if name.split(".")[0] in TRUNK_PARAMS:
+                prm.requires_grad_(False)
     vocab = {p: i for i, p in enumerate(mcfg.prompts)}
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW([q for q in net.parameters() if q.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = torch.from_numpy(np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64))
     model_path, state_path, log_path = out / "model.safetensors", out / "train_state.safetensors", out / "loss.jsonl"
@@ -427,7 +453,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             g["lr"] = _lr(cfg, step)
         pick = torch.multinomial(weights, cfg.batch_size, replacement=True, generator=gen).numpy()
         drop_all = (torch.rand(cfg.batch_size, generator=gen) < cfg.history_dropout).numpy()
-        obs, fut, past, prog = [], [], [], []
+        obs, fut, past, prog, var, stg = [], [], [], [], [], []
         for b, j in enumerate(pick):
             i, t = (int(x) for x in data.index[j])
             ep = data.episodes[i]
@@ -436,6 +462,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             fut.append(f_)
             past.append(p_)
             prog.append(progress_bin(int(ep.stage_before[t]), ep.n_stages, cfg.progress_bins))
+            var.append(variant_id[ep.variant])
+            stg.append(int(ep.stage_before[t]))
         kw = collate(obs, vocab)
         if cfg.slot_dropout > 0:
             keep = torch.rand(kw["mask"].shape, generator=gen) >= cfg.slot_dropout
@@ -446,22 +474,31 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         l_act = (o["actions_norm"] - fut_n).abs().mean()      # up-weighting acts through the sampler
         loss = l_act
         valid = o["memory_valid"]
-        l_prog = l_past = None
-        if cfg.aux_progress > 0 and bool(valid.any()):
+        l_prog = l_past = l_task = l_stage = None
+        if cfg.aux_task > 0 and "task_logits" in o and bool(valid.any()):
+            l_task = F.cross_entropy(o["task_logits"][valid], torch.tensor(var)[valid])
+            loss = loss + cfg.aux_task * l_task
+        if cfg.aux_stage > 0 and "stage_logits" in o and bool(valid.any()):
+            l_stage = F.cross_entropy(o["stage_logits"][valid], torch.tensor(stg)[valid])
+            loss = loss + cfg.aux_stage * l_stage
+        if cfg.aux_progress > 0 and "progress_logits" in o and bool(valid.any()):
             l_prog = F.cross_entropy(o["progress_logits"][valid], torch.tensor(prog)[valid])
             loss = loss + cfg.aux_progress * l_prog
-        if cfg.aux_past > 0 and bool(valid.any()):
+        if cfg.aux_past > 0 and "past" in o and bool(valid.any()):
             past_n = (torch.from_numpy(np.stack(past)) - a_mean) / a_std
             l_past = (o["past"][valid] - past_n[valid]).abs().mean()
             loss = loss + cfg.aux_past * l_past
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_([q for q in net.parameters() if q.requires_grad], 1.0)
         opt.step()
         last = {"step": step, "loss": loss.item(), "action": l_act.item(),
                 "progress": None if l_prog is None else l_prog.item(),
                 "past": None if l_past is None else l_past.item(), "lr": opt.param_groups[0]["lr"],
-                "gate": torch.tanh(net.gate.detach()).abs().mean().item(), "wall_s": time.perf_counter() - t0}
+                "task": None if l_task is None else l_task.item(),
+                "stage": None if l_stage is None else l_stage.item(),
+                "gate": torch.tanh(net.memory_gate().detach()).abs().mean().item(),
+                "wall_s": time.perf_counter() - t0}
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
             rows.append(last)
             bar.set_postfix(loss=f"{last['loss']:.4f}")
@@ -481,6 +518,27 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                "final": last, "wall_s": round(time.perf_counter() - t0, 3)}
     log(json.dumps(summary))
     return summary
+
+
+# the motor path: what ``freeze_trunk`` keeps at the ``init_from`` checkpoint's values
+TRUNK_PARAMS = ("img", "state_in", "scene_in", "prev_in", "prompt_emb", "trunk_norm", "trunk", "head")
+
+
+def _init_from(net, path: str) -> None:
+    """Copy every tensor of checkpoint ``path`` whose name the network shares (the normalisation buffers
+    included); refuses a checkpoint trained on other prompts, scene layout or sizes, naming what differs."""
+    from .checkpoint import load_checkpoint
+
+    src = load_checkpoint(path)
+    a, b = src.cfg, net.cfg
+    for name in ("prompts", "scene_keys", "state_dim", "action_dim", "chunk_len", "dim", "image_size",
+                 "prev_action", "trunk_blocks"):
+        if getattr(a, name) != getattr(b, name):
+            raise ValueError(f"--init-from {path}: its {name} is {getattr(a, name)!r}, this run's is "
+                             f"{getattr(b, name)!r}; initialise from a checkpoint trained on the same data and sizes")
+    own = net.state_dict()
+    shared = {k: v for k, v in src.state_dict().items() if k in own and own[k].shape == v.shape}
+    net.load_state_dict(shared, strict=False)
 
 
 def config_fields() -> list[str]:
