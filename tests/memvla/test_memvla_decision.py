@@ -23,11 +23,10 @@ def dataset(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("mvd"), "dynamem")
 
 
-def _outputs(net, demos, cache, zeroed):
+def _outputs(net, data, zeroed):
     from dynamem.memvla.model import prepare_batch
-    from dynamem.memvla.train import load_training_data, sample_obs
+    from dynamem.memvla.train import sample_obs
 
-    data = load_training_data([demos], [cache], scene=bool(net.cfg.scene_keys))
     ep = data.episodes[0]
     obs = [sample_obs(ep, t, zeroed) for t in (0, 5, 40, len(ep.actions) - 1)]
     b = prepare_batch(obs, net.cfg)
@@ -77,9 +76,12 @@ def test_init_from_frozen_trunk_trains_only_the_memory_path(dataset, tmp_path):
     assert float(net.res_gate.detach().abs().max()) > 0
     rows = [json.loads(x) for x in (out / "loss.jsonl").read_text().splitlines()]
     assert all(r["task"] is not None and r["stage"] is not None for r in rows)
-    # zeroed memory: the decision model acts exactly as its source checkpoint
-    assert torch.equal(_outputs(net, demos, cache, zeroed=True), _outputs(src, demos, cache, zeroed=True))
-    assert not torch.equal(_outputs(net, demos, cache, zeroed=False), _outputs(src, demos, cache, zeroed=True))
+    # zeroed memory: the decision model acts exactly as its source checkpoint; with memory it does not
+    from dynamem.memvla.train import load_training_data
+
+    data = load_training_data([demos], [cache])
+    assert torch.equal(_outputs(net, data, zeroed=True), _outputs(src, data, zeroed=True))
+    assert not torch.equal(_outputs(net, data, zeroed=False), _outputs(src, data, zeroed=True))
 
 
 def test_decision_options_are_refused_where_they_do_not_apply(dataset, tmp_path):
