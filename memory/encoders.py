@@ -38,6 +38,7 @@ __all__ = [
     "CosmosTokenizerEncoder",
     "VideoEncoder",
     "check_clip",
+    "pin_torch_threads",
     "torch_threads",
 ]
 
@@ -48,24 +49,42 @@ SPATIAL_STRIDE = 8
 _THREADS_LOCK = threading.RLock()
 
 
+_PINNED = threading.local()
+
+
+def pin_torch_threads(n: int) -> None:
+    """Make torch's CPU kernels run on ``n`` threads when called from *this* thread (n <= 0: leave as is).
+
+    ``torch.set_num_threads`` sets the process-wide count that ``torch.get_num_threads`` reports, but OpenMP
+    keeps its team size per thread: a thread other than the one that called it runs torch's kernels on every
+    core (measured on 2 cores: a model pinned to 1 thread at start-up, called from a server's worker thread,
+    ran on 2 threads whose spin-waits took ~4 ms of CPU per call between calls). So every thread that runs a
+    model calls this first; it costs one attribute read after the first call per thread and count."""
+    if n > 0 and getattr(_PINNED, "n", None) != n:
+        torch.set_num_threads(n)
+        _PINNED.n = n
+
+
 @contextmanager
 def torch_threads(n: int):
-    """Run a block with ``torch.set_num_threads(n)`` (n <= 0: leave as is), serialised across threads.
+    """Run a block with torch's kernels on ``n`` threads in this thread (n <= 0: leave as is), serialised across
+    threads, the previous count restored after.
 
     CPU kernels may split reductions differently for different thread counts; pinning the count for every
-    memory write is what lets a server process and an offline cache process produce the same bits."""
+    memory write is what lets a server process and an offline cache process produce the same bits. The count is
+    set in the calling thread even when ``torch.get_num_threads()`` already reports ``n`` (see
+    :func:`pin_torch_threads`: that report is process-wide, the team size is per thread)."""
     if n <= 0:
         yield
         return
     with _THREADS_LOCK:
         old = torch.get_num_threads()
-        if old != n:
-            torch.set_num_threads(n)
+        torch.set_num_threads(n)
         try:
             yield
         finally:
-            if old != n:
-                torch.set_num_threads(old)
+            torch.set_num_threads(old)
+            _PINNED.n = old
 
 
 def check_clip(video: torch.Tensor) -> None:

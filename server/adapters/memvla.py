@@ -23,10 +23,12 @@ from . import flag_arg, register_backbone
 class MemVLAPolicy(BasePolicy):
     def __init__(self, checkpoint: str, device: str = "cpu", threads: int = 1, memory: bool = True):
         import torch
+        from dynamem.memory.encoders import pin_torch_threads
         from dynamem.memvla.checkpoint import load_checkpoint
 
-        if threads:
-            torch.set_num_threads(int(threads))
+        self.threads = int(threads)
+        self._pin = pin_torch_threads
+        pin_torch_threads(self.threads)
         self._torch = torch
         self.checkpoint = str(checkpoint)
         self.net = load_checkpoint(self.checkpoint, device)
@@ -76,6 +78,7 @@ class MemVLAPolicy(BasePolicy):
         from dynamem.memvla.model import prepare_batch
 
         torch = self._torch
+        self._pin(self.threads)  # in the calling thread: the server's act threads are not the one that built us
         try:
             b = prepare_batch(list(obs), self.net.cfg, use_memory=self.use_memory)
         except ValueError as exc:

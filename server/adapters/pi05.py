@@ -273,7 +273,12 @@ class PI05Adapter(BasePolicy):
     def act(self, obs: dict, ctx: EpisodeContext | None = None) -> ActionChunk:
         return self.act_batch([obs], [ctx])[0]
 
+    threads = 0  # torch CPU threads for each calling thread (make_pi05 sets its --arg threads; 0: torch's own)
+
     def act_batch(self, obs: Sequence[dict], ctxs: Sequence[EpisodeContext | None]) -> list[ActionChunk]:
+        from dynamem.memory.encoders import pin_torch_threads
+
+        pin_torch_threads(self.threads)  # in the calling thread: the server's act threads did not build us
         frames = [self._frame(o) for o in obs]
         mems = [self._memory_rows(o) for o in obs]
         # one forward per group of requests with the same cameras and the same number of memory rows
@@ -353,10 +358,12 @@ def make_pi05(checkpoint: str = "", device: str = "cpu", cameras: str = "", chun
         raise ValueError("backbone 'pi05' needs --arg checkpoint=DIR_OR_HUB_ID (a LeRobot pi05 checkpoint, e.g. "
                          "lerobot/pi05_libero)")
     import_pi05()
-    import torch
 
-    if int(threads):
-        torch.set_num_threads(int(threads))
+    from dynamem.memory.encoders import pin_torch_threads
+
+    pin_torch_threads(int(threads))
     cams = [c for c in str(cameras).split(",") if c] or None
-    return from_pretrained(str(checkpoint), str(device), cameras=cams, chunk_len=int(chunk_len) or None,
-                           seed=int(seed), num_steps=int(num_steps) or None, memory=flag_arg(memory, "memory"))
+    adapter = from_pretrained(str(checkpoint), str(device), cameras=cams, chunk_len=int(chunk_len) or None,
+                              seed=int(seed), num_steps=int(num_steps) or None, memory=flag_arg(memory, "memory"))
+    adapter.threads = int(threads)
+    return adapter

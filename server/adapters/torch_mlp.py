@@ -24,9 +24,11 @@ class TorchMLPPolicy(BasePolicy):
     def __init__(self, chunk_len: int = 10, action_dim: int = 7, width: int = 2048, depth: int = 4, seed: int = 0,
                  device: str = "cpu", threads: int = 0):
         import torch
+        from dynamem.memory.encoders import pin_torch_threads
 
-        if threads:
-            torch.set_num_threads(int(threads))
+        self.threads = int(threads)
+        self._pin = pin_torch_threads
+        pin_torch_threads(self.threads)
         self._torch = torch
         self._spec = BuiltinPolicy(chunk_len, action_dim, width=0, depth=0).spec
         g = torch.Generator().manual_seed(seed)
@@ -74,6 +76,7 @@ class TorchMLPPolicy(BasePolicy):
 
     def act_batch(self, obs: Sequence[dict], ctxs: Sequence[EpisodeContext | None]) -> list[ActionChunk]:
         torch = self._torch
+        self._pin(self.threads)  # in the calling thread: the server's act threads are not the one that built us
         x = torch.from_numpy(np.stack([BuiltinPolicy.features(o) for o in obs])).to(self.device)
         with torch.inference_mode():
             y = self.net(x).float().cpu().numpy()

@@ -140,3 +140,46 @@ def test_rolling_buffer_copies_and_refuses_size_changes():
     with pytest.raises(ValueError, match="frame size changed"):
         buf.push(np.zeros((8, 8, 3), np.uint8))
     assert buf.nbytes() == 16 * 16 * 3
+
+
+def test_pin_torch_threads_holds_in_a_thread_that_did_not_set_it():
+    """torch.set_num_threads in one thread does not bound another thread's kernels (OpenMP's team size is per
+    thread), so a model pinned at start-up and called from a server's act thread ran on every core. After
+    pin_torch_threads(1) in the calling thread, one thread of the process does the work."""
+    import os
+    import threading
+
+    import torch
+    from dynamem.memory.encoders import pin_torch_threads
+
+    torch.set_num_threads(1)
+    x = torch.randn(768, 768)
+
+    def cpu_ms() -> dict[str, float]:
+        out = {}
+        for t in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{t}/schedstat") as f:
+                    out[t] = int(f.read().split()[0]) / 1e6
+            except FileNotFoundError:
+                continue
+        return out
+
+    busy: dict[str, list[str]] = {}
+
+    def work(tag: str, pin: bool) -> None:
+        if pin:
+            pin_torch_threads(1)
+        before = cpu_ms()
+        for _ in range(30):
+            x @ x
+        after = cpu_ms()
+        used = {t: after[t] - before.get(t, 0.0) for t in after}
+        me = used[str(threading.get_native_id())]
+        busy[tag] = [t for t, ms in used.items() if ms > 0.2 * me]
+
+    for tag, pin in (("plain", False), ("pinned", True)):
+        t = threading.Thread(target=work, args=(tag, pin))
+        t.start()
+        t.join()
+    assert len(busy["pinned"]) == 1, busy
