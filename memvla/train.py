@@ -424,8 +424,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             if name.split(".")[0] in TRUNK_PARAMS:
                 prm.requires_grad_(False)
     vocab = {p: i for i, p in enumerate(mcfg.prompts)}
-    opt = torch.optim.AdamW([q for q in net.parameters() if q.requires_grad], lr=cfg.lr,
-                            weight_decay=cfg.weight_decay)
+    trainable = [q for q in net.parameters() if q.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = torch.from_numpy(np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64))
     model_path, state_path, log_path = out / "model.safetensors", out / "train_state.safetensors", out / "loss.jsonl"
@@ -490,7 +490,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             loss = loss + cfg.aux_past * l_past
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_([q for q in net.parameters() if q.requires_grad], 1.0)
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
         opt.step()
         last = {"step": step, "loss": loss.item(), "action": l_act.item(),
                 "progress": None if l_prog is None else l_prog.item(),

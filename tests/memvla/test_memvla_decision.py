@@ -15,12 +15,7 @@ torch = pytest.importorskip("torch")
 st = pytest.importorskip("safetensors.torch")
 pytest.importorskip("h5py")
 
-from mvhelpers import make_dataset, train_cli
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return make_dataset(tmp_path_factory.mktemp("mvd"), "dynamem")
+from mvhelpers import train_cli
 
 
 def _outputs(net, data, zeroed):

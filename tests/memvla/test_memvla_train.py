@@ -15,11 +15,6 @@ pytest.importorskip("h5py")
 from mvhelpers import make_dataset, train_cli
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return make_dataset(tmp_path_factory.mktemp("mv"), "dynamem")
-
-
 def _tensors(path):
     return st.load_file(str(path))
 
