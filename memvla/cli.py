@@ -45,13 +45,18 @@ def register(sub) -> None:
     p.add_argument("--no-prev-action", action="store_true",
                    help="do not read observation/prev_action (the previously executed action)")
     p.add_argument("--no-scene", action="store_true", help="do not read the scene vector (privileged/* keys)")
-    p.add_argument("--inject", choices=("trunk", "decision"), default="trunk",
+    p.add_argument("--inject", choices=("trunk", "decision", "belief"), default="trunk",
                    help="trunk: the memory readout is added to the trunk features (gated); decision: memory only "
-                        "feeds a label-supervised decision vector and a gated action residual (docs/memvla.md)")
+                        "feeds a label-supervised decision vector and a gated action residual; belief: the memory "
+                        "heads' decision (hidden variable, stages done) conditions the whole trunk through the "
+                        "gate (docs/memvla.md)")
+    p.add_argument("--belief-teacher", type=float, default=0.5,
+                   help="--inject belief: per-sample probability that the trunk is fed the labels rather than the "
+                        "memory heads' own decision")
     p.add_argument("--aux-task", type=float, default=0.0,
-                   help="--inject decision: weight of the hidden-variable (stage-name list) loss from memory")
+                   help="--inject decision/belief: weight of the hidden-variable loss from memory")
     p.add_argument("--aux-stage", type=float, default=0.0,
-                   help="--inject decision: weight of the stages-completed loss from memory")
+                   help="--inject decision/belief: weight of the stages-completed loss from memory")
     p.add_argument("--init-from", default="", help="start from this memvla checkpoint's weights (shared names)")
     p.add_argument("--freeze-trunk", action="store_true",
                    help="keep the trunk and action head of --init-from fixed (train the memory path only)")
@@ -73,7 +78,7 @@ def _run(args) -> int:
                           upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
                           aux_past=args.aux_past, progress_bins=args.progress_bins,
                           prev_action=not args.no_prev_action, scene=not args.no_scene, inject=args.inject,
-                          aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
+                          belief_teacher=args.belief_teacher, aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
                           freeze_trunk=args.freeze_trunk,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                           progress=not args.no_progress)

@@ -44,7 +44,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["MemVLAConfig", "MemVLANet", "prepare_batch"]
+__all__ = ["INJECTIONS", "MemVLAConfig", "MemVLANet", "prepare_batch"]
+
+INJECTIONS = ("trunk", "decision", "belief")
 
 IMAGE_KEY = "observation/image"
 STATE_KEY = "observation/state"
@@ -73,7 +75,13 @@ class MemVLAConfig:
     episode's stage-name list, e.g. which drawer) and the stages completed so far (``stage_classes``). Their
     softmaxes, detached, form the decision vector ``z``; a small head maps (``h`` detached, ``z``) to an action
     residual, added through a zero-initialised gate: ``actions = head(h) + tanh(res_gate) * res_head(h, z)``. The
-    action loss cannot push episode identity through ``z`` (it is detached); only the labels shape it."""
+    action loss cannot push episode identity through ``z`` (it is detached); only the labels shape it.
+    ``"belief"``: the same two memory heads, but their decision enters the whole trunk: ``b`` = the one-hot of
+    (argmax task head, argmax stage head) is embedded and added to the trunk's input sum through the
+    zero-initialised gate, ``x' = x + tanh(gate) * W_b b`` (``x' == x`` bit for bit while ``gate == 0``, and where no
+    slot is valid). In training the trunk is fed the labels' one-hot (or, per sample, the heads' own decision),
+    so the motor path learns to follow a belief that carries only the hidden variable and the stages done; the
+    memory encoder and heads are trained by the label losses alone (no action gradient reaches them)."""
 
     prompts: tuple[str, ...] = ()
     state_dim: int = 8
@@ -95,10 +103,10 @@ class MemVLAConfig:
     stage_classes: int = 0
 
     def __post_init__(self):
-        if self.inject not in ("trunk", "decision"):
-            raise ValueError(f"inject must be 'trunk' or 'decision', got {self.inject!r}")
-        if self.inject == "decision" and (self.task_classes < 1 or self.stage_classes < 1):
-            raise ValueError("inject='decision' needs task_classes >= 1 and stage_classes >= 1 (the labels its "
+        if self.inject not in INJECTIONS:
+            raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
+        if self.inject in ("decision", "belief") and (self.task_classes < 1 or self.stage_classes < 1):
+            raise ValueError(f"inject={self.inject!r} needs task_classes >= 1 and stage_classes >= 1 (the labels its "
                              "decision vector is trained on)")
         if self.dim % self.heads:
             raise ValueError(f"dim {self.dim} must be a multiple of heads {self.heads}")
@@ -197,6 +205,12 @@ class MemVLANet(nn.Module):
                                   nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
         self.progress_head = nn.Linear(d, cfg.progress_bins)
         self.past_head = nn.Linear(d, cfg.chunk_len * cfg.action_dim)
+        if cfg.inject == "belief":
+            self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
+            self.dec_attn = _Attention(d, cfg.heads)
+            self.task_head = nn.Linear(d, cfg.task_classes)
+            self.stage_head = nn.Linear(d, cfg.stage_classes)
+            self.belief_in = nn.Linear(cfg.task_classes + cfg.stage_classes, d, bias=False)
         if cfg.inject == "decision":
             zdim = cfg.task_classes + cfg.stage_classes
             self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
@@ -229,9 +243,11 @@ class MemVLANet(nn.Module):
 
     def trunk_features(self, image: torch.Tensor | None, state: torch.Tensor, prompt: torch.Tensor,
                        scene: torch.Tensor | None = None, image_prepped: torch.Tensor | None = None,
-                       prev_action: torch.Tensor | None = None) -> torch.Tensor:
+                       prev_action: torch.Tensor | None = None,
+                       extra=None) -> torch.Tensor:
         """image (B, H, W, 3) uint8 (or ``image_prepped`` from :meth:`prep_image`), state (B, Ds) float32,
-        prompt (B,) int64, scene (B, Dc) -> h (B, D)."""
+        prompt (B,) int64, scene (B, Dc) -> h (B, D). ``extra``: a function applied to the input sum before the
+        trunk's norm (``inject='belief'`` adds the gated belief there)."""
         x = self.prep_image(image) if image_prepped is None else image_prepped
         s = (state - self.state_mean) / self.state_std
         h = self.img(x) + self.state_in(s) + self.prompt_emb(prompt)
@@ -243,6 +259,8 @@ class MemVLANet(nn.Module):
             if prev_action is None:
                 raise ValueError("this memvla model reads observation/prev_action; the batch has none")
             h = h + self.prev_in((prev_action - self.action_mean) / self.action_std)
+        if extra is not None:
+            h = extra(h)
         return self.trunk(self.trunk_norm(h))
 
     def pool_entries(self, latents: torch.Tensor) -> torch.Tensor:
@@ -299,14 +317,39 @@ class MemVLANet(nn.Module):
         s = s + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))
         return self.task_head(s), self.stage_head(s), any_valid
 
+    def belief(self, task_logits: torch.Tensor, stage_logits: torch.Tensor) -> torch.Tensor:
+        """The heads' decision as the trunk reads it: one-hot(argmax task) ++ one-hot(argmax stage) (B, T + S)."""
+        return torch.cat([F.one_hot(task_logits.argmax(-1), self.cfg.task_classes),
+                          F.one_hot(stage_logits.argmax(-1), self.cfg.stage_classes)], -1).float()
+
     def forward(self, image, state, prompt, latents=None, mask=None, times=None, scene=None,
-                pooled=None, image_prepped=None, prev_action=None) -> dict[str, torch.Tensor]:
+                pooled=None, image_prepped=None, prev_action=None,
+                belief=None, belief_use=None) -> dict[str, torch.Tensor]:
         """-> {"actions" (B, H, A) de-normalised, "actions_norm", and with memory "progress_logits", "past"}.
 
-        ``latents=None`` and ``pooled=None``: the model with its memory path removed."""
+        ``latents=None`` and ``pooled=None``: the model with its memory path removed. ``inject='belief'`` only
+        (training): ``belief`` (B, T + S) is fed to the trunk instead of the heads' decision in the rows where
+        ``belief_use`` (B,) bool is True (all rows when ``belief_use`` is None)."""
         cfg = self.cfg
-        h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         out: dict[str, torch.Tensor] = {}
+        if cfg.inject == "belief":
+            extra = None
+            if latents is not None or pooled is not None:
+                task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled)
+                b = self.belief(task_logits, stage_logits)
+                if belief is not None:
+                    b = belief if belief_use is None else torch.where(belief_use[:, None], belief, b)
+                delta = torch.tanh(self.gate) * self.belief_in(b)
+
+                def extra(x, delta=delta, any_valid=any_valid):
+                    return torch.where(any_valid[:, None], x + delta, x)
+                out["task_logits"], out["stage_logits"], out["memory_valid"] = task_logits, stage_logits, any_valid
+            h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action, extra)
+            a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+            out["actions_norm"] = a
+            out["actions"] = a * self.action_std + self.action_mean
+            return out
+        h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         if cfg.inject == "decision":
             a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
             if latents is not None or pooled is not None:

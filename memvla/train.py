@@ -64,6 +64,7 @@ class TrainConfig:
     trunk_blocks: int = 3
     prev_action: bool = True
     inject: str = "trunk"
+    belief_teacher: float = 0.5
     aux_task: float = 0.0
     aux_stage: float = 0.0
     init_from: str = ""
@@ -82,8 +83,12 @@ class TrainConfig:
         for name in ("history_dropout", "slot_dropout"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.inject not in ("trunk", "decision"):
-            raise ValueError(f"inject must be 'trunk' or 'decision', got {self.inject!r}")
+        from .model import INJECTIONS
+
+        if self.inject not in INJECTIONS:
+            raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
+        if not 0.0 <= self.belief_teacher <= 1.0:
+            raise ValueError(f"belief_teacher must be in [0, 1], got {self.belief_teacher}")
         if self.freeze_trunk and not self.init_from:
             raise ValueError("freeze_trunk keeps the trunk and action head of --init-from fixed; give --init-from")
         if self.inject == "decision" and self.arm == "control":
@@ -160,6 +165,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
         with DemoReader(dpath) as reader, h5py.File(dpath, "r") as raw:
             if not len(reader):
                 raise ValueError(f"{dpath} has no complete demos")
+            hidden = _hidden_variant_fn(reader.env_name)
             for demo in reader:
                 cache = by_name.get(demo.name)
                 if cache is None:
@@ -192,7 +198,8 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     frames=np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
                     n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene,
-                    variant=json.dumps([demo.instruction, list(demo.stage_names)]),
+                    variant=json.dumps([demo.instruction, list(demo.stage_names),
+                                        hidden({k: v[0] for k, v in demo.obs.items() if k.startswith("privileged/")})]),
                     prev_actions=_prev_actions(demo.obs, demo.actions)))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
@@ -209,6 +216,17 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     prompts = tuple(sorted({e.prompt for e in episodes}))
     index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)
     return TrainData(episodes, prompts, int(slots), bool(multi), layout, index)
+
+
+def _hidden_variant_fn(env_name: str):
+    """The task's :meth:`~dynamem.sim_eval.tasks.base.MemoryTask.hidden_variant` (a label the stage names do not
+    carry, e.g. PutBackBlock's home mat); a constant for an unknown task name or where the tasks cannot load."""
+    try:
+        from dynamem.sim_eval.tasks import get_task_class
+
+        return get_task_class(env_name).hidden_variant
+    except (ImportError, ValueError):
+        return lambda first_obs: 0
 
 
 def _prev_actions(obs: dict, actions) -> np.ndarray:
@@ -388,8 +406,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     variants = sorted({e.variant for e in data.episodes})
     variant_id = {v: i for i, v in enumerate(variants)}
     n_stage_cls = max(e.n_stages for e in data.episodes) + 1
-    dec = {"inject": "decision", "task_classes": len(variants), "stage_classes": n_stage_cls} \
-        if cfg.inject == "decision" else {}
+    dec = {"inject": cfg.inject, "task_classes": len(variants), "stage_classes": n_stage_cls} \
+        if cfg.inject in ("decision", "belief") else {}
     mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
                         entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
@@ -468,6 +486,10 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         if cfg.slot_dropout > 0:
             keep = torch.rand(kw["mask"].shape, generator=gen) >= cfg.slot_dropout
             kw["mask"] = kw["mask"] & keep
+        if mcfg.inject == "belief":     # the trunk follows the labels (teacher) or the heads' own decision
+            kw["belief"] = torch.cat([F.one_hot(torch.tensor(var), mcfg.task_classes),
+                                      F.one_hot(torch.tensor(stg), mcfg.stage_classes)], -1).float()
+            kw["belief_use"] = torch.rand(cfg.batch_size, generator=gen) < cfg.belief_teacher
         o = net(**kw)
         a_mean, a_std = net.action_mean, net.action_std
         fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std

@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -289,6 +289,15 @@ class MemoryTask(ManipulationEnv):
     @classmethod
     def make_expert(cls, memoryless: bool = False):
         raise NotImplementedError(f"{cls.__name__} has no scripted expert")
+
+    @classmethod
+    def hidden_variant(cls, first_obs: Mapping[str, Any]) -> int:
+        """The part of an episode's hidden variable that its stage names do not spell out, read from the
+        observation of step 0 (the ``privileged/*`` keys as a demo records them), e.g. PutBackBlock's home mat.
+
+        A training label only (``dynamem train --inject belief`` supervises the memory heads with it); no policy
+        input. Default 0: the stage names (which drawer, how many presses) already carry it."""
+        return 0
 
     # ----- robosuite plumbing ----------------------------------------------------------------------------
     def _load_model(self):

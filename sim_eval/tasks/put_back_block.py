@@ -123,6 +123,13 @@ class PutBackBlockTask(MemoryTask):
     def make_expert(cls, memoryless: bool = False):
         return PutBackBlockExpert(memoryless=memoryless)
 
+    @classmethod
+    def hidden_variant(cls, first_obs):
+        """The home mat: the mat nearest the block at step 0 (what the expert remembers)."""
+        block = np.asarray(first_obs["privileged/block_pos"], float).reshape(-1)
+        mats = np.asarray(first_obs["privileged/mat_pos"], float).reshape(-1, 3)
+        return int(np.argmin(np.linalg.norm(mats[:, :2] - block[:2], axis=1)))
+
 
 class PutBackBlockExpert(WaypointExpert):
     """Remembers the mat the block started on (nearest mat at its first observation).

@@ -1,0 +1,128 @@
+"""``--inject belief``: the memory heads' decision (hidden variable, stages done) conditions the whole trunk.
+
+Checked on the network directly and through the real ``dynamem train`` verb on a small recorded dataset:
+- an untrained belief path is exactly inert (gate 0: bit for bit the memoryless output), and a row whose bank is
+  all masked takes the memoryless branch whatever the gate;
+- no action gradient reaches the memory encoder or its heads (only the label losses train them), while the
+  gate and the belief embedding do get one;
+- teacher forcing: the trunk reads the labels where ``belief_use`` says so and the heads' argmax elsewhere;
+- a trained checkpoint's zeroed output equals its memory-free output, and resetting its gate makes it inert;
+- PutBackBlock's hidden variant (the label its memory heads learn) is the mat nearest the block at step 0.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors.torch")
+pytest.importorskip("h5py")
+
+from mvhelpers import train_cli
+
+
+def _net(**kw):
+    from dynamem.memvla.model import MemVLAConfig, MemVLANet
+
+    torch.manual_seed(0)
+    return MemVLANet(MemVLAConfig(prompts=("p",), dim=32, max_slots=4, prev_action=False, inject="belief",
+                                  task_classes=3, stage_classes=4, **kw))
+
+
+def _inputs(B=5, S=4):
+    g = torch.Generator().manual_seed(1)
+    image = torch.randint(0, 256, (B, 16, 16, 3), dtype=torch.uint8, generator=g)
+    state, prompt = torch.randn(B, 8, generator=g), torch.zeros(B, dtype=torch.int64)
+    lat, mask = torch.randn(B, S, 16, 2, 2, generator=g), torch.ones(B, S, dtype=torch.bool)
+    mask[1] = False                                           # one all-masked row
+    return image, state, prompt, lat, mask
+
+
+def test_untrained_belief_path_is_inert_and_masked_rows_skip_it():
+    net = _net().eval()
+    image, state, prompt, lat, mask = _inputs()
+    with torch.no_grad():
+        with_mem = net(image, state, prompt, lat, mask)
+        without = net(image, state, prompt)
+        assert torch.equal(with_mem["actions"], without["actions"])
+        assert with_mem["task_logits"].shape == (5, 3) and with_mem["stage_logits"].shape == (5, 4)
+        net.gate.fill_(0.7)                                   # an open gate changes the rows with memory only
+        opened = net(image, state, prompt, lat, mask)
+    assert torch.equal(opened["actions"][1], without["actions"][1])
+    assert not torch.equal(opened["actions"][0], without["actions"][0])
+
+
+def test_no_action_gradient_reaches_the_memory_path_and_teacher_forcing_selects_rows():
+    net = _net().train()
+    image, state, prompt, lat, mask = _inputs()
+    with torch.no_grad():
+        net.gate.fill_(0.5)
+    labels = torch.zeros(5, 7)
+    labels[:, 2] = 1.0
+    labels[:, 3 + 1] = 1.0
+    use = torch.tensor([True, False, True, False, False])
+    out = net(image, state, prompt, lat, mask, belief=labels, belief_use=use)
+    out["actions_norm"].abs().mean().backward()
+    for name, p in net.named_parameters():
+        if name.split(".")[0] in ("mem_enc", "dec_query", "dec_attn", "task_head", "stage_head", "slot_pos",
+                                  "time_in", "mem_self", "mem_mlp", "mem_norm1", "mem_norm2", "count_emb"):
+            assert p.grad is None or not p.grad.any(), f"action loss reached {name}"
+    assert net.gate.grad is not None and net.gate.grad.abs().sum() > 0
+    assert net.belief_in.weight.grad is not None and net.belief_in.weight.grad.abs().sum() > 0
+    # rows fed the labels act as the labels say; rows not fed them act on the heads' argmax
+    with torch.no_grad():
+        net.eval()
+        b_heads = net.belief(*net.decision(prompt, lat, mask)[:2])
+        forced = net(image, state, prompt, lat, mask, belief=labels)["actions"]
+        own = net(image, state, prompt, lat, mask)["actions"]
+        mixed = net(image, state, prompt, lat, mask, belief=labels, belief_use=use)["actions"]
+    for r in range(5):
+        assert torch.equal(mixed[r], (forced if use[r] else own)[r])
+    assert torch.equal(b_heads.sum(-1), torch.full((5,), 2.0))    # one class of each head
+
+
+def test_belief_training_checkpoint(dataset, tmp_path):
+    from dynamem.memvla.checkpoint import load_checkpoint
+    from dynamem.memvla.model import prepare_batch
+    from dynamem.memvla.train import load_training_data, sample_obs
+
+    demos, cache, _, _ = dataset
+    out = tmp_path / "belief"
+    summary = train_cli(demos, cache, out, "--steps", "8", "--inject", "belief", "--aux-task", "1", "--aux-stage",
+                        "1", "--batch-size", "4", "--dim", "32", "--warmup", "1", "--lr", "3e-2", "--log-every", "1")
+    assert summary["steps"] == 8
+    net = load_checkpoint(out / "model.safetensors")
+    assert net.cfg.inject == "belief" and net.cfg.task_classes == 2 and net.cfg.stage_classes >= 2
+    assert float(net.gate.detach().abs().max()) > 0
+    rows = [json.loads(x) for x in (out / "loss.jsonl").read_text().splitlines()]
+    assert all(r["task"] is not None and r["stage"] is not None for r in rows)
+    data = load_training_data([demos], [cache])
+    ep = data.episodes[0]
+    steps = (0, 5, 40, len(ep.actions) - 1)
+
+    def act(zeroed, memory=True):
+        b = prepare_batch([sample_obs(ep, t, zeroed) for t in steps], net.cfg, use_memory=memory)
+        with torch.no_grad():
+            return net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene,
+                       prev_action=b.prev_action)["actions"]
+
+    free = act(False, memory=False)
+    assert torch.equal(act(True), free)                       # zeroed == the model without its memory path
+    assert not torch.equal(act(False), free)                  # the trained gate makes the belief matter
+    net.reset_memory_gate()
+    assert torch.equal(act(False), free)
+
+
+def test_put_back_block_hidden_variant_is_the_start_mat():
+    pytest.importorskip("robosuite")
+    from dynamem.sim_eval.tasks import get_task_class
+
+    cls = get_task_class("PutBackBlock")
+    mats = np.array([[0.12, y, 0.84] for y in (-0.225, -0.075, 0.075, 0.225)])
+    for i in range(4):
+        obs = {"privileged/block_pos": mats[i] + [0.008, -0.006, 0.0], "privileged/mat_pos": mats}
+        assert cls.hidden_variant(obs) == i
+    assert get_task_class("ReopenDrawer").hidden_variant({}) == 0     # its stage names name the drawer
