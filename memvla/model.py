@@ -72,7 +72,8 @@ class MemVLAConfig:
     ``inject``: where the memory enters. ``"trunk"``: the readout is added to the trunk features ``h`` (gated).
     ``"decision"``: the memory never touches ``h``; a learned query (plus the prompt embedding) reads the memory
     tokens into a summary ``s`` whose two heads predict the task's hidden variable (``task_classes``: the
-    episode's stage-name list, e.g. which drawer) and the stages completed so far (``stage_classes``). Their
+    episode's instruction, stage-name list and the task's ``hidden_variant``, e.g. which drawer or which mat;
+    ``task_variants`` lists them in class order) and the stages completed so far (``stage_classes``). Their
     softmaxes, detached, form the decision vector ``z``; a small head maps (``h`` detached, ``z``) to an action
     residual, added through a zero-initialised gate: ``actions = head(h) + tanh(res_gate) * res_head(h, z)``. The
     action loss cannot push episode identity through ``z`` (it is detached); only the labels shape it.
@@ -101,6 +102,7 @@ class MemVLAConfig:
     inject: str = "trunk"
     task_classes: int = 0
     stage_classes: int = 0
+    task_variants: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.inject not in INJECTIONS:
@@ -117,6 +119,7 @@ class MemVLAConfig:
         d = asdict(self)
         d["prompts"] = list(self.prompts)
         d["scene_keys"] = [list(p) for p in self.scene_keys]
+        d["task_variants"] = list(self.task_variants)
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -128,6 +131,7 @@ class MemVLAConfig:
             raise ValueError(f"memvla config: unknown key(s) {unknown}; known: {sorted(known)}")
         d["prompts"] = tuple(d.get("prompts", ()))
         d["scene_keys"] = tuple((str(k), int(n)) for k, n in d.get("scene_keys", ()))
+        d["task_variants"] = tuple(d.get("task_variants", ()))
         return cls(**d)
 
     @property

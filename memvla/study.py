@@ -71,6 +71,10 @@ class StudyConfig:
     upweight: float = 3.0
     history_dropout: float = 0.0
     slot_dropout: float = 0.0
+    inject: str = "trunk"     # where memory enters (dynamem train --inject); "belief" needs aux_task/aux_stage > 0
+    belief_teacher: float = 0.5
+    aux_task: float = 0.0
+    aux_stage: float = 0.0
     threads: int = 1
     video: str = "first"
     horizon: int = 0          # 0: each task's own horizon; N: every episode stops after N steps (smoke runs)
@@ -90,6 +94,13 @@ class StudyConfig:
         bad = [s for s in self.stages if s not in known]
         if bad:
             raise ValueError(f"unknown stage(s) {bad}; stages: {list(known)}")
+        from .model import INJECTIONS
+
+        if self.inject not in INJECTIONS:
+            raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
+        if self.inject in ("decision", "belief") and (self.aux_task <= 0 or self.aux_stage <= 0):
+            raise ValueError(f"inject = {self.inject!r} trains its memory heads on the labels alone: give "
+                             "aux_task > 0 and aux_stage > 0")
         if self.demos_per_task < 1 or self.steps < 1:
             raise ValueError("demos_per_task and steps must be >= 1")
         ev = set(eval_seed_list(self.eval_seeds))
@@ -190,7 +201,8 @@ class Study:
                   "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
                   "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
                   "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
-                  "--threads", str(c.threads), "--no-progress")
+                  "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
+                  "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress")
 
     def train(self) -> None:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the

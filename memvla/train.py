@@ -406,7 +406,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     variants = sorted({e.variant for e in data.episodes})
     variant_id = {v: i for i, v in enumerate(variants)}
     n_stage_cls = max(e.n_stages for e in data.episodes) + 1
-    dec = {"inject": cfg.inject, "task_classes": len(variants), "stage_classes": n_stage_cls} \
+    dec = {"inject": cfg.inject, "task_classes": len(variants), "stage_classes": n_stage_cls,
+           "task_variants": tuple(variants)} \
         if cfg.inject in ("decision", "belief") else {}
     mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),

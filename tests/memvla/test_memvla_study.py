@@ -26,6 +26,10 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
         StudyConfig(tasks=("PickPlase",))
     with pytest.raises(ValueError, match="unknown bank"):
         StudyConfig(banks=("ring",))
+    with pytest.raises(ValueError, match="aux_task > 0"):
+        StudyConfig(inject="belief")                          # its memory heads would learn nothing
+    with pytest.raises(ValueError, match="inject must be"):
+        StudyConfig(inject="prefix")
     f = tmp_path / "s.toml"
     f.write_text('[study]\nsteps = 7\ntasks = ["PickPlace", "BinFill"]\nstpes = 3\n')
     with pytest.raises(ConfigError, match="did you mean 'steps'"):
