@@ -45,6 +45,8 @@ def register(sub) -> None:
     p.add_argument("--no-prev-action", action="store_true",
                    help="do not read observation/prev_action (the previously executed action)")
     p.add_argument("--no-scene", action="store_true", help="do not read the scene vector (privileged/* keys)")
+    p.add_argument("--mem-pool", type=int, default=4,
+                   help="each memory latent is average-pooled to N x N cells before its encoder")
     p.add_argument("--inject", choices=("trunk", "decision", "belief"), default="trunk",
                    help="trunk: the memory readout is added to the trunk features (gated); decision: memory only "
                         "feeds a label-supervised decision vector and a gated action residual; belief: the memory "
@@ -53,6 +55,11 @@ def register(sub) -> None:
     p.add_argument("--belief-teacher", type=float, default=0.5,
                    help="--inject belief: per-sample probability that the trunk is fed the labels rather than the "
                         "memory heads' own decision")
+    p.add_argument("--head-scene", action="store_true",
+                   help="--inject belief: the memory heads also read the current scene vector and proprio")
+    p.add_argument("--gate-scale", type=float, default=1.0,
+                   help="--inject belief: the gate is tanh(scale * gate) (still 0 at init); > 1 opens it sooner, "
+                        "before the trunk has fitted the demos without the belief")
     p.add_argument("--aux-task", type=float, default=0.0,
                    help="--inject decision/belief: weight of the hidden-variable loss from memory")
     p.add_argument("--aux-stage", type=float, default=0.0,
@@ -78,7 +85,8 @@ def _run(args) -> int:
                           upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
                           aux_past=args.aux_past, progress_bins=args.progress_bins,
                           prev_action=not args.no_prev_action, scene=not args.no_scene, inject=args.inject,
-                          belief_teacher=args.belief_teacher, aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
+                          belief_teacher=args.belief_teacher, head_scene=args.head_scene,
+                          gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
                           freeze_trunk=args.freeze_trunk,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                           progress=not args.no_progress)

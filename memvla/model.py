@@ -103,10 +103,14 @@ class MemVLAConfig:
     task_classes: int = 0
     stage_classes: int = 0
     task_variants: tuple[str, ...] = ()
+    head_scene: bool = False
+    gate_scale: float = 1.0
 
     def __post_init__(self):
         if self.inject not in INJECTIONS:
             raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
+        if self.head_scene and (self.inject != "belief" or not self.scene_keys):
+            raise ValueError("head_scene needs inject='belief' and a scene vector (scene_keys)")
         if self.inject in ("decision", "belief") and (self.task_classes < 1 or self.stage_classes < 1):
             raise ValueError(f"inject={self.inject!r} needs task_classes >= 1 and stage_classes >= 1 (the labels its "
                              "decision vector is trained on)")
@@ -215,6 +219,9 @@ class MemVLANet(nn.Module):
             self.task_head = nn.Linear(d, cfg.task_classes)
             self.stage_head = nn.Linear(d, cfg.stage_classes)
             self.belief_in = nn.Linear(cfg.task_classes + cfg.stage_classes, d, bias=False)
+            if cfg.head_scene:     # the heads also see what the cameras show now (scene vector + proprio)
+                self.head_now = nn.Sequential(nn.Linear(cfg.scene_dim + cfg.state_dim, d), nn.GELU(),
+                                              nn.Linear(d, d))
         if cfg.inject == "decision":
             zdim = cfg.task_classes + cfg.stage_classes
             self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
@@ -312,13 +319,23 @@ class MemVLANet(nn.Module):
         return m, safe, any_valid
 
     def decision(self, prompt: torch.Tensor, latents: torch.Tensor | None, mask: torch.Tensor,
-                 times: torch.Tensor | None = None, pooled: torch.Tensor | None = None):
-        """``inject='decision'``: -> (task logits, stage logits, any_valid), from the memory tokens and the
-        prompt only (never the current frame)."""
+                 times: torch.Tensor | None = None, pooled: torch.Tensor | None = None,
+                 scene: torch.Tensor | None = None, state: torch.Tensor | None = None):
+        """``inject='decision'``/``'belief'``: -> (task logits, stage logits, any_valid), from the memory tokens and
+        the prompt (and, with ``head_scene``, the current scene vector and proprio; never the frame)."""
         m, safe, any_valid = self.memory_tokens(latents, mask, times, pooled)
-        q = (self.dec_query + self.prompt_emb(prompt).detach())[:, None, :]
-        s = self.dec_attn(q, self.mem_norm2(m), safe)[:, 0]
+        q = self.dec_query + self.prompt_emb(prompt).detach()
+        now = None
+        if self.cfg.head_scene:
+            if scene is None or state is None:
+                raise ValueError("this memvla model's memory heads read the scene vector and the state; give both")
+            now = self.head_now(torch.cat([(scene - self.scene_mean) / self.scene_std,
+                                           (state - self.state_mean) / self.state_std], -1))
+            q = q + now
+        s = self.dec_attn(q[:, None, :], self.mem_norm2(m), safe)[:, 0]
         s = s + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))
+        if now is not None:
+            s = s + now
         return self.task_head(s), self.stage_head(s), any_valid
 
     def belief(self, task_logits: torch.Tensor, stage_logits: torch.Tensor) -> torch.Tensor:
@@ -339,11 +356,12 @@ class MemVLANet(nn.Module):
         if cfg.inject == "belief":
             extra = None
             if latents is not None or pooled is not None:
-                task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled)
+                task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled,
+                                                                     scene, state)
                 b = self.belief(task_logits, stage_logits)
                 if belief is not None:
                     b = belief if belief_use is None else torch.where(belief_use[:, None], belief, b)
-                delta = torch.tanh(self.gate) * self.belief_in(b)
+                delta = torch.tanh(self.cfg.gate_scale * self.gate) * self.belief_in(b)
 
                 def extra(x, delta=delta, any_valid=any_valid):
                     return torch.where(any_valid[:, None], x + delta, x)

@@ -73,6 +73,9 @@ class StudyConfig:
     slot_dropout: float = 0.0
     inject: str = "trunk"     # where memory enters (dynamem train --inject); "belief" needs aux_task/aux_stage > 0
     belief_teacher: float = 0.5
+    head_scene: bool = False
+    gate_scale: float = 1.0
+    mem_pool: int = 4
     aux_task: float = 0.0
     aux_stage: float = 0.0
     threads: int = 1
@@ -202,6 +205,8 @@ class Study:
                   "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
                   "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
                   "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
+                  *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
+                  "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                   "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress")
 
     def train(self) -> None:
@@ -401,6 +406,8 @@ def register(sub) -> None:
             p.add_argument(flag, type=int, default=None)
         elif f.type in ("float", float):
             p.add_argument(flag, type=float, default=None)
+        elif f.type in ("bool", bool):
+            p.add_argument(flag, choices=("true", "false"), default=None, type=str.lower)
         else:
             p.add_argument(flag, default=None)
     p.set_defaults(func=_cli)
@@ -415,7 +422,7 @@ def load_study_config(path: Path | None, args: argparse.Namespace | None = None)
     for f in fields(StudyConfig):
         v = getattr(args, f.name, None) if args is not None else None
         if v is not None:
-            flags[f.name] = v
+            flags[f.name] = (v == "true") if f.type in ("bool", bool) else v
     for k in ("tasks", "banks", "stages"):
         for src in (table, flags):
             if k in src:

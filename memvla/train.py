@@ -65,6 +65,8 @@ class TrainConfig:
     prev_action: bool = True
     inject: str = "trunk"
     belief_teacher: float = 0.5
+    head_scene: bool = False
+    gate_scale: float = 1.0
     aux_task: float = 0.0
     aux_stage: float = 0.0
     init_from: str = ""
@@ -413,7 +415,9 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
                         entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
-                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action, **dec)
+                        mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action,
+                        **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale}
+                                  if cfg.inject == "belief" else {}))
     torch.manual_seed(cfg.seed)
     net = MemVLANet(mcfg)
     all_states = np.concatenate([e.states for e in data.episodes])
@@ -520,7 +524,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                 "past": None if l_past is None else l_past.item(), "lr": opt.param_groups[0]["lr"],
                 "task": None if l_task is None else l_task.item(),
                 "stage": None if l_stage is None else l_stage.item(),
-                "gate": torch.tanh(net.memory_gate().detach()).abs().mean().item(),
+                "gate": torch.tanh(mcfg.gate_scale * net.memory_gate().detach()).abs().mean().item(),
                 "wall_s": time.perf_counter() - t0}
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
             rows.append(last)

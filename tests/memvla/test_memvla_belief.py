@@ -126,3 +126,21 @@ def test_put_back_block_hidden_variant_is_the_start_mat():
         obs = {"privileged/block_pos": mats[i] + [0.008, -0.006, 0.0], "privileged/mat_pos": mats}
         assert cls.hidden_variant(obs) == i
     assert get_task_class("ReopenDrawer").hidden_variant({}) == 0     # its stage names name the drawer
+
+
+def test_head_scene_and_gate_scale():
+    from dynamem.memvla.model import MemVLAConfig
+
+    with pytest.raises(ValueError, match="head_scene"):
+        MemVLAConfig(prompts=("p",), inject="belief", task_classes=2, stage_classes=2, head_scene=True)
+    net = _net(scene_keys=(("privileged/x", 3),), head_scene=True, gate_scale=10.0).eval()
+    image, state, prompt, lat, mask = _inputs()
+    scene = torch.randn(5, net.cfg.scene_dim)
+    with torch.no_grad():
+        free = net(image, state, prompt, scene=scene)["actions"]
+        assert torch.equal(net(image, state, prompt, lat, mask, scene=scene)["actions"], free)   # gate 0: inert
+        a = net.decision(prompt, lat, mask, scene=scene, state=state)[1]
+        b = net.decision(prompt, lat, mask, scene=scene + 1.0, state=state)[1]
+    assert not torch.equal(a, b)                              # the heads read the current scene
+    with pytest.raises(ValueError, match="scene vector and the state"):
+        net.decision(prompt, lat, mask)
