@@ -197,21 +197,22 @@ def test_eval_flags_override_the_file_and_unknown_keys_are_refused(tmp_path):
             eval_config(p.parse_args(["eval", "--config", str(f), "--tasks", "PickPlace"]))
 
 
-@pytest.mark.parametrize("name", ["main.toml", "main_memvla.toml", "eval_example.toml"])
+@pytest.mark.parametrize("name", ["main.toml", "main_scripted.toml", "eval_example.toml"])
 def test_shipped_eval_configs_parse(name):
     from dynamem.sim_eval.eval_cli import build_plan, eval_config
 
     cfg = eval_config(build_parser().parse_args(["eval", "--config", str(ROOT / "configs" / name)]))
     plan = build_plan(cfg)
     assert len(plan.tasks) == 5 and cfg.image_size == 128
-    if name == "main_memvla.toml":
+    if name == "main.toml":     # the README's main job: the trained memvla policy in three arms + the oracle
         assert cfg.resume and cfg.report and cfg.shards == 2
-        assert [(s.backbone, s.name) for s in cfg.serve] == [("memvla", "memvla"), ("memvla", "memvla-control")]
-        for s in cfg.serve:     # the committed checkpoints
+        assert [(s.backbone, s.name) for s in cfg.serve] == [("memvla", "memvla"), ("memvla", "memvla-control"),
+                                                             ("scripted", None)]
+        for s in cfg.serve[:2]:     # the committed checkpoints
             assert (ROOT / s.args["checkpoint"]).is_file(), s.args["checkpoint"]
         assert [(a.name, a.policy) for a in plan.arms] == [("memory", "memvla"), ("zeroed", "memvla"),
-                                                           ("control", "memvla-control")]
-    if name == "main.toml":
+                                                           ("control", "memvla-control"), ("oracle", "scripted")]
+    if name == "main_scripted.toml":
         assert cfg.resume and cfg.report and cfg.shards == 2
         assert [s.backbone for s in cfg.serve] == ["scripted", "scripted-memoryless"]
         assert [(a.name, a.policy) for a in plan.arms] == [("memory", "scripted"), ("zeroed", "scripted"),
