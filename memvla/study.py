@@ -337,8 +337,10 @@ def study_table(out: Path, cfg: StudyConfig) -> dict:
     return table
 
 
-def contact_sheet(run_dir: Path, png: Path, arm: str = "memory", frames: int = 6) -> Path:
-    """One success and one failure of ``arm`` (the recorded videos of an eval run), ``frames`` frames each."""
+def contact_sheet(run_dir: Path, png: Path, arm: str = "memory", frames: int = 6,
+                  tasks: tuple[str, ...] = ()) -> Path:
+    """One success and one failure of ``arm`` (the recorded videos of an eval run), ``frames`` frames each;
+    ``tasks``: pick from these tasks only (empty: any)."""
     import imageio.v2 as imageio
     import matplotlib
 
@@ -347,7 +349,8 @@ def contact_sheet(run_dir: Path, png: Path, arm: str = "memory", frames: int = 6
     import numpy as np
     from dynamem.sim_eval.results import read_run
 
-    recs = [r for _, r in read_run(run_dir) if r.get("arm") == arm and r.get("video")]
+    recs = [r for _, r in read_run(run_dir) if r.get("arm") == arm and r.get("video")
+            and (not tasks or r.get("task") in tasks)]
     picks = [next((r for r in recs if r["success"]), None), next((r for r in recs if not r["success"]), None)]
     picks = [r for r in picks if r is not None]
     if not picks:
