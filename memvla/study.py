@@ -104,6 +104,9 @@ class StudyConfig:
         if self.inject in ("decision", "belief") and (self.aux_task <= 0 or self.aux_stage <= 0):
             raise ValueError(f"inject = {self.inject!r} trains its memory heads on the labels alone: give "
                              "aux_task > 0 and aux_stage > 0")
+        if self.inject in ("decision", "belief") and (self.aux_progress > 0 or self.aux_past > 0):
+            raise ValueError(f"aux_progress and aux_past train heads on the trunk injection's readout, which "
+                             f"inject = {self.inject!r} does not have: set both to 0")
         if self.demos_per_task < 1 or self.steps < 1:
             raise ValueError("demos_per_task and steps must be >= 1")
         ev = set(eval_seed_list(self.eval_seeds))

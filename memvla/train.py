@@ -91,6 +91,15 @@ class TrainConfig:
             raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
         if not 0.0 <= self.belief_teacher <= 1.0:
             raise ValueError(f"belief_teacher must be in [0, 1], got {self.belief_teacher}")
+        if self.inject in ("decision", "belief"):
+            if self.aux_progress > 0 or self.aux_past > 0:
+                raise ValueError(f"aux_progress and aux_past train heads on the trunk injection's readout, which "
+                                 f"inject={self.inject!r} does not have; use aux_task/aux_stage")
+            if self.aux_task <= 0 or self.aux_stage <= 0:
+                raise ValueError(f"inject={self.inject!r} trains its memory heads on the labels alone: give "
+                                 "aux_task > 0 and aux_stage > 0")
+        elif self.head_scene or self.gate_scale != 1.0:
+            raise ValueError("head_scene and gate_scale apply to inject='belief' only")
         if self.freeze_trunk and not self.init_from:
             raise ValueError("freeze_trunk keeps the trunk and action head of --init-from fixed; give --init-from")
         if self.inject == "decision" and self.arm == "control":

@@ -86,4 +86,12 @@ def test_decision_options_are_refused_where_they_do_not_apply(dataset, tmp_path)
     with pytest.raises(ValueError, match="init-from"):
         TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path), freeze_trunk=True)
     with pytest.raises(ValueError, match="control arm"):
-        TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path), arm="control", inject="decision")
+        TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path), arm="control", inject="decision",
+                    aux_task=1, aux_stage=1)
+    base = {"demos": (demos,), "caches": (cache,), "out": str(tmp_path)}
+    with pytest.raises(ValueError, match="aux_progress and aux_past"):     # no trunk readout to train them on
+        TrainConfig(**base, inject="belief", aux_task=1, aux_stage=1, aux_progress=0.5)
+    with pytest.raises(ValueError, match="aux_task > 0"):                 # the heads would learn nothing
+        TrainConfig(**base, inject="belief")
+    with pytest.raises(ValueError, match="belief' only"):
+        TrainConfig(**base, head_scene=True)

@@ -28,6 +28,8 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
         StudyConfig(banks=("ring",))
     with pytest.raises(ValueError, match="aux_task > 0"):
         StudyConfig(inject="belief")                          # its memory heads would learn nothing
+    with pytest.raises(ValueError, match="aux_progress and aux_past"):
+        StudyConfig(inject="belief", aux_task=1.0, aux_stage=1.0)   # the default aux_progress 0.5 does nothing
     with pytest.raises(ValueError, match="inject must be"):
         StudyConfig(inject="prefix")
     f = tmp_path / "s.toml"
