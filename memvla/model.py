@@ -19,6 +19,11 @@ Architecture::
     z       =  [softmax(task_head(s)), softmax(stage_head(s))], detached (trained by the label losses only)
     actions =  MLP(h) + tanh(res_gate) * res_head([h detached, z])   where some slot is valid
 
+    inject="belief" (the committed checkpoints; docs/memvla.md):
+    s       =  the same heads' summary (+ an MLP of the current scene vector and proprio with head_scene)
+    b       =  one-hot(argmax task head) ++ one-hot(argmax stage head)    (labels' one-hot in training, per sample)
+    x'      =  x + tanh(gate_scale * gate) * W_b b   added to the trunk's input sum x, where some slot is valid
+
 The memory path is exactly inert until trained: ``gate`` starts at zero, so ``tanh(gate) * x == 0`` and
 ``h' == h`` bit for bit (``W_o`` is a normal init so that the gate receives gradient). Masked slots are excluded
 from both attentions with -inf scores, and a bank with no valid slot (empty, or zeroed by the middleware) skips
@@ -79,8 +84,10 @@ class MemVLAConfig:
     action loss cannot push episode identity through ``z`` (it is detached); only the labels shape it.
     ``"belief"``: the same two memory heads, but their decision enters the whole trunk: ``b`` = the one-hot of
     (argmax task head, argmax stage head) is embedded and added to the trunk's input sum through the
-    zero-initialised gate, ``x' = x + tanh(gate) * W_b b`` (``x' == x`` bit for bit while ``gate == 0``, and where no
-    slot is valid). In training the trunk is fed the labels' one-hot (or, per sample, the heads' own decision),
+    zero-initialised gate, ``x' = x + tanh(gate_scale * gate) * W_b b`` (``x' == x`` bit for bit while ``gate == 0``,
+    and where no slot is valid; ``gate_scale`` > 1 opens the gate sooner). ``head_scene``: the heads also read
+    the current scene vector and proprio (what the cameras show now), which tells a press in progress from one
+    done. In training the trunk is fed the labels' one-hot (or, per sample, the heads' own decision),
     so the motor path learns to follow a belief that carries only the hidden variable and the stages done; the
     memory encoder and heads are trained by the label losses alone (no action gradient reaches them)."""
 
