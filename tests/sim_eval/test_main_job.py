@@ -1,6 +1,7 @@
 """The main job's own path: ``dynamem eval --config configs/main.toml``, shrunk by flags (1 seed, short
-horizons, its own output and namespace) and otherwise as shipped: two embedded servers from its ``[[serve]]``
-tables, the memory / zeroed / ``control=scripted-memoryless`` arms, 128 px, 2 shards over the five tasks
+horizons, its own output and namespace) and otherwise as shipped: three embedded servers from its ``[[serve]]``
+tables (the committed memvla checkpoints and the scripted expert), the memory / zeroed /
+``control=memvla-control`` / ``oracle=scripted`` arms, 128 px, 2 shards over the five tasks
 (the three memory tasks besides PressButtonN included), paired videos, the report and report.html, and
 ``resume = true``: running it again redoes nothing. About 40 s on two loaded cores, so it stays in the fast suite.
 """
@@ -20,7 +21,8 @@ pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robos
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1"}
 TASKS = ["PickPlace", "PressButtonN", "PutBackBlock", "BinFill", "ReopenDrawer"]
-ARMS = {"memory": "scripted", "zeroed": "scripted", "control": "scripted-memoryless"}
+ARMS = {"memory": "memvla", "zeroed": "memvla", "control": "memvla-control", "oracle": "scripted"}
+BACKBONES = {"memvla": "memvla", "memvla-control": "memvla", "scripted": "scripted"}
 HORIZON = 12  # far below every task's expert: each episode ends truncated, a failure with a video
 
 
@@ -37,8 +39,9 @@ def test_main_toml_shrunk_runs_end_to_end_and_resumes(tmp_path):
             "--namespace", f"main{os.getpid()}", "--progress", "none"]
     res = subprocess.run(argv, capture_output=True, text=True, env=ENV, timeout=600, check=False)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    # both [[serve]] tables started a server
-    assert "embedded server 'scripted'" in res.stdout and "embedded server 'scripted-memoryless'" in res.stdout
+    # every [[serve]] table started a server
+    for name, backbone in BACKBONES.items():
+        assert f"embedded server '{name}' ({backbone})" in res.stdout, res.stdout[-2000:]
     plan = json.loads((run / "run.json").read_text())
     assert plan["rollout"]["image_size"] == 128 and plan["rollout"]["cameras"] == ["agentview"]
     recs = _records(run)
@@ -50,7 +53,7 @@ def test_main_toml_shrunk_runs_end_to_end_and_resumes(tmp_path):
         assert r["memory"]["bank"] and r["memory"]["zeroed"] is (r["arm"] == "zeroed")  # DynaMem on both
         assert r["memory"]["anchor_steps"] == sorted(set(r["memory"]["anchor_steps"]))
         assert len(r["memory"]["anchor_steps"]) == r["memory"]["anchors"]
-        assert r["server"]["backbone"] == ARMS[r["arm"]] and r["server"]["fingerprint"]
+        assert r["server"]["backbone"] == BACKBONES[ARMS[r["arm"]]] and r["server"]["fingerprint"]
         # first-failure video: every (arm, task) has its one failure recorded, at 128 px
         assert r["video"] and r["video"].endswith(f"seed{100:06d}-failure.mp4"), r["video"]
         assert (run / r["video"]).stat().st_size > 1000
