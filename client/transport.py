@@ -133,9 +133,12 @@ class ZenohTransport:
                         found.add(ServerKeys.from_token(str(r.ok.key_expr)))
                     except ValueError:
                         continue
-        changed = self._poll()
-        for k in found:  # a watch sample that came during the get is newer than its answer (a drain's DELETE)
-            if k.token in changed:
+        self._poll()
+        for k in found:
+            # A token the watch has reported on is the watch's to say: a drain's DELETE can reach this session
+            # straight from the server (peer link) while the router still lists the token, and a get answered
+            # by the router then would mark the withdrawn server live again, for good (no later sample comes).
+            if k.token in self._watched:
                 continue
             self._alive[k.token] = True
         found = {k for k in found if self._alive.get(k.token, True)}
