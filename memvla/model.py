@@ -220,21 +220,18 @@ class MemVLANet(nn.Module):
                                   nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
         self.progress_head = nn.Linear(d, cfg.progress_bins)
         self.past_head = nn.Linear(d, cfg.chunk_len * cfg.action_dim)
-        if cfg.inject == "belief":
+        if cfg.inject in ("decision", "belief"):    # the memory heads (created in this order: same init as before)
             self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
             self.dec_attn = _Attention(d, cfg.heads)
             self.task_head = nn.Linear(d, cfg.task_classes)
             self.stage_head = nn.Linear(d, cfg.stage_classes)
-            self.belief_in = nn.Linear(cfg.task_classes + cfg.stage_classes, d, bias=False)
+        zdim = cfg.task_classes + cfg.stage_classes
+        if cfg.inject == "belief":
+            self.belief_in = nn.Linear(zdim, d, bias=False)
             if cfg.head_scene:     # the heads also see what the cameras show now (scene vector + proprio)
                 self.head_now = nn.Sequential(nn.Linear(cfg.scene_dim + cfg.state_dim, d), nn.GELU(),
                                               nn.Linear(d, d))
         if cfg.inject == "decision":
-            zdim = cfg.task_classes + cfg.stage_classes
-            self.dec_query = nn.Parameter(torch.randn(d) * 0.02)
-            self.dec_attn = _Attention(d, cfg.heads)
-            self.task_head = nn.Linear(d, cfg.task_classes)
-            self.stage_head = nn.Linear(d, cfg.stage_classes)
             self.res_head = nn.Sequential(nn.LayerNorm(d + zdim), nn.Linear(d + zdim, 2 * d), nn.GELU(),
                                           nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
             self.res_gate = nn.Parameter(torch.zeros(cfg.chunk_len * cfg.action_dim))
