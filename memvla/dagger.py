@@ -114,11 +114,14 @@ def main(argv=None) -> int:
     p.add_argument("--beta", type=float, default=0.5, help="P(the executed action is the expert's) per step")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--replan", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0, help="seed of the per-step expert/policy coin")
+    p.add_argument("--max-steps", type=int, default=0, help="stop every episode after N steps (0: the task's horizon)")
     p.add_argument("-o", "--out", required=True)
     a = p.parse_args(argv)
     try:
         print(json.dumps(run_dagger(a.checkpoint, a.task, a.episodes, a.out, a.seed_start, a.beta, a.image_size,
-                                    a.replan)))
+                                    a.replan, a.seed, log=lambda msg: print(msg, flush=True),
+                                    max_steps=a.max_steps)))
     except (ValueError, FileNotFoundError) as exc:
         print(f"dagger: {exc}", file=sys.stderr)
         return 2

@@ -59,6 +59,7 @@ class StudyConfig:
     eval_seeds: str = "0-49"
     collect_workers: int = 2
     eval_shards: int = 2
+    jobs: int = 2             # processes side by side for the DAgger rollouts and the two arms' training
     image_size: int = 128
     replan: int = 5
     steps: int = 5000
@@ -109,6 +110,8 @@ class StudyConfig:
                              f"inject = {self.inject!r} does not have: set both to 0")
         if self.demos_per_task < 1 or self.steps < 1:
             raise ValueError("demos_per_task and steps must be >= 1")
+        if self.jobs < 1 or self.collect_workers < 1 or self.eval_shards < 1:
+            raise ValueError("jobs, collect_workers and eval_shards must be >= 1")
         ev = set(eval_seed_list(self.eval_seeds))
         demo_range = set(range(self.demo_seed_start, self.demo_seed_start + 4 * self.demos_per_task))
         if ev & demo_range:
@@ -145,6 +148,41 @@ class Study:
         rc = subprocess.call(cmd)
         if rc != 0:
             raise RuntimeError(f"`dynamem {args[0]}` exited with {rc}; fix it and re-run the study (it resumes)")
+
+    def _parallel(self, jobs: list[tuple[str, list[str], Path]]) -> None:
+        """Run ``(shown, argv, log)`` commands side by side, at most ``cfg.jobs`` at once (each one is a
+        single-threaded process: a task's DAgger rollouts, an arm's training), each one's output appended to its
+        log file. A failure stops new starts; the running ones finish, then it raises naming the log."""
+        pending = list(jobs)
+        running: list[tuple[subprocess.Popen[bytes], str, Path]] = []
+        failed: list[tuple[str, Path, int]] = []
+        try:
+            while running or (pending and not failed):
+                while pending and not failed and len(running) < self.cfg.jobs:
+                    shown, argv, log = pending.pop(0)
+                    log.parent.mkdir(parents=True, exist_ok=True)
+                    self.log(f"$ {shown}  > {log}")
+                    with open(log, "ab") as fh:     # the child holds its own copy of the descriptor
+                        running.append((subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT), shown, log))
+                time.sleep(0.2)
+                still = []
+                for proc, shown, log in running:
+                    rc = proc.poll()
+                    if rc is None:
+                        still.append((proc, shown, log))
+                    elif rc != 0:
+                        failed.append((shown, log, rc))
+                running = still
+        finally:
+            for proc, _, _ in running:      # interrupted: leave no orphan behind
+                proc.terminate()
+                proc.wait()
+        if failed:
+            shown, log, rc = failed[0]
+            tail = log.read_text(errors="replace").strip().splitlines()[-5:]
+            raise RuntimeError(f"`{shown.split(' --')[0]}` exited with {rc} (its output: {log}"
+                               + (": " + " | ".join(tail) if tail else "") + "); fix it and re-run the study "
+                               "(it resumes)")
 
     def _stage(self, name: str, fn) -> None:
         if name not in self.cfg.stages:
@@ -196,13 +234,21 @@ class Study:
                 self._run("memory", "cache", str(self.demo(task)), "-o", str(path), "--memory", bank, "--quiet")
 
     def _train_arm(self, bank: str, arm: str, out: Path, dagger: bool) -> None:
+        self._run(*self._train_args(bank, arm, out, dagger))
+
+    def _train_job(self, bank: str, arm: str, out: Path, dagger: bool) -> tuple[str, list[str], Path]:
+        args = self._train_args(bank, arm, out, dagger)
+        return ("dynamem " + " ".join(shlex.quote(a) for a in args), [sys.executable, "-m", "dynamem.cli", *args],
+                out.parent / f"{out.name}.log")
+
+    def _train_args(self, bank: str, arm: str, out: Path, dagger: bool) -> list[str]:
         c = self.cfg
         pairs: list[str] = []
         for task in c.tasks:
             pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
             if dagger:
                 pairs += ["--demos", str(self.dagger_demo(task)), "--cache", str(self.dagger_cache(bank, task))]
-        self._run("train", *pairs, "--out", str(out), "--arm", arm,
+        return ["train", *pairs, "--out", str(out), "--arm", arm,
                   "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
                   "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
                   "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
@@ -210,7 +256,7 @@ class Study:
                   "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
                   *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
                   "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
-                  "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress")
+                "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress"]
 
     def train(self) -> None:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the
@@ -219,34 +265,45 @@ class Study:
             if self.cfg.dagger_episodes:
                 self._train_arm(bank, "memory", self.out / "train" / bank / "round0", dagger=False)
             else:
-                for arm in ("memory", "control"):
-                    self._train_arm(bank, arm, self.run_dir(bank, arm), dagger=False)
+                self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), dagger=False)
+                                for arm in ("memory", "control")])
 
     def dagger(self) -> None:
         """One DAgger round per bank: roll round 0's memory checkpoint out on ``dagger_episodes`` new seeds per
         task with the expert labelling every state (:mod:`dynamem.memvla.dagger`), relabel, cache, then train the
         final memory and control arms on demos + DAgger episodes (the same data for both arms)."""
-        from .dagger import run_dagger
-        from .relabel import relabel_file
+        from .relabel import is_relabelled, relabel_file
 
         c = self.cfg
         if not c.dagger_episodes:
             return
         for bank in c.banks:
             ckpt = self.out / "train" / bank / "round0" / "model.safetensors"
+            jobs = []
+            # one process per task, cfg.jobs at once (a rollout is single-threaded); the longest first (a task's
+            # demo file size stands for its episode length), so that the last one to finish is a short one
+            by_length = sorted(c.tasks, key=lambda t: -self.demo(t).stat().st_size if self.demo(t).exists() else 0)
+            for task in by_length:
+                path = self.dagger_demo(task)
+                if path.exists():
+                    continue
+                args = ["--checkpoint", str(ckpt), "--task", task, "--episodes", str(c.dagger_episodes),
+                        "--seed-start", str(c.dagger_seed_start), "--beta", str(c.dagger_beta),
+                        "--image-size", str(c.image_size), "--replan", str(c.replan), "--max-steps", str(c.horizon),
+                        "-o", str(path)]
+                jobs.append(("python -m dynamem.memvla.dagger " + " ".join(shlex.quote(a) for a in args),
+                             [sys.executable, "-m", "dynamem.memvla.dagger", *args],
+                             path.with_name(f"{task}.log")))
+            self._parallel(jobs)
             for task in c.tasks:
                 path = self.dagger_demo(task)
-                if not path.exists():
-                    res = run_dagger(str(ckpt), task, c.dagger_episodes, str(path), c.dagger_seed_start,
-                                     c.dagger_beta, c.image_size, c.replan, log=lambda *_: None,
-                                     max_steps=c.horizon)
-                    self.log(f"dagger {task}: {json.dumps(res)}")
-                    relabel_file(path)
+                if not is_relabelled(path):
+                    self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
                 cache = self.dagger_cache(bank, task)
                 if not cache.exists() or cache.stat().st_mtime < path.stat().st_mtime:
                     self._run("memory", "cache", str(path), "-o", str(cache), "--memory", bank, "--quiet")
-            for arm in ("memory", "control"):
-                self._train_arm(bank, arm, self.run_dir(bank, arm), dagger=True)
+            self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), dagger=True)
+                            for arm in ("memory", "control")])
 
     def eval_config(self, bank: str) -> Path:
         """The ``dynamem eval`` TOML of one bank (written into the eval folder, so the run can be repeated)."""

@@ -5,9 +5,9 @@ training a policy (a few minutes on one core):
     python scripts/memvla_heads_fit.py --study runs/study [--head-scene] [--mem-pool 8] [--steps 1500]
 
 Reads ``STUDY/demos/TASK.h5`` + ``STUDY/cache/dynamem/TASK.h5`` (training) and ``STUDY/dagger/TASK.h5`` +
-``STUDY/cache/dynamem/dagger-TASK.h5`` (held out). Prints one JSON object: per split and task, the accuracy of the
-variant head (``v``) and the stage head (``s``) over every second step with a valid slot, the same on the
-``memory_critical`` steps (``cv``, ``cs``), and ``ep``: episodes whose heads are right on every critical step.
+``STUDY/cache/dynamem/dagger-TASK.h5`` (held out). Prints one JSON object: per split and task,
+:func:`dynamem.memvla.heads.head_scores` (variant head ``v``, stage head ``s``, the same on the ``memory_critical``
+steps ``cv``/``cs``, and ``ep``: episodes whose heads are right on every critical step).
 docs/memvla.md ("The memory heads on held-out episodes") gives its output."""
 import argparse
 import json
@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import torch
+from dynamem.memvla.heads import head_scores
 from dynamem.memvla.model import MemVLAConfig, MemVLANet
 from dynamem.memvla.train import load_training_data, sample_inputs
 from torch.nn import functional as F
@@ -82,21 +83,6 @@ def batch(data, pairs, drop=0.0):
     ys = torch.tensor([min(int(data.episodes[i].stage_before[t]), nst - 1) for i, t in pairs])
     return kw, yv, ys
 
-def score(data):
-    res = {}
-    for e_i, e in enumerate(data.episodes):
-        task = e.name.split(":")[0]
-        pairs = [(e_i, t) for t in range(0, len(e.actions), 2)]
-        kw, yv, ys = batch(data, pairs)
-        with torch.no_grad():
-            tl, sl, valid = net.decision(kw["prompt"], None, kw["mask"], kw["times"], kw["pooled"], kw["scene"], kw["state"])
-        v = valid.numpy(); crit = (e.weight[[t for _, t in pairs]] > 1)
-        r = res.setdefault(task, {"v": [], "s": [], "cv": [], "cs": [], "ep": []})
-        tv = (tl.argmax(-1) == yv).numpy(); ts = (sl.argmax(-1) == ys).numpy()
-        r["v"].append(tv[v]); r["s"].append(ts[v]); r["cv"].append(tv[v & crit]); r["cs"].append(ts[v & crit])
-        r["ep"].append(bool(tv[v & crit].all() and ts[v & crit].all()))
-    return {k: {m: round(float(np.concatenate(r[m]).mean()), 3) for m in ("v", "s", "cv", "cs")} | {"ep": f"{sum(r['ep'])}/{len(r['ep'])}"} for k, r in res.items()}
-
 for step in range(a.steps):
     pairs = [tuple(idx[j]) for j in g.integers(0, len(idx), 128)]
     kw, yv, ys = batch(tr, pairs, a.slot_dropout)
@@ -106,4 +92,5 @@ for step in range(a.steps):
     if step % 500 == 0 or step == a.steps - 1:
         print(step, round(loss.item(), 4), file=sys.stderr)
 net.eval()
-print(json.dumps({"args": vars(a), "train": score(tr), "heldout": score(te), "wall_s": round(time.time() - t0)}))
+print(json.dumps({"args": vars(a), "train": head_scores(net, tr.episodes, vid), "heldout": head_scores(net, te.episodes, vid),
+                  "wall_s": round(time.time() - t0)}))

@@ -115,6 +115,19 @@ def test_belief_training_checkpoint(dataset, tmp_path):
     net.reset_memory_gate()
     assert torch.equal(act(False), free)
 
+    # the heads' scores (scripts/memvla_heads*.py): per task, over the valid rows; an unknown variant is skipped
+    from dynamem.memvla.heads import head_scores
+
+    vid = {v: i for i, v in enumerate(net.cfg.task_variants)}
+    scores = head_scores(net, data.episodes, vid)
+    (task, sc), = scores.items()
+    assert sc["episodes"] == len(data.episodes) and sc["unknown_variant"] == 0
+    assert all(sc[m] is None or 0.0 <= sc[m] <= 1.0 for m in ("v", "s", "cv", "cs")) and sc["v"] is not None
+    flipped = {v: (i + 1) % len(vid) for v, i in vid.items()}          # every label wrong where the head is right
+    assert head_scores(net, data.episodes, flipped)[task]["v"] == pytest.approx(1.0 - sc["v"], abs=1e-3)
+    assert head_scores(net, data.episodes, {})[task] | {"ep": None} == {
+        "v": None, "s": None, "cv": None, "cs": None, "ep": None, "episodes": 2, "unknown_variant": 2}
+
 
 def test_put_back_block_hidden_variant_is_the_start_mat():
     pytest.importorskip("robosuite")

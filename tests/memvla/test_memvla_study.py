@@ -32,6 +32,8 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
         StudyConfig(inject="belief", aux_task=1.0, aux_stage=1.0)   # the default aux_progress 0.5 does nothing
     with pytest.raises(ValueError, match="inject must be"):
         StudyConfig(inject="prefix")
+    with pytest.raises(ValueError, match="jobs, collect_workers and eval_shards"):
+        StudyConfig(jobs=0)
     f = tmp_path / "s.toml"
     f.write_text('[study]\nsteps = 7\ntasks = ["PickPlace", "BinFill"]\nstpes = 3\n')
     with pytest.raises(ConfigError, match="did you mean 'steps'"):
@@ -56,6 +58,31 @@ def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
     assert names["memvla"].args["checkpoint"].endswith("train/dynamem/memory/model.safetensors")
     assert names["memvla-control"].args["checkpoint"].endswith("train/dynamem/control/model.safetensors")
     assert "--memory" in names["memvla"].flags and "dynamem" in names["memvla"].flags
+
+
+def test_study_runs_its_jobs_side_by_side_and_names_the_log_of_a_failure(tmp_path):
+    """The DAgger rollouts and the two arms' training run as ``jobs`` processes at once: two sleepers overlap in
+    time; a failing job raises with its log, and the jobs queued behind it do not start."""
+    import time
+
+    from dynamem.memvla.study import Study, StudyConfig
+
+    st = Study(StudyConfig(out=str(tmp_path), jobs=2), log=lambda *_: None)
+    stamp = "import sys, time; print('start', time.time(), flush=True); time.sleep(0.6); print('end', time.time())"
+    st._parallel([(f"job {i}", [sys.executable, "-c", stamp], tmp_path / f"{i}.log") for i in range(2)])
+    spans = []
+    for i in range(2):
+        lines = dict(line.split() for line in (tmp_path / f"{i}.log").read_text().splitlines())
+        spans.append((float(lines["start"]), float(lines["end"])))
+    assert max(a for a, _ in spans) < min(b for _, b in spans)          # both ran at the same time
+
+    one = Study(StudyConfig(out=str(tmp_path), jobs=1), log=lambda *_: None)
+    bad = [sys.executable, "-c", "import sys; print('no checkpoint at X'); sys.exit(3)"]
+    late = tmp_path / "late.log"
+    t0 = time.time()
+    with pytest.raises(RuntimeError, match=r"exited with 3 .*bad\.log: no checkpoint at X"):
+        one._parallel([("bad", bad, tmp_path / "bad.log"), ("late", [sys.executable, "-c", "pass"], late)])
+    assert not late.exists() and time.time() - t0 < 30                 # the queued job never started
 
 
 @pytest.mark.slow
