@@ -205,6 +205,8 @@ class DemoFile:
         self.cfg = cfg
         h5py = _need("h5py")
         self._h5py = h5py
+        if self.path.exists() and self._load_finished():
+            return      # nothing to write: a finished file is left as it is (its mtime dates the caches built after)
         with h5py.File(self.path, "a") as f:
             data = f.require_group("data")
             env_args = {"env_name": cfg.task, "type": "dynamem.sim_eval", "env_kwargs": cfg.env_kwargs()}
@@ -223,6 +225,27 @@ class DemoFile:
             self.failed_seeds = {int(s) for s in data.attrs["failed_seeds"]}
             self.count = len(data)
             self._set_total(f)
+
+    def _load_finished(self) -> bool:
+        """Read a file that needs no repair (same task and options, no interrupted append, total right) without
+        opening it for writing; False if it needs one."""
+        with self._h5py.File(self.path, "r") as f:
+            data = f.get("data")
+            if data is None or "env_args" not in data.attrs:
+                return False
+            old = json.loads(data.attrs["env_args"])
+            if old["env_name"] != self.cfg.task or old["env_kwargs"] != self.cfg.env_kwargs():
+                return False    # the append path raises the error that says what to do
+            groups = list(data.values())
+            if not all(g.attrs.get("complete", False) for g in groups):
+                return False
+            if int(data.attrs.get("total", -1)) != sum(int(g.attrs["num_samples"]) for g in groups):
+                return False
+            self.dropped = []
+            self.done_seeds = {int(g.attrs["seed"]) for g in groups}
+            self.failed_seeds = {int(x) for x in data.attrs["failed_seeds"]}
+            self.count = len(groups)
+        return True
 
     @staticmethod
     def _set_total(f) -> None:

@@ -66,6 +66,11 @@ def test_round_trip_and_resume(tmp_path):
     assert s2["new"] == 1 and s2["demos"] == 3
     with DemoReader(out) as r:
         assert sorted(d.seed for d in r) == [0, 1, 2]
+    # a finished file is left untouched by a re-run (its mtime dates the caches `dynamem study` built from it)
+    before = (out.stat().st_mtime_ns, out.read_bytes())
+    s3 = collect(_cfg(out, 3))
+    assert s3["new"] == 0 and s3["demos"] == 3
+    assert (out.stat().st_mtime_ns, out.read_bytes()) == before
     # same file, different options: refused with a message saying what to do
     with pytest.raises(ValueError, match="same task and options"):
         collect(CollectConfig(task="PickPlace", episodes=4, out=str(out), image_size=64, cameras=CAMS,
