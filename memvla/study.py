@@ -13,16 +13,16 @@ what is already done, so re-running the command continues an interrupted study):
 4. ``dynamem train`` per bank: the memory arm and the control arm (same network, data, seed and steps, memory
    zeroed throughout training); with ``dagger_episodes`` > 0 this trains round 0's memory arm, and
    4b. (``dagger``) rolls it out on ``dagger_episodes`` new seeds per task with the scripted expert labelling every
-   visited state (:mod:`dynamem.memvla.dagger`), caches those episodes, and trains the final memory and control
-   arms on demos + DAgger episodes;
+   visited state (:mod:`dynamem.memvla.dagger`, one process per task, ``jobs`` at once), caches those episodes,
+   and trains the final memory and control arms on demos + DAgger episodes (the two arms side by side);
 5. ``dynamem eval`` per bank: arms ``memory`` (the memory checkpoint), ``zeroed`` (the same server, memory zeroed
    per request) and ``control`` (the control checkpoint), through real embedded ``dynamem serve memvla``
    processes, on every task and evaluation seed;
 6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
    per bank, arm and task, beside the targets.
 
-Layout of ``out``: ``demos/TASK.h5``, ``dagger/TASK.h5``, ``cache/BANK/[dagger-]TASK.h5``,
-``train/BANK/{round0,memory,control}/``,
+Layout of ``out``: ``demos/TASK.h5``, ``dagger/TASK.{h5,log}``, ``cache/BANK/[dagger-]TASK.h5``,
+``train/BANK/{round0,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
 """
 
