@@ -249,13 +249,13 @@ class Study:
             if dagger:
                 pairs += ["--demos", str(self.dagger_demo(task)), "--cache", str(self.dagger_cache(bank, task))]
         return ["train", *pairs, "--out", str(out), "--arm", arm,
-                  "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
-                  "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
-                  "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
-                  "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
-                  "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
-                  *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
-                  "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
+                "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
+                "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
+                "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
+                "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
+                "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
+                *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
+                "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress"]
 
     def train(self) -> None:

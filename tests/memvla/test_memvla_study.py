@@ -61,20 +61,21 @@ def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
 
 
 def test_study_runs_its_jobs_side_by_side_and_names_the_log_of_a_failure(tmp_path):
-    """The DAgger rollouts and the two arms' training run as ``jobs`` processes at once: two sleepers overlap in
-    time; a failing job raises with its log, and the jobs queued behind it do not start."""
+    """The DAgger rollouts and the two arms' training run as ``jobs`` processes at once: each of two jobs waits
+    (up to 60 s) for the other to have started, which only overlapping jobs can both see; a failing job raises with
+    its log, and the jobs queued behind it do not start."""
     import time
 
     from dynamem.memvla.study import Study, StudyConfig
 
     st = Study(StudyConfig(out=str(tmp_path), jobs=2), log=lambda *_: None)
-    stamp = "import sys, time; print('start', time.time(), flush=True); time.sleep(0.6); print('end', time.time())"
-    st._parallel([(f"job {i}", [sys.executable, "-c", stamp], tmp_path / f"{i}.log") for i in range(2)])
-    spans = []
-    for i in range(2):
-        lines = dict(line.split() for line in (tmp_path / f"{i}.log").read_text().splitlines())
-        spans.append((float(lines["start"]), float(lines["end"])))
-    assert max(a for a, _ in spans) < min(b for _, b in spans)          # both ran at the same time
+    meet = ("import pathlib, sys, time; d, me, other = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3]; "
+            "(d / me).touch(); t0 = time.time()\n"
+            "while not (d / other).exists() and time.time() - t0 < 60: time.sleep(0.05)\n"
+            "print('met' if (d / other).exists() else 'alone')")
+    st._parallel([(f"job {i}", [sys.executable, "-c", meet, str(tmp_path), f"up{i}", f"up{1 - i}"],
+                   tmp_path / f"{i}.log") for i in range(2)])
+    assert [(tmp_path / f"{i}.log").read_text().split() for i in range(2)] == [["met"], ["met"]]   # at once
 
     one = Study(StudyConfig(out=str(tmp_path), jobs=1), log=lambda *_: None)
     bad = [sys.executable, "-c", "import sys; print('no checkpoint at X'); sys.exit(3)"]
