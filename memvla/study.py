@@ -21,7 +21,7 @@ what is already done, so re-running the command continues an interrupted study):
 6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
    per bank, arm and task, beside the targets.
 
-Layout of ``out``: ``demos/TASK.h5``, ``dagger/TASK.{h5,log}``, ``cache/BANK/[dagger-]TASK.h5``,
+Layout of ``out``: ``demos/TASK.h5``, ``dagger/BANK/TASK.{h5,log}``, ``cache/BANK/[dagger-]TASK.h5``,
 ``train/BANK/{round0,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
 """
@@ -203,8 +203,9 @@ class Study:
     def run_dir(self, bank: str, arm: str) -> Path:
         return self.out / "train" / bank / arm
 
-    def dagger_demo(self, task: str) -> Path:
-        return self.out / "dagger" / f"{task}.h5"
+    def dagger_demo(self, bank: str, task: str) -> Path:
+        """A bank's DAgger episodes: rolled out by that bank's own round-0 policy."""
+        return self.out / "dagger" / bank / f"{task}.h5"
 
     def dagger_cache(self, bank: str, task: str) -> Path:
         return self.out / "cache" / bank / f"dagger-{task}.h5"
@@ -247,7 +248,7 @@ class Study:
         for task in c.tasks:
             pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
             if dagger:
-                pairs += ["--demos", str(self.dagger_demo(task)), "--cache", str(self.dagger_cache(bank, task))]
+                pairs += ["--demos", str(self.dagger_demo(bank, task)), "--cache", str(self.dagger_cache(bank, task))]
         return ["train", *pairs, "--out", str(out), "--arm", arm,
                 "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
                 "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
@@ -284,7 +285,7 @@ class Study:
             # demo file size stands for its episode length), so that the last one to finish is a short one
             by_length = sorted(c.tasks, key=lambda t: -self.demo(t).stat().st_size if self.demo(t).exists() else 0)
             for task in by_length:
-                path = self.dagger_demo(task)
+                path = self.dagger_demo(bank, task)
                 if path.exists():
                     continue
                 args = ["--checkpoint", str(ckpt), "--task", task, "--episodes", str(c.dagger_episodes),
@@ -296,7 +297,7 @@ class Study:
                              path.with_name(f"{task}.log")))
             self._parallel(jobs)
             for task in c.tasks:
-                path = self.dagger_demo(task)
+                path = self.dagger_demo(bank, task)
                 if not is_relabelled(path):
                     self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
                 cache = self.dagger_cache(bank, task)

@@ -365,6 +365,31 @@ def _load_state(path: Path, opt, gen, cfg: TrainConfig) -> int:
     return int(md["step"])
 
 
+def _finished_run(out: Path, cfg: TrainConfig) -> dict | None:
+    """The summary of a run in ``out`` that already reached ``cfg.steps`` with this config (read from its
+    training state's metadata and ``run.json``, without loading a tensor), else None. A finished run with another
+    config is left for :func:`_load_state` to refuse."""
+    from safetensors import safe_open
+
+    model_path, state_path, run_path = out / "model.safetensors", out / "train_state.safetensors", out / "run.json"
+    if not (model_path.exists() and state_path.exists() and run_path.exists()):
+        return None
+    with safe_open(str(state_path), framework="pt") as f:
+        md = dict(f.metadata() or {})
+    if "step" not in md or json.loads(md.get("train_config", "null")) != cfg.resume_key():
+        return None
+    step = int(md["step"])
+    if step < cfg.steps:
+        return None
+    run = json.loads(run_path.read_text())
+    rows = [json.loads(x) for x in (out / "loss.jsonl").read_text().splitlines() if x.strip()] \
+        if (out / "loss.jsonl").exists() else []
+    return {"out": str(out), "model": str(model_path), "steps": cfg.steps, "resumed_from": step,
+            "steps_done": step, "samples": run.get("samples"), "episodes": run.get("episodes"),
+            "prompts": list(run.get("model", {}).get("prompts", [])), "final": rows[-1] if rows else {},
+            "wall_s": 0.0}
+
+
 def _write_jsonl(path: Path, rows: list[dict]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
@@ -411,6 +436,11 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    done = _finished_run(out, cfg)
+    if done is not None:        # a re-run of a finished run (e.g. a study resuming) loads no data
+        log(f"{out} already finished {done['steps_done']} steps; nothing to do")
+        log(json.dumps(done))
+        return done
     if data is None:
         data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene)
     ep0 = data.episodes[0]

@@ -160,7 +160,9 @@ def shard_items(items: Sequence, shard: int, num_shards: int) -> list:
 
 
 def write_or_check_plan(run_dir: Path, plan: EvalPlan, resume: bool, shard: tuple[int, int] | None = None) -> None:
-    """Write ``run.json``; an existing one must describe the same experiment (same identity).
+    """Write ``run.json``; an existing one must describe the same experiment (same identity), or, with
+    ``resume``, the same experiment over a subset of the new seeds: the run is widened to the new seed list and
+    its finished episodes are kept (a shard skips recorded items, whatever partition recorded them).
 
     Without ``resume``, finished episodes already in the directory are refused (in ``--shard i/N`` mode only
     that shard's own file counts, so shards of one run may share a directory).
@@ -170,10 +172,17 @@ def write_or_check_plan(run_dir: Path, plan: EvalPlan, resume: bool, shard: tupl
     if path.exists():
         old = json.loads(path.read_text())
         have = EvalPlan.from_json(old).identity()
-        if have != plan.identity():
-            diff = sorted(k for k in have if have[k] != plan.identity()[k])
-            raise SystemExit(f"{path} describes a different run (differs in {', '.join(diff)}); use a new -o "
-                             "directory or the same flags")
+        want = plan.identity()
+        diff = sorted(k for k in have if have[k] != want[k])
+        widening = diff == ["seeds"] and set(have["seeds"]) < set(want["seeds"])
+        if widening and not resume:
+            raise SystemExit(f"{path} holds a run over {len(have['seeds'])} of these {len(want['seeds'])} seeds; "
+                             "pass --resume to widen it to the new seeds (finished episodes are kept)")
+        if diff and not widening:
+            hint = (" (a run's seeds can only grow: the new list must hold every seed it ran)"
+                    if diff == ["seeds"] else "")
+            raise SystemExit(f"{path} describes a different run (differs in {', '.join(diff)}){hint}; use a new "
+                             "-o directory or the same flags")
         if shard is None:
             done = sum(1 for _ in read_run(run_dir))
         else:

@@ -106,10 +106,23 @@ def test_study_end_to_end_on_real_demos(tmp_path):
     assert (out / "eval" / "dynamem" / "report" / "report.md").exists()
     # the DAgger round: round 0's memory arm, one labelled rollout per task, the final arms trained on both
     assert (out / "train" / "dynamem" / "round0" / "model.safetensors").exists()
-    assert (out / "dagger" / "PickPlace.h5").exists() and (out / "cache" / "dynamem" / "dagger-PickPlace.h5").exists()
+    assert (out / "dagger" / "dynamem" / "PickPlace.h5").exists() and (out / "cache" / "dynamem" / "dagger-PickPlace.h5").exists()
     run = json.loads((out / "train" / "dynamem" / "memory" / "run.json").read_text())
     assert run["episodes"] == 3                                # 2 demos + 1 DAgger episode
     # re-running resumes: nothing is collected, trained or evaluated again
     r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert json.loads((out / "study.json").read_text()) == table
+    assert "nothing to do" in r2.stdout                         # round 0, then the final arms: no data loaded
+    assert all((out / "train" / "dynamem" / f"{arm}.log").read_text().count("nothing to do") == 1
+               for arm in ("memory", "control"))
+    # more evaluation seeds: the same study widens its eval folder; only the new seed's episodes run
+    r3 = subprocess.run([*cmd[:cmd.index("--eval-seeds")], "--eval-seeds", "0-2",
+                         *cmd[cmd.index("--eval-seeds") + 2:]], capture_output=True, text=True, timeout=900,
+                        env=env, check=False)
+    assert r3.returncode == 0, r3.stderr[-3000:]
+    wide = json.loads((out / "study.json").read_text())["banks"]["dynamem"]
+    assert all(wide[a]["PickPlace"]["n"] == 3 for a in wide)
+    recs = [json.loads(x) for f in sorted((out / "eval" / "dynamem" / "results").glob("*.jsonl"))
+            for x in f.read_text().splitlines() if x.strip()]
+    assert sorted((r["arm"], r["seed"]) for r in recs) == sorted((a, s) for a in wide for s in (0, 1, 2))

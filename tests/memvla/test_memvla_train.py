@@ -4,6 +4,7 @@ loader's refusals."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -57,6 +58,28 @@ def test_resume_continues_bit_for_bit(dataset, tmp_path):
     assert [json.loads(x)["loss"] for x in la] == [json.loads(x)["loss"] for x in lb]
     with pytest.raises(ValueError, match="another config"):
         train(TrainConfig(out=str(tmp_path / "b"), steps=7, **{**kw, "batch_size": 4}), data, log=lambda *_: None)
+
+
+def test_rerun_of_a_finished_run_loads_no_data(dataset, tmp_path):
+    """A study re-run passes finished runs again: it must return at once, not load every demo first."""
+    from dynamem.memvla.train import TrainConfig, train
+
+    demos, cache, _, _ = dataset
+    kw = {"caches": (cache,), "batch_size": 3, "dim": 32, "warmup": 1, "checkpoint_every": 2, "progress": False}
+    out = tmp_path / "run"
+    first = train(TrainConfig(out=str(out), demos=(demos,), steps=4, **kw), log=lambda *_: None)
+    model = (out / "model.safetensors").read_bytes()
+    cfg = TrainConfig(out=str(out), demos=(demos,), steps=4, **kw)
+    hidden = tmp_path / "hidden.h5"
+    Path(demos).rename(hidden)          # loading the demos would now raise: the finished run must not try
+    try:
+        s = train(cfg, log=lambda *_: None)
+        assert s["steps_done"] == 4 and s["samples"] == first["samples"] and s["prompts"] == first["prompts"]
+        assert (out / "model.safetensors").read_bytes() == model
+        with pytest.raises((OSError, ValueError)):      # more steps: it loads the data, and fails here
+            train(TrainConfig(out=str(out), demos=(demos,), steps=6, **kw), log=lambda *_: None)
+    finally:
+        hidden.rename(demos)
 
 
 def test_control_arm_never_sees_memory(dataset, tmp_path, monkeypatch):

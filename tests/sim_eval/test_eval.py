@@ -135,3 +135,27 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
         assert (run / "results" / name).read_bytes().startswith(data)
     keys = [(r["task"], r["seed"]) for r in _records(run)]
     assert sorted(keys) == [("PressButtonN", s) for s in range(100, 106)] and n_before < 6
+
+
+def test_resume_widens_a_finished_run_to_more_seeds(tmp_path):
+    """A finished run over seed 7 resumed with seeds 7-8 runs seed 8 only; its first record stays byte for byte;
+    a seed list that drops a finished seed is refused."""
+    run = tmp_path / "run"
+    base = [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--policy", "scripted",
+            "--arms", "memory", "--tasks", "PressButtonN", *SMALL, "--namespace", f"w{os.getpid()}",
+            "--progress", "none", "-o", str(run)]
+    first = subprocess.run([*base, "--seeds", "7"], capture_output=True, text=True, env=ENV, timeout=180,
+                           check=False)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+    before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
+    wide = subprocess.run([*base, "--seeds", "7-8", "--resume"], capture_output=True, text=True, env=ENV,
+                          timeout=180, check=False)
+    assert wide.returncode == 0, wide.stdout[-2000:] + wide.stderr[-2000:]
+    recs = _records(run)
+    assert sorted(r["seed"] for r in recs) == [7, 8]                       # seed 7 not redone
+    after = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
+    assert all(after[name].startswith(data) for name, data in before.items())
+    assert json.loads((run / "run.json").read_text())["seeds"] == [7, 8]
+    narrow = subprocess.run([*base, "--seeds", "8", "--resume"], capture_output=True, text=True, env=ENV,
+                            timeout=60, check=False)
+    assert narrow.returncode != 0 and "can only grow" in narrow.stderr

@@ -106,3 +106,24 @@ def test_fsync_per_record(tmp_path: Path, monkeypatch):
 def test_merge_keeps_one_record_per_episode():
     recs, dups = merge_records([("x", _rec("A", 1)), ("y", _rec("A", 1, wall_s=9.0)), ("x", _rec("B", 1))])
     assert dups == 1 and [(r["task"], r["seed"]) for r in recs] == [("A", 1), ("B", 1)]
+
+
+def test_a_resumed_run_may_widen_its_seeds_but_not_change_them(tmp_path):
+    from dynamem.sim_eval.plan import write_or_check_plan
+
+    def plan(seeds, arms=("m",)):
+        return EvalPlan(("A",), tuple(seeds), tuple(ArmSpec(a, "p") for a in arms))
+
+    run = tmp_path / "run"
+    write_or_check_plan(run, plan([0, 1]), resume=False)
+    with pytest.raises(SystemExit, match="--resume to widen"):
+        write_or_check_plan(run, plan([0, 1, 2]), resume=False)
+    write_or_check_plan(run, plan([0, 1, 2]), resume=True)          # widened: run.json now holds the superset
+    assert json.loads((run / "run.json").read_text())["seeds"] == [0, 1, 2]
+    write_or_check_plan(run, plan([0, 1, 2]), resume=True)          # the same plan again: fine
+    for seeds in ([0, 1], [0, 1, 5], [3, 4, 5]):                   # narrowed or changed: refused, and untouched
+        with pytest.raises(SystemExit, match="can only grow"):
+            write_or_check_plan(run, plan(seeds), resume=True)
+    with pytest.raises(SystemExit, match="differs in arms, seeds"):  # widening does not excuse another change
+        write_or_check_plan(run, plan([0, 1, 2, 3], arms=("m", "z")), resume=True)
+    assert json.loads((run / "run.json").read_text())["seeds"] == [0, 1, 2]
