@@ -220,10 +220,7 @@ class DemoFile:
                 data.attrs["env_args"] = json.dumps(env_args)
                 data.attrs["task"] = cfg.task
                 data.attrs["failed_seeds"] = np.zeros(0, dtype=np.int64)
-            self.dropped = drop_incomplete(f)
-            self.done_seeds = {int(g.attrs["seed"]) for g in data.values()}
-            self.failed_seeds = {int(s) for s in data.attrs["failed_seeds"]}
-            self.count = len(data)
+            self._take_state(data, drop_incomplete(f))
             self._set_total(f)
 
     def _load_finished(self) -> bool:
@@ -241,11 +238,15 @@ class DemoFile:
                 return False
             if int(data.attrs.get("total", -1)) != sum(int(g.attrs["num_samples"]) for g in groups):
                 return False
-            self.dropped = []
-            self.done_seeds = {int(g.attrs["seed"]) for g in groups}
-            self.failed_seeds = {int(x) for x in data.attrs["failed_seeds"]}
-            self.count = len(groups)
+            self._take_state(data, [])
         return True
+
+    def _take_state(self, data, dropped: list) -> None:
+        """What the file holds (from its ``data`` group, after any repair): seeds done and failed, demo count."""
+        self.dropped = dropped
+        self.done_seeds = {int(g.attrs["seed"]) for g in data.values()}
+        self.failed_seeds = {int(x) for x in data.attrs["failed_seeds"]}
+        self.count = len(data)
 
     @staticmethod
     def _set_total(f) -> None:
