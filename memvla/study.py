@@ -4,7 +4,7 @@
     dynamem study --config configs/study.toml --eval-seeds 0-9 --out runs/study-small
 
 Stages (each one is the user-facing verb, run as a subprocess with its command printed; each skips or resumes
-what is already done, so re-running the command continues an interrupted study):
+what is already done, so re-running the command continues an interrupted study; Ctrl-C or SIGTERM stops the running children too):
 
 1. ``dynamem collect TASK`` per task: ``demos_per_task`` expert demos from seed ``demo_seed_start`` up (the
    evaluation seeds ``eval_seeds`` must not overlap them: refused otherwise);
@@ -145,7 +145,12 @@ class Study:
     def _run(self, *args: str) -> None:
         cmd = [sys.executable, "-m", "dynamem.cli", *args]
         self.log("$ dynamem " + " ".join(shlex.quote(a) for a in args))
-        rc = subprocess.call(cmd)
+        proc = subprocess.Popen(cmd)
+        try:
+            rc = proc.wait()
+        except BaseException:       # interrupted (Ctrl-C, SIGTERM): the child stops too, and cleans up its own
+            _stop(proc)
+            raise
         if rc != 0:
             raise RuntimeError(f"`dynamem {args[0]}` exited with {rc}; fix it and re-run the study (it resumes)")
 
@@ -175,8 +180,7 @@ class Study:
                 running = still
         finally:
             for proc, _, _ in running:      # interrupted: leave no orphan behind
-                proc.terminate()
-                proc.wait()
+                _stop(proc)
         if failed:
             shown, log, rc = failed[0]
             tail = log.read_text(errors="replace").strip().splitlines()[-5:]
@@ -494,7 +498,27 @@ def load_study_config(path: Path | None, args: argparse.Namespace | None = None)
     return merge_into(StudyConfig, f"{path or 'flags'} [study]", table, flags)
 
 
+def _stop(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
+    """SIGTERM a child (so it can stop its own workers and servers), SIGKILL it after ``grace_s``."""
+    proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def _stop_on_sigterm(signum, frame) -> None:
+    """SIGTERM (``kill``, a batch scheduler's preemption) as an exception, so that the running children are
+    terminated on the way out (:meth:`Study._parallel`'s ``finally``, ``subprocess.call``'s kill) instead of
+    being left orphaned by the default action."""
+    raise SystemExit(128 + signum)
+
+
 def _cli(args) -> int:
+    import signal
+
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         cfg = load_study_config(args.config, args)
         Study(cfg).run()

@@ -126,3 +126,40 @@ def test_study_end_to_end_on_real_demos(tmp_path):
     recs = [json.loads(x) for f in sorted((out / "eval" / "dynamem" / "results").glob("*.jsonl"))
             for x in f.read_text().splitlines() if x.strip()]
     assert sorted((r["arm"], r["seed"]) for r in recs) == sorted((a, s) for a in wide for s in (0, 1, 2))
+
+
+def test_sigterm_to_the_study_stops_its_children(tmp_path):
+    """``kill`` of the study process (SIGTERM, as a scheduler's preemption sends) terminates the processes it
+    runs, one at a time (``_run``) or side by side (``_parallel``), instead of leaving them orphaned."""
+    import signal
+    import time
+
+    driver = tmp_path / "driver.py"
+    driver.write_text(
+        "import signal, sys, pathlib\n"
+        "from dynamem.memvla import study as S\n"
+        "signal.signal(signal.SIGTERM, S._stop_on_sigterm)\n"
+        "d = pathlib.Path(sys.argv[2])\n"
+        "child = [sys.executable, '-c', 'import os, sys, time; open(sys.argv[1], \"w\").write(str(os.getpid()));"
+        " time.sleep(120)']\n"
+        "st = S.Study(S.StudyConfig(out=str(d), jobs=2), log=lambda *_: None)\n"
+        "if sys.argv[1] == 'parallel':\n"
+        "    st._parallel([(f'j{i}', [*child, str(d / f'pid{i}')], d / f'j{i}.log') for i in range(2)])\n"
+        "else:\n"
+        "    import subprocess\n"
+        "    S.subprocess.Popen = lambda cmd, _P=subprocess.Popen: _P([*child, str(d / 'pid0')])\n"
+        "    st._run('collect')\n")
+    for mode, n in (("parallel", 2), ("one", 1)):
+        d = tmp_path / mode
+        d.mkdir()
+        proc = subprocess.Popen([sys.executable, str(driver), mode, str(d)])
+        pids_files = [d / f"pid{i}" for i in range(n)]
+        t0 = time.time()
+        while not all(f.exists() and f.read_text() for f in pids_files) and time.time() - t0 < 60:
+            time.sleep(0.1)
+        pids = [int(f.read_text()) for f in pids_files]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 128 + signal.SIGTERM
+        for pid in pids:                                    # each child is gone (reaped by the study), not orphaned
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
