@@ -4,7 +4,8 @@
     dynamem study --config configs/study.toml --eval-seeds 0-9 --out runs/study-small
 
 Stages (each one is the user-facing verb, run as a subprocess with its command printed; each skips or resumes
-what is already done, so re-running the command continues an interrupted study; Ctrl-C or SIGTERM stops the running children too):
+what is already done, so re-running the command continues an interrupted study; Ctrl-C or SIGTERM stops the
+running children too):
 
 1. ``dynamem collect TASK`` per task: ``demos_per_task`` expert demos from seed ``demo_seed_start`` up (the
    evaluation seeds ``eval_seeds`` must not overlap them: refused otherwise);
@@ -510,7 +511,7 @@ def _stop(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
 
 def _stop_on_sigterm(signum, frame) -> None:
     """SIGTERM (``kill``, a batch scheduler's preemption) as an exception, so that the running children are
-    terminated on the way out (:meth:`Study._parallel`'s ``finally``, ``subprocess.call``'s kill) instead of
+    terminated on the way out (:func:`_stop`, from :meth:`Study._parallel` and :meth:`Study._run`) instead of
     being left orphaned by the default action."""
     raise SystemExit(128 + signum)
 

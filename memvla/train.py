@@ -345,10 +345,8 @@ def _save_state(path: Path, opt, gen, step: int, cfg: TrainConfig) -> None:
 
 def _load_state(path: Path, opt, gen, cfg: TrainConfig) -> int:
     import safetensors.torch as st
-    from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        md = dict(f.metadata() or {})
+    md = _state_metadata(path)
     if json.loads(md["train_config"]) != cfg.resume_key():
         raise ValueError(f"{path} was written by a run with another config; resume with the same options or "
                          "train into a new --out")
@@ -365,17 +363,22 @@ def _load_state(path: Path, opt, gen, cfg: TrainConfig) -> int:
     return int(md["step"])
 
 
+def _state_metadata(path: Path) -> dict:
+    """The training state's metadata (step, optimiser groups, the config it was written with), no tensor read."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {})
+
+
 def _finished_run(out: Path, cfg: TrainConfig) -> dict | None:
     """The summary of a run in ``out`` that already reached ``cfg.steps`` with this config (read from its
     training state's metadata and ``run.json``, without loading a tensor), else None. A finished run with another
     config is left for :func:`_load_state` to refuse."""
-    from safetensors import safe_open
-
     model_path, state_path, run_path = out / "model.safetensors", out / "train_state.safetensors", out / "run.json"
     if not (model_path.exists() and state_path.exists() and run_path.exists()):
         return None
-    with safe_open(str(state_path), framework="pt") as f:
-        md = dict(f.metadata() or {})
+    md = _state_metadata(state_path)
     if "step" not in md or json.loads(md.get("train_config", "null")) != cfg.resume_key():
         return None
     step = int(md["step"])
