@@ -76,6 +76,7 @@ class StudyConfig:
     inject: str = "trunk"     # where memory enters (dynamem train --inject); "belief" needs aux_task/aux_stage > 0
     belief_teacher: float = 0.5
     head_scene: bool = False
+    prev_action: bool = True  # the policy reads observation/prev_action (false: dynamem train --no-prev-action)
     gate_scale: float = 1.0
     mem_pool: int = 4
     aux_task: float = 0.0
@@ -261,6 +262,7 @@ class Study:
                 "--history-dropout", str(c.history_dropout), "--slot-dropout", str(c.slot_dropout),
                 "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject, "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
                 *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
+                *([] if c.prev_action else ["--no-prev-action"]),
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress"]
 

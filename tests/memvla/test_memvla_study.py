@@ -60,6 +60,19 @@ def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
     assert "--memory" in names["memvla"].flags and "dynamem" in names["memvla"].flags
 
 
+def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
+    """``prev_action = false`` reaches the training command the study runs, as ``dynamem train`` parses it."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    from dynamem.cli import build_parser
+
+    kw = {"out": str(tmp_path), "inject": "belief", "aux_task": 1.0, "aux_stage": 1.0, "aux_progress": 0.0}
+    for on in (True, False):
+        st = Study(StudyConfig(prev_action=on, **kw), log=lambda *_: None)
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", dagger=True))
+        assert ns.no_prev_action is (not on)
+
+
 def test_study_runs_its_jobs_side_by_side_and_names_the_log_of_a_failure(tmp_path):
     """The DAgger rollouts and the two arms' training run as ``jobs`` processes at once: each of two jobs waits
     (up to 60 s) for the other to have started, which only overlapping jobs can both see; a failing job raises with
