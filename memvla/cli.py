@@ -44,6 +44,9 @@ def register(sub) -> None:
     p.add_argument("--progress-bins", type=int, default=10)
     p.add_argument("--no-prev-action", action="store_true",
                    help="do not read observation/prev_action (the previously executed action)")
+    p.add_argument("--prev-action-dropout", type=float, default=0.0,
+                   help="P(a training sample's observation/prev_action is zeroed): the scene has to explain the "
+                        "action there (against copying the previous action; docs/memvla.md)")
     p.add_argument("--no-scene", action="store_true", help="do not read the scene vector (privileged/* keys)")
     p.add_argument("--mem-pool", type=int, default=4,
                    help="each memory latent is average-pooled to N x N cells before its encoder")
@@ -84,9 +87,11 @@ def _run(args) -> int:
                           history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
                           upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
                           aux_past=args.aux_past, progress_bins=args.progress_bins,
-                          prev_action=not args.no_prev_action, scene=not args.no_scene, inject=args.inject,
+                          prev_action=not args.no_prev_action, prev_action_dropout=args.prev_action_dropout,
+                          scene=not args.no_scene, inject=args.inject,
                           belief_teacher=args.belief_teacher, head_scene=args.head_scene,
-                          gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task, aux_stage=args.aux_stage, init_from=args.init_from,
+                          gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task,
+                          aux_stage=args.aux_stage, init_from=args.init_from,
                           freeze_trunk=args.freeze_trunk,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                           progress=not args.no_progress)

@@ -63,6 +63,7 @@ class TrainConfig:
     mem_pool: int = 4
     trunk_blocks: int = 3
     prev_action: bool = True
+    prev_action_dropout: float = 0.0   # P(a sample's observation/prev_action is zeroed) in training
     inject: str = "trunk"
     belief_teacher: float = 0.5
     head_scene: bool = False
@@ -82,9 +83,11 @@ class TrainConfig:
         if len(self.demos) != len(self.caches) or not self.demos:
             raise ValueError(f"give one cache per demo file: {len(self.demos)} demo file(s), "
                              f"{len(self.caches)} cache(s)")
-        for name in ("history_dropout", "slot_dropout"):
+        for name in ("history_dropout", "slot_dropout", "prev_action_dropout"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.prev_action_dropout > 0 and not self.prev_action:
+            raise ValueError("prev_action_dropout needs the prev_action input (drop --no-prev-action)")
         from .model import INJECTIONS
 
         if self.inject not in INJECTIONS:
@@ -118,7 +121,15 @@ class TrainConfig:
         d = self.to_dict()
         for k in ("steps", "progress", "log_every", "checkpoint_every", "threads"):
             d.pop(k)
+        for k, default in LATER_FIELDS.items():   # added after runs were stored: left out at their default
+            if d[k] == default:
+                d.pop(k)
         return d
+
+
+# TrainConfig fields added after training runs had stored their resume key: at these defaults they are left out
+# of the key, so that those runs still resume (and a finished one is still recognised)
+LATER_FIELDS = {"prev_action_dropout": 0.0}
 
 
 @dataclass
@@ -314,6 +325,16 @@ def collate(samples: list[dict], vocab: dict[str, int]):
     if samples[0]["scene"] is not None:
         kw["scene"] = torch.from_numpy(np.stack([s["scene"] for s in samples]))
     return kw
+
+
+def drop_prev_action(prev, p: float, gen):
+    """(B, A) previous actions -> the same with each row zeroed with probability ``p`` (the action at step 0 is
+    zeros too, so a dropped row reads as "no previous action"): against a policy that copies its previous action,
+    as in ChauffeurNet's past-motion dropout (Bansal et al. 2018). One draw per row from ``gen``."""
+    import torch
+
+    gone = torch.rand(prev.shape[0], generator=gen) < p
+    return torch.where(gone[:, None], torch.zeros_like(prev), prev)
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:
@@ -530,6 +551,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             var.append(variant_id[ep.variant])
             stg.append(int(ep.stage_before[t]))
         kw = collate(obs, vocab)
+        if cfg.prev_action_dropout > 0:   # the scene has to explain the action where the previous one is gone
+            kw["prev_action"] = drop_prev_action(kw["prev_action"], cfg.prev_action_dropout, gen)
         if cfg.slot_dropout > 0:
             keep = torch.rand(kw["mask"].shape, generator=gen) >= cfg.slot_dropout
             kw["mask"] = kw["mask"] & keep

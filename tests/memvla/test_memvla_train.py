@@ -106,6 +106,50 @@ def test_control_arm_never_sees_memory(dataset, tmp_path, monkeypatch):
     assert any(m for m, _ in seen)
 
 
+def test_prev_action_dropout_zeroes_whole_rows_and_reaches_the_network(dataset, tmp_path, monkeypatch):
+    """``prev_action_dropout``: a dropped row is all zeros (as at step 0), a kept row is untouched; at 1.0 the
+    network never sees a previous action in training, at 0 it sees the demos' own."""
+    from dynamem.memvla import train as tr
+    from dynamem.memvla.model import MemVLANet
+
+    prev = torch.arange(1, 8 * 7 + 1, dtype=torch.float32).view(8, 7)
+    gen = torch.Generator().manual_seed(0)
+    out = tr.drop_prev_action(prev, 0.5, gen)
+    gone = (out == 0).all(1)
+    assert 0 < int(gone.sum()) < 8 and torch.equal(out[~gone], prev[~gone])
+    assert torch.equal(tr.drop_prev_action(prev, 1.0, gen), torch.zeros_like(prev))
+    assert torch.equal(tr.drop_prev_action(prev, 0.0, gen), prev)
+    with pytest.raises(ValueError, match="needs the prev_action input"):
+        tr.TrainConfig(demos=("d",), caches=("c",), out="o", prev_action=False, prev_action_dropout=0.5)
+
+    demos, cache, _, _ = dataset
+    data = tr.load_training_data([demos], [cache])
+    seen = []
+    forward = MemVLANet.forward
+
+    def spy(self, *a, **kw):
+        seen.append(kw["prev_action"].abs().sum(1))
+        return forward(self, *a, **kw)
+
+    monkeypatch.setattr(MemVLANet, "forward", spy)
+    kw = {"demos": (demos,), "caches": (cache,), "steps": 3, "batch_size": 8, "dim": 32, "progress": False}
+    tr.train(tr.TrainConfig(out=str(tmp_path / "all"), prev_action_dropout=1.0, **kw), data, log=lambda *_: None)
+    assert len(seen) == 3 and all(bool((r == 0).all()) for r in seen)
+    seen.clear()
+    tr.train(tr.TrainConfig(out=str(tmp_path / "none"), **kw), data, log=lambda *_: None)
+    assert float(torch.cat(seen).sum()) > 0
+
+
+def test_a_run_stored_before_a_later_field_still_resumes():
+    """Fields added to TrainConfig after runs were stored stay out of the resume key at their defaults."""
+    from dynamem.memvla.train import LATER_FIELDS, TrainConfig
+
+    base = TrainConfig(demos=("d",), caches=("c",), out="o")
+    assert not set(LATER_FIELDS) & set(base.resume_key())
+    later = TrainConfig(demos=("d",), caches=("c",), out="o", prev_action_dropout=0.5)
+    assert later.resume_key()["prev_action_dropout"] == 0.5
+
+
 def test_loader_refuses_wrong_files(dataset, tmp_path):
     from dynamem.memvla.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from dynamem.memvla.model import MemVLAConfig, MemVLANet
