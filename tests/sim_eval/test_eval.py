@@ -122,8 +122,9 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(10)
     # SIGTERM from the kernel: the server drains (up to its 10 s drain timeout) and workers exit; on 2 loaded
-    # cores that has taken ~20 s, so the bound tells "stopped" from "orphaned", not how fast
-    deadline = time.monotonic() + 60
+    # cores that has taken ~20 s, and over 60 s with a training run beside the suite, so the bound tells
+    # "stopped" from "orphaned" (an orphaned embedded server never exits), not how fast
+    deadline = time.monotonic() + 180
     while procs_mentioning(str(run)) or procs_mentioning(f"--namespace {ns}"):
         assert time.monotonic() < deadline, "workers or the embedded server outlived their eval parent"
         time.sleep(0.2)
