@@ -30,7 +30,7 @@ def main(argv: list[str]) -> int:
         return 2
     from dynamem.memory.config import MemoryConfig
     from dynamem.memory.middleware import DynaMem
-    from dynamem.protocol import EpisodeContext
+    from dynamem.memvla.dagger import dagger_episode
     from dynamem.server.adapters.memvla import MemVLAPolicy
     from dynamem.sim_eval.tasks import get_task_class, make_task
 
@@ -49,48 +49,61 @@ def main(argv: list[str]) -> int:
         return inner(obs, ctxs)
 
     pol.act_batch = capture   # the observation as the middleware hands it to the policy (bank attached)
-    policy = DynaMem(pol, MemoryConfig())
+    gains: list[float] = []
+    l1_pol: list[float] = []
+    l1_prev: list[float] = []
+
+    class Expert:
+        """The task's expert, keeping its last label (dagger_episode asks it before the policy at each step)."""
+
+        def __init__(self, task):
+            self.inner = get_task_class(task).make_expert()
+
+        def reset(self):
+            self.inner.reset()
+
+        def act(self, obs):
+            seen["label"] = np.clip(np.asarray(self.inner.act(obs), np.float32), -1, 1)
+            return seen["label"]
+
+    class Probed:
+        """The middleware-wrapped policy; every ``period`` steps it asks again with the previous action negated."""
+
+        def __init__(self, policy):
+            self.policy = policy
+
+        def setup_episode(self, ctx):
+            self.policy.setup_episode(ctx)
+
+        def release(self, ctx):
+            self.policy.release(ctx)
+
+        def act(self, obs, ctx):
+            out = self.policy.act(obs, ctx)
+            if ctx.step % period == 0:
+                o, label = seen["obs"], seen["label"]
+                prev = np.asarray(o.get("observation/prev_action", np.zeros(7)), np.float32)
+                a = out.actions[0]
+                l1_pol.append(float(np.abs(np.clip(a, -1, 1) - label)[:3].mean()))
+                l1_prev.append(float(np.abs(prev - label)[:3].mean()))
+                if reads_prev:
+                    a_neg = inner([{**o, "observation/prev_action": -prev}], [None])[0].actions[0]
+                    gains.extend(float((a[d] - a_neg[d]) / (2 * prev[d])) for d in range(3) if abs(prev[d]) > 0.2)
+            return out
+
+    policy = Probed(DynaMem(pol, MemoryConfig()))
+    rng = np.random.default_rng(0)
     for task in tasks:
         env = make_task(task, image_size=128, cameras=("agentview",), privileged=True)
-        gains, l1_pol, l1_prev, wins = [], [], [], 0
-        for seed in seeds:
-            expert = get_task_class(task).make_expert()
-            obs, _ = env.reset(seed=seed)
-            expert.reset()
-            ctx = EpisodeContext(f"probe-{task}-{seed}")
-            policy.setup_episode(ctx)
-            chunk, k = None, 5
-            for t in range(env.horizon):
-                label = np.clip(np.asarray(expert.act(obs), np.float32), -1, 1)
-                ctx.step = t
-                out = policy.act(obs, ctx).actions
-                if t % period == 0:
-                    o = seen["obs"]
-                    prev = np.asarray(o.get("observation/prev_action", np.zeros(7)), np.float32)
-                    a = out[0]
-                    l1_pol.append(float(np.abs(np.clip(a, -1, 1) - label)[:3].mean()))
-                    l1_prev.append(float(np.abs(prev - label)[:3].mean()))
-                    if reads_prev:
-                        flipped = dict(o)
-                        flipped["observation/prev_action"] = -prev
-                        a_neg = inner([flipped], [None])[0].actions[0]
-                        for d in range(3):
-                            if abs(prev[d]) > 0.2:
-                                gains.append(float((a[d] - a_neg[d]) / (2 * prev[d])))
-                if k >= 5:
-                    chunk, k = out, 0
-                obs, _, terminated, truncated, _ = env.step(np.clip(chunk[k], -1, 1))
-                k += 1
-                if terminated or truncated:
-                    break
-            policy.release(ctx)
-            wins += int(env.score().success)
+        gains.clear(), l1_pol.clear(), l1_prev.clear()
+        # beta 0: every executed action is the policy's (the rollout loop of DAgger and of `dynamem eval`)
+        wins = sum(int(dagger_episode(env, Expert(task), policy, seed, 0.0, rng, replan=5).score.success)
+                   for seed in seeds)
         env.close()
         gain = f"{np.mean(gains):.2f} over {len(gains)} components" if reads_prev else "0 (no prev_action input)"
         print(f"{task}: copy gain {gain}; L1 to the expert {np.mean(l1_pol):.3f}, prev to the expert "
               f"{np.mean(l1_prev):.3f} ({len(l1_pol)} probes); successes {wins}/{len(seeds)}", flush=True)
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
