@@ -24,12 +24,13 @@ import tempfile
 import time
 import uuid
 import weakref
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Self
 
 from dynamem.protocol import DEFAULT_LIMITS, Meta, ServerKeys, TransportError, decode_message
 from dynamem.protocol.transport import ZenohOptions, map_zenoh_errors, open_session, zenoh_reply_payload
+
+from dynamem.lifetime import die_with_parent_env
 
 __all__ = ["RouterProcess", "ServerProcess", "free_port", "process_memory_mb"]
 
@@ -92,13 +93,14 @@ class ServerProcess:
     naming the server's key and certificate, and a ``client_config`` naming the CA. ``env``: extra
     environment variables for the server process.
     ``log_path``: append the server's output to this file (kept) instead of a temporary one.
-    ``preexec_fn``: run in the child before exec (e.g. ask the kernel to stop it when its parent dies).
+    ``die_with_parent``: the kernel SIGTERMs the server when the process that started it dies, even by
+    ``kill -9`` (:mod:`dynamem.lifetime`; the server arms it itself after exec).
     """
 
     def __init__(self, backbone: str | None = "builtin", *extra: str, port: int | None = None,
                  namespace: str | None = None, name: str | None = None, env: dict[str, str] | None = None,
                  client_config: str | None = None, log_path: str | Path | None = None,
-                 preexec_fn: Callable[[], None] | None = None, scheme: str = "tcp"):
+                 die_with_parent: bool = False, scheme: str = "tcp"):
         self.port = port or free_port()
         self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
         self.namespace = namespace or f"t{uuid.uuid4().hex[:8]}"
@@ -116,9 +118,8 @@ class ServerProcess:
         self.args = [sys.executable, "-m", "dynamem.cli", "serve", *([backbone] if backbone else []),
                      "--listen", self.endpoint,
                      "--namespace", self.namespace, "--name", self.name, *own_id, *extra]
-        self._env = {**os.environ, **(env or {})}
+        self._env = {**os.environ, **(env or {}), **(die_with_parent_env() if die_with_parent else {})}
         self._log: str | None = str(log_path) if log_path is not None else None
-        self._preexec_fn = preexec_fn
         self.proc: subprocess.Popen[str] | None = None
         self.meta: Meta | None = None
 
@@ -135,7 +136,7 @@ class ServerProcess:
             Path(self._log).parent.mkdir(parents=True, exist_ok=True)
         with open(self._log, "a") as out:  # O_APPEND: our reads never move the server's write position
             self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, text=True,
-                                         env=self._env, preexec_fn=self._preexec_fn)  # noqa: PLW1509
+                                         env=self._env)
         if wait:
             self.wait_ready(timeout_s)
         return self

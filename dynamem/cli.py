@@ -11,6 +11,7 @@ import importlib
 import sys
 
 from dynamem.config import ConfigError
+from dynamem.lifetime import arm_parent_death
 
 # (module, required): an optional verb module that fails to import (a missing extra) is skipped; the core
 # verbs work without it.
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    arm_parent_death()  # a child of `dynamem eval --shards N` (or a Ray actor) goes when its parent does
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -8,8 +8,8 @@ root=$(pwd)
 view=$(mktemp -d)
 trap 'rm -rf "$view"' EXIT
 mkdir -p "$view/dynamem"
-cp dynamem/__init__.py "$view/dynamem/"
+cp dynamem/__init__.py dynamem/lifetime.py "$view/dynamem/"
 for pkg in protocol client server memory sim_eval; do ln -s "$root/$pkg" "$view/dynamem/$pkg"; done
 cd "$view"
 "$root/.venv/bin/python" -m mypy --config-file "$root/pyproject.toml" --strict \
-  -p dynamem.protocol -p dynamem.client "$@"
+  -p dynamem.protocol -p dynamem.client -m dynamem.lifetime "$@"

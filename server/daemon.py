@@ -260,6 +260,7 @@ class PolicyServer:
         self._stop_now = threading.Event()
         self._drain_asked = threading.Event()
         self._signalled = threading.Event()  # a signal came (serve_forever wakes); _stop ends the janitor
+        self._stopped = threading.Event()  # shutdown() has returned (the exit watchdog stands down)
         self._signals_installed = False
         self.meta = Meta(
             server_id=sid,
@@ -380,9 +381,31 @@ class PolicyServer:
             self.start()
         while not self._signalled.wait(0.5):
             pass
+        self._exit_watchdog()
         if self._drain_asked.is_set() and not self._stop_now.is_set():
             self.drain()
         self.shutdown()
+
+    # a server told to stop is gone within its drain + shutdown bounds and this much more (closing Zenoh)
+    EXIT_GRACE_S = 20.0
+
+    def _exit_watchdog(self) -> None:
+        """After a stop signal: should the drain and shutdown not have returned within their own bounds plus
+        :attr:`EXIT_GRACE_S` (a Zenoh close that hangs on a vanished peer, a join that never returns), log it
+        and leave the process (exit 1), so a supervisor's stop is never answered by an orphaned server."""
+        bound = self.config.episode_drain_s + self.config.drain_timeout_s + self.EXIT_GRACE_S
+
+        def watch() -> None:
+            if self._stopped.wait(bound):
+                return
+            log.error("shutdown did not finish in %.0f s: exiting", bound,
+                      extra={"event": "exit_forced", "bound_s": bound})
+            for h in logging.getLogger().handlers:
+                with contextlib.suppress(Exception):
+                    h.flush()
+            os._exit(1)
+
+        threading.Thread(target=watch, name="dynamem-exit-watchdog", daemon=True).start()
 
     def drain(self, timeout_s: float | None = None) -> int:
         """Take no new episodes and let the live ones finish: withdraw the discovery token (clients pick
@@ -443,6 +466,7 @@ class PolicyServer:
         if self._zsession is not None:
             self._zsession.close()
         log.info("server stopped", extra={"event": "stopped", **self._counts()})
+        self._stopped.set()
 
     def __enter__(self):
         return self.start()

@@ -3,7 +3,7 @@
 ``dynamem eval --serve BACKBONE`` and ``dynamem replay --serve BACKBONE`` start them the way a user starts a
 server (peer-mode Zenoh on a free loopback port, :class:`dynamem.client.launch.ServerProcess`) and stop them when
 the run ends; the kernel also stops them if the parent dies (see
-:func:`~dynamem.sim_eval.supervise.die_with_parent`). Their output is kept in the run's log folder.
+:mod:`dynamem.lifetime`). Their output is kept in the run's log folder.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from pathlib import Path
 from dynamem.client.launch import ServerProcess, free_port
 
 from .plan import ServeSpec
-from .supervise import die_with_parent
 
 __all__ = ["EmbeddedServer", "free_port"]
 
@@ -34,7 +33,7 @@ class EmbeddedServer:
             extra += ["--drain-timeout", "0"]  # SIGTERM), no episode is left worth finishing
         self._sp = ServerProcess(spec.backbone, *extra, port=port, namespace=namespace, name=spec.policy,
                                  env={"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")},
-                                 log_path=self.log_path, preexec_fn=die_with_parent)
+                                 log_path=self.log_path, die_with_parent=True)
         self.endpoint = self._sp.endpoint
         self.argv = self._sp.args
         self._sp.start(wait=False)

@@ -155,7 +155,6 @@ class ServerActor:
     def __init__(self, spec: dict, namespace: str, connect: Sequence[str] = ()):
         from dynamem.client.launch import ServerProcess
 
-        from .supervise import die_with_parent
 
         extra: list[str] = []
         for k, v in spec["args"].items():
@@ -166,7 +165,7 @@ class ServerActor:
         self.log = Path(tempfile.mkdtemp(prefix="dynamem-ray-serve-")) / "server.log"
         self.sp = ServerProcess(spec["backbone"], *extra, namespace=namespace, name=spec["name"],
                                 env={"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}, log_path=self.log,
-                                preexec_fn=die_with_parent)
+                                die_with_parent=True)
         self.sp.start(wait=False)
 
     def ready(self, timeout_s: float = 60.0) -> dict:

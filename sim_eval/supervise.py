@@ -11,25 +11,14 @@ from __future__ import annotations
 import json
 import os
 import queue
-import signal
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
-__all__ = ["Supervisor", "die_with_parent", "spawn_worker"]
+from dynamem.lifetime import die_with_parent_env
 
-
-def die_with_parent() -> None:
-    """preexec_fn: have the kernel SIGTERM this child when the eval parent dies (even by kill -9), so no
-    orphaned worker keeps recording episodes that a resumed run also does, and no embedded server lingers."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:  # not Linux: the workers' own parent check still stops them between episodes
-        pass
+__all__ = ["Supervisor", "spawn_worker"]
 
 
 def spawn_worker(plan_path: Path, run_dir: Path, shard: int, n: int, log_dir: Path) -> subprocess.Popen:
@@ -39,9 +28,9 @@ def spawn_worker(plan_path: Path, run_dir: Path, shard: int, n: int, log_dir: Pa
     log_dir.mkdir(parents=True, exist_ok=True)
     err = open(log_dir / worker_log_name(shard, n), "ab")  # noqa: SIM115 - closed by stop()
     env = {**os.environ, "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1"),
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1,
-                         preexec_fn=die_with_parent)  # noqa: PLW1509 - only prctl, async-signal-safe
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           **die_with_parent_env()}  # no orphan keeps recording behind a resumed run's back
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1)
     p._dynamem_log = err  # closed by the parent when the worker ends
     return p
 

@@ -70,3 +70,18 @@ def procs_mentioning(text: str) -> list[int]:
             if text in cmd:
                 out.append(int(d.name))
     return out
+
+
+def describe_procs(pids: list[int]) -> str:
+    """One line per pid: its state, parent and command line (what a failed "nothing outlived" check prints)."""
+    lines = []
+    for pid in sorted(set(pids)):
+        d = Path("/proc") / str(pid)
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")[:300]
+            status = dict(ln.split(":\t", 1) for ln in (d / "status").read_text().splitlines() if ":\t" in ln)
+        except OSError:
+            continue
+        lines.append(f"pid {pid} state {status.get('State', '?').strip()} ppid {status.get('PPid', '?').strip()} "
+                     f"threads {status.get('Threads', '?').strip()}: {cmd}")
+    return "\n".join(lines)

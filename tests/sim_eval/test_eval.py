@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _eval_helpers import JsonLines, procs_mentioning, start_server
+from _eval_helpers import JsonLines, describe_procs, procs_mentioning, start_server
 
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 
@@ -121,12 +121,14 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(10)
-    # SIGTERM from the kernel: the server drains (up to its 10 s drain timeout) and workers exit; on 2 loaded
-    # cores that has taken ~20 s, and over 60 s with a training run beside the suite, so the bound tells
-    # "stopped" from "orphaned" (an orphaned embedded server never exits), not how fast
-    deadline = time.monotonic() + 180
-    while procs_mentioning(str(run)) or procs_mentioning(f"--namespace {ns}"):
-        assert time.monotonic() < deadline, "workers or the embedded server outlived their eval parent"
+    # SIGTERM from the kernel (dynamem.lifetime): workers exit at once, the embedded server (drain timeout 0)
+    # within its shutdown bound; under 1 s here on an idle machine. The bound tells "stopped" from "orphaned" (an
+    # orphan never exits), not how fast; on failure the survivors are named (a worker, the server, or a forked
+    # copy of the parent itself, which is what a child stuck before exec looks like)
+    deadline = time.monotonic() + 90
+    while survivors := procs_mentioning(str(run)) + procs_mentioning(f"--namespace {ns}"):
+        assert time.monotonic() < deadline, ("workers or the embedded server outlived their eval parent:\n"
+                                             + describe_procs(survivors))
         time.sleep(0.2)
     before = {p.name: p.read_bytes() for p in (run / "results").glob("*.jsonl")}
     n_before = len(_records(run))

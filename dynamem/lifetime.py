@@ -1,0 +1,51 @@
+"""Children that die with their parent: the kernel's parent-death signal, armed by the child after exec.
+
+A parent that must not leave orphans (``dynamem eval --shards N`` and its workers and embedded servers, a Ray
+actor and its server) starts each child with :func:`die_with_parent_env` merged into the child's environment;
+``dynamem`` (:func:`dynamem.cli.main`) calls :func:`arm_parent_death` first thing, which asks the kernel to
+SIGTERM it when that parent dies, even by ``kill -9``, and exits at once if the parent is already gone.
+
+Why not ``subprocess.Popen(preexec_fn=...)``: that runs Python in the forked child of a multithreaded parent
+(Zenoh's runtime, the progress pumps, Ray's threads) before exec, where a lock another thread held at the fork
+(an import's module lock, the dynamic loader's) is never released, and the child hangs forever as a copy of its
+parent. Such a copy has no death signal, so it outlives the parent; Python's documentation warns of exactly this.
+Armed after exec, nothing is inherited from the fork, and the ``getppid`` check closes the window between the
+fork and the ``prctl`` call.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+__all__ = ["ENV_VAR", "arm_parent_death", "die_with_parent_env"]
+
+ENV_VAR = "DYNAMEM_DIE_WITH_PARENT"
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent_env() -> dict[str, str]:
+    """The environment entry that makes a ``dynamem`` child SIGTERM itself when this process dies."""
+    return {ENV_VAR: str(os.getpid())}
+
+
+def arm_parent_death() -> bool:
+    """In a child started with :func:`die_with_parent_env`: arm the kernel's parent-death signal (SIGTERM) and
+    exit (status 143, as SIGTERM) if the parent has already gone. The variable is removed from the environment so
+    that this process's own children do not check against the wrong parent. True when armed; False without the
+    variable, or off Linux (where the workers' own ``getppid`` check between episodes still stops them)."""
+    want = os.environ.pop(ENV_VAR, None)
+    if not want or not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if str(os.getppid()) != want:  # the parent died before the signal was armed: nobody will stop us later
+        os._exit(128 + int(signal.SIGTERM))
+    return True
