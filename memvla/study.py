@@ -15,15 +15,16 @@ running children too):
    zeroed throughout training); with ``dagger_episodes`` > 0 this trains round 0's memory arm, and
    4b. (``dagger``) rolls it out on ``dagger_episodes`` new seeds per task with the scripted expert labelling every
    visited state (:mod:`dynamem.memvla.dagger`, one process per task, ``jobs`` at once), caches those episodes,
-   and trains the final memory and control arms on demos + DAgger episodes (the two arms side by side);
+   and trains the final memory and control arms on demos + DAgger episodes (the two arms side by side); with
+   ``dagger_rounds`` R > 1, round r rolls out a memory arm trained on the demos and rounds 1..r-1;
 5. ``dynamem eval`` per bank: arms ``memory`` (the memory checkpoint), ``zeroed`` (the same server, memory zeroed
    per request) and ``control`` (the control checkpoint), through real embedded ``dynamem serve memvla``
    processes, on every task and evaluation seed;
 6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
    per bank, arm and task, beside the targets.
 
-Layout of ``out``: ``demos/TASK.h5``, ``dagger/BANK/TASK.{h5,log}``, ``cache/BANK/[dagger-]TASK.h5``,
-``train/BANK/{round0,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
+Layout of ``out``: ``demos/TASK.h5``, ``dagger/BANK/[roundR/]TASK.{h5,log}`` (round 1 at the top),
+``cache/BANK/[daggerR-]TASK.h5`` (round 1: ``dagger-``), ``train/BANK/{round0..,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
 """
 
@@ -77,6 +78,7 @@ class StudyConfig:
     belief_teacher: float = 0.5
     head_scene: bool = False
     prev_action: bool = True  # the policy reads observation/prev_action (false: dynamem train --no-prev-action)
+    prev_action_dropout: float = 0.0  # dynamem train --prev-action-dropout: P(a sample's prev_action is zeroed)
     gate_scale: float = 1.0
     mem_pool: int = 4
     aux_task: float = 0.0
@@ -87,6 +89,7 @@ class StudyConfig:
     dagger_episodes: int = 0  # per task; 0: no DAgger round
     dagger_beta: float = 0.5
     dagger_seed_start: int = 2000
+    dagger_rounds: int = 1    # rounds of dagger_episodes each; round r >= 2 rolls out round r-1's memory arm
     stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
 
     def __post_init__(self):
@@ -119,9 +122,19 @@ class StudyConfig:
         if ev & demo_range:
             raise ValueError(f"evaluation seeds {self.eval_seeds} overlap the demo seeds from "
                              f"{self.demo_seed_start}: move demo_seed_start past them")
-        dagger_range = set(range(self.dagger_seed_start, self.dagger_seed_start + self.dagger_episodes))
+        if self.dagger_rounds < 1:
+            raise ValueError(f"dagger_rounds must be >= 1, got {self.dagger_rounds}")
+        if not 0.0 <= self.prev_action_dropout <= 1.0:
+            raise ValueError(f"prev_action_dropout must be in [0, 1], got {self.prev_action_dropout}")
+        dagger_range = set(range(self.dagger_seed_start,
+                                 self.dagger_seed_start + self.dagger_rounds * self.dagger_episodes))
         if self.dagger_episodes and (ev | demo_range) & dagger_range:
-            raise ValueError(f"DAgger seeds from {self.dagger_seed_start} overlap the evaluation or demo seeds")
+            raise ValueError(f"DAgger seeds from {self.dagger_seed_start} ({self.dagger_rounds} round(s) of "
+                             f"{self.dagger_episodes}) overlap the evaluation or demo seeds")
+
+    def dagger_seed(self, rnd: int) -> int:
+        """The first seed of DAgger round ``rnd`` (1-based): the rounds take consecutive blocks of seeds."""
+        return self.dagger_seed_start + (rnd - 1) * self.dagger_episodes
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -209,12 +222,17 @@ class Study:
     def run_dir(self, bank: str, arm: str) -> Path:
         return self.out / "train" / bank / arm
 
-    def dagger_demo(self, bank: str, task: str) -> Path:
-        """A bank's DAgger episodes: rolled out by that bank's own round-0 policy."""
-        return self.out / "dagger" / bank / f"{task}.h5"
+    def dagger_demo(self, bank: str, task: str, rnd: int = 1) -> Path:
+        """A bank's DAgger episodes of round ``rnd``: rolled out by that bank's own previous-round memory arm."""
+        return self.out / "dagger" / bank / ("" if rnd == 1 else f"round{rnd}") / f"{task}.h5"
 
-    def dagger_cache(self, bank: str, task: str) -> Path:
-        return self.out / "cache" / bank / f"dagger-{task}.h5"
+    def dagger_cache(self, bank: str, task: str, rnd: int = 1) -> Path:
+        return self.out / "cache" / bank / f"dagger{'' if rnd == 1 else rnd}-{task}.h5"
+
+    def round_dir(self, bank: str, rnd: int) -> Path:
+        """The memory arm that DAgger round ``rnd + 1`` rolls out: round 0 on the demos alone, round k on the demos
+        and DAgger rounds 1..k (the final arms, ``memory``/``control``, are trained on every round)."""
+        return self.out / "train" / bank / f"round{rnd}"
 
     # ------------------------------------------------------------------ stages
     def collect(self) -> None:
@@ -240,21 +258,23 @@ class Study:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self._run("memory", "cache", str(self.demo(task)), "-o", str(path), "--memory", bank, "--quiet")
 
-    def _train_arm(self, bank: str, arm: str, out: Path, dagger: bool) -> None:
-        self._run(*self._train_args(bank, arm, out, dagger))
+    def _train_arm(self, bank: str, arm: str, out: Path, rounds: int) -> None:
+        self._run(*self._train_args(bank, arm, out, rounds))
 
-    def _train_job(self, bank: str, arm: str, out: Path, dagger: bool) -> tuple[str, list[str], Path]:
-        args = self._train_args(bank, arm, out, dagger)
+    def _train_job(self, bank: str, arm: str, out: Path, rounds: int) -> tuple[str, list[str], Path]:
+        args = self._train_args(bank, arm, out, rounds)
         return ("dynamem " + " ".join(shlex.quote(a) for a in args), [sys.executable, "-m", "dynamem.cli", *args],
                 out.parent / f"{out.name}.log")
 
-    def _train_args(self, bank: str, arm: str, out: Path, dagger: bool) -> list[str]:
+    def _train_args(self, bank: str, arm: str, out: Path, rounds: int) -> list[str]:
+        """``dynamem train`` of one arm on the demos and DAgger rounds 1..``rounds`` (0: the demos alone)."""
         c = self.cfg
         pairs: list[str] = []
         for task in c.tasks:
             pairs += ["--demos", str(self.demo(task)), "--cache", str(self.cache(bank, task))]
-            if dagger:
-                pairs += ["--demos", str(self.dagger_demo(bank, task)), "--cache", str(self.dagger_cache(bank, task))]
+            for r in range(1, rounds + 1):
+                pairs += ["--demos", str(self.dagger_demo(bank, task, r)),
+                          "--cache", str(self.dagger_cache(bank, task, r))]
         return ["train", *pairs, "--out", str(out), "--arm", arm,
                 "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
                 "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
@@ -264,6 +284,7 @@ class Study:
                 "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
                 *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
                 *([] if c.prev_action else ["--no-prev-action"]),
+                *(["--prev-action-dropout", str(c.prev_action_dropout)] if c.prev_action_dropout else []),
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress"]
 
@@ -272,47 +293,56 @@ class Study:
         DAgger rollouts run); the final arms are trained by :meth:`dagger`."""
         for bank in self.cfg.banks:
             if self.cfg.dagger_episodes:
-                self._train_arm(bank, "memory", self.out / "train" / bank / "round0", dagger=False)
+                self._train_arm(bank, "memory", self.round_dir(bank, 0), rounds=0)
             else:
-                self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), dagger=False)
+                self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=0)
                                 for arm in ("memory", "control")])
 
     def dagger(self) -> None:
-        """One DAgger round per bank: roll round 0's memory checkpoint out on ``dagger_episodes`` new seeds per
-        task with the expert labelling every state (:mod:`dynamem.memvla.dagger`), relabel, cache, then train the
-        final memory and control arms on demos + DAgger episodes (the same data for both arms)."""
-        from .relabel import is_relabelled, relabel_file
-
+        """``dagger_rounds`` DAgger rounds per bank. Round r rolls the memory arm of round r-1 (round 0: trained on
+        the demos alone) out on ``dagger_episodes`` new seeds per task with the expert labelling every state
+        (:mod:`dynamem.memvla.dagger`), relabels and caches them; between rounds the next rollout policy is
+        trained on the demos and every round so far. Then the final memory and control arms are trained on demos
+        + every round (the same data for both arms, side by side)."""
         c = self.cfg
         if not c.dagger_episodes:
             return
         for bank in c.banks:
-            ckpt = self.out / "train" / bank / "round0" / "model.safetensors"
-            jobs = []
-            # one process per task, cfg.jobs at once (a rollout is single-threaded); the longest first (a task's
-            # demo file size stands for its episode length), so that the last one to finish is a short one
-            by_length = sorted(c.tasks, key=lambda t: -self.demo(t).stat().st_size if self.demo(t).exists() else 0)
-            for task in by_length:
-                path = self.dagger_demo(bank, task)
-                if path.exists():
-                    continue
-                args = ["--checkpoint", str(ckpt), "--task", task, "--episodes", str(c.dagger_episodes),
-                        "--seed-start", str(c.dagger_seed_start), "--beta", str(c.dagger_beta),
-                        "--image-size", str(c.image_size), "--replan", str(c.replan), "--max-steps", str(c.horizon),
-                        "-o", str(path)]
-                jobs.append(("python -m dynamem.memvla.dagger " + " ".join(shlex.quote(a) for a in args),
-                             [sys.executable, "-m", "dynamem.memvla.dagger", *args],
-                             path.with_name(f"{task}.log")))
-            self._parallel(jobs)
-            for task in c.tasks:
-                path = self.dagger_demo(bank, task)
-                if not is_relabelled(path):
-                    self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
-                cache = self.dagger_cache(bank, task)
-                if not cache.exists() or cache.stat().st_mtime < path.stat().st_mtime:
-                    self._run("memory", "cache", str(path), "-o", str(cache), "--memory", bank, "--quiet")
-            self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), dagger=True)
+            for rnd in range(1, c.dagger_rounds + 1):
+                if rnd > 1:
+                    self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
+                self._dagger_round(bank, rnd, self.round_dir(bank, rnd - 1) / "model.safetensors")
+            self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
                             for arm in ("memory", "control")])
+
+    def _dagger_round(self, bank: str, rnd: int, ckpt: Path) -> None:
+        from .relabel import is_relabelled, relabel_file
+
+        c = self.cfg
+        jobs = []
+        # one process per task, cfg.jobs at once (a rollout is single-threaded); the longest first (a task's
+        # demo file size stands for its episode length), so that the last one to finish is a short one
+        by_length = sorted(c.tasks, key=lambda t: -self.demo(t).stat().st_size if self.demo(t).exists() else 0)
+        for task in by_length:
+            path = self.dagger_demo(bank, task, rnd)
+            if path.exists():
+                continue
+            path.parent.mkdir(parents=True, exist_ok=True)
+            args = ["--checkpoint", str(ckpt), "--task", task, "--episodes", str(c.dagger_episodes),
+                    "--seed-start", str(c.dagger_seed(rnd)), "--beta", str(c.dagger_beta),
+                    "--image-size", str(c.image_size), "--replan", str(c.replan), "--max-steps", str(c.horizon),
+                    "-o", str(path)]
+            jobs.append(("python -m dynamem.memvla.dagger " + " ".join(shlex.quote(a) for a in args),
+                         [sys.executable, "-m", "dynamem.memvla.dagger", *args],
+                         path.with_name(f"{task}.log")))
+        self._parallel(jobs)
+        for task in c.tasks:
+            path = self.dagger_demo(bank, task, rnd)
+            if not is_relabelled(path):
+                self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
+            cache = self.dagger_cache(bank, task, rnd)
+            if not cache.exists() or cache.stat().st_mtime < path.stat().st_mtime:
+                self._run("memory", "cache", str(path), "-o", str(cache), "--memory", bank, "--quiet")
 
     def eval_config(self, bank: str) -> Path:
         """The ``dynamem eval`` TOML of one bank (written into the eval folder, so the run can be repeated)."""

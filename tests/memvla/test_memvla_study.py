@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -69,8 +70,60 @@ def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
     kw = {"out": str(tmp_path), "inject": "belief", "aux_task": 1.0, "aux_stage": 1.0, "aux_progress": 0.0}
     for on in (True, False):
         st = Study(StudyConfig(prev_action=on, **kw), log=lambda *_: None)
-        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", dagger=True))
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
         assert ns.no_prev_action is (not on)
+    for p in (0.0, 0.5):
+        st = Study(StudyConfig(prev_action_dropout=p, **kw), log=lambda *_: None)
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
+        assert ns.prev_action_dropout == p
+
+
+def test_study_dagger_rounds_chain_their_policies_data_and_seeds(tmp_path, monkeypatch):
+    """``dagger_rounds = 2``: round 1 rolls out round 0 on seeds 2000-2004, round 2 rolls out round 1 (trained on
+    the demos + round 1) on 2005-2009, and the final arms train on the demos + both rounds; a round whose seeds
+    would reach the evaluation seeds is refused. The commands are recorded, not run."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    from dynamem.cli import build_parser
+
+    cfg = StudyConfig(out=str(tmp_path), tasks=("PickPlace", "BinFill"), dagger_episodes=5, dagger_rounds=2,
+                      jobs=1)
+    st = Study(cfg, log=lambda *_: None)
+    trained: list[list[str]] = []
+    rolled: list[list[str]] = []
+    st._run = lambda *args: trained.append(list(args)) if args[0] == "train" else None
+    st._train_arm = lambda bank, arm, out, rounds: trained.append(st._train_args(bank, arm, out, rounds))
+    def parallel(jobs):
+        for _, argv, _ in jobs:
+            if argv[2] == "dynamem.cli":
+                trained.append(argv[3:])
+            else:   # a rollout: its episodes file appears, then it is "relabelled" and "cached" already
+                rolled.append(argv[3:])
+                out = Path(argv[argv.index("-o") + 1])
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.touch()
+                rnd = 1 if out.parent.name == "dynamem" else int(out.parent.name[5:])
+                cache = st.dagger_cache("dynamem", out.stem, rnd)
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                cache.touch()
+
+    st._parallel = parallel
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
+    st.dagger()
+
+    def opt(argv, name):
+        return [argv[i + 1] for i, a in enumerate(argv) if a == name]
+
+    assert [opt(a, "--seed-start") for a in rolled] == [["2000"], ["2000"], ["2005"], ["2005"]]
+    assert {opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[:2]} == {"round0/model.safetensors"}
+    assert {opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[2:]} == {"round1/model.safetensors"}
+    assert all("/round2/" in opt(a, "-o")[0] for a in rolled[2:])
+    round1, *final = (build_parser().parse_args(a) for a in trained)
+    assert round1.out.endswith("round1") and len(round1.demos) == 2 * 2       # demos + round 1, per task
+    assert sorted(f.out.rsplit("/", 1)[1] for f in final) == ["control", "memory"]
+    assert all(len(f.demos) == 2 * 3 and len(set(f.cache)) == 2 * 3 for f in final)
+    with pytest.raises(ValueError, match="2 round"):
+        StudyConfig(dagger_episodes=5, dagger_rounds=2, dagger_seed_start=0, eval_seeds="9", demo_seed_start=1000)
 
 
 def test_study_runs_its_jobs_side_by_side_and_names_the_log_of_a_failure(tmp_path):
