@@ -38,6 +38,11 @@ def arm_parent_death() -> bool:
     want = os.environ.pop(ENV_VAR, None)
     if not want or not sys.platform.startswith("linux"):
         return False
+    # an ignored or blocked SIGTERM is inherited across fork and exec (a supervisor that ignores it, nohup-like
+    # wrappers): the death signal would then be no death; this process installs its own handler later if it has one
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     try:
         import ctypes
 

@@ -77,3 +77,27 @@ def test_without_the_variable_nothing_is_armed():
     finally:
         proc.kill()
         proc.wait(10)
+
+
+def test_an_inherited_ignored_or_blocked_sigterm_does_not_keep_the_child_alive():
+    """A parent that ignores and blocks SIGTERM (both survive exec) still gets a child that dies with it."""
+    wrapped = ("import signal; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+               "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM}); import sys; "
+               "exec(compile(sys.argv.pop(1), 'parent', 'exec'))")
+    parent = subprocess.Popen([sys.executable, "-c", wrapped, PARENT, CHILD], stdout=subprocess.PIPE, text=True)
+    try:
+        lines = [parent.stdout.readline().strip() for _ in range(2)]
+        child = int(next(x for x in lines if x.startswith("child=")).split("=")[1])
+        with open(f"/proc/{child}/status") as f:
+            status = dict(line.split(":\t", 1) for line in f.read().splitlines() if ":\t" in line)
+        term = 1 << (signal.SIGTERM - 1)
+        assert not int(status["SigIgn"], 16) & term and not int(status["SigBlk"], 16) & term
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while _alive(child):
+            assert time.monotonic() < deadline, "the child outlived its kill -9ed parent"
+            time.sleep(0.05)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
