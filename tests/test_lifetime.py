@@ -44,13 +44,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_a_child_goes_when_its_parent_is_killed_9():
-    parent = subprocess.Popen([sys.executable, "-c", PARENT, CHILD], stdout=subprocess.PIPE, text=True)
+def _kill_9_parent_then_child_goes(code: list[str], check=lambda child, lines: None) -> None:
+    """Start ``python -c *code`` (a parent that starts CHILD), run ``check(child_pid, first_lines)``, kill -9 the
+    parent, then wait (20 s at most) for the child to go."""
+    parent = subprocess.Popen([sys.executable, "-c", *code], stdout=subprocess.PIPE, text=True)
     try:
         lines = [parent.stdout.readline().strip() for _ in range(2)]
         child = int(next(x for x in lines if x.startswith("child=")).split("=")[1])
-        assert "armed=True inherited=None" in lines  # armed, and its own children start clean
         assert _alive(child)
+        check(child, lines)
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(10)
         deadline = time.monotonic() + 20
@@ -60,6 +62,13 @@ def test_a_child_goes_when_its_parent_is_killed_9():
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_child_goes_when_its_parent_is_killed_9():
+    def armed_and_clean(child, lines):
+        assert "armed=True inherited=None" in lines  # armed, and its own children start clean
+
+    _kill_9_parent_then_child_goes([PARENT, CHILD], armed_and_clean)
 
 
 def test_a_child_whose_parent_is_already_gone_exits_at_once():
@@ -84,20 +93,11 @@ def test_an_inherited_ignored_or_blocked_sigterm_does_not_keep_the_child_alive()
     wrapped = ("import signal; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
                "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM}); import sys; "
                "exec(compile(sys.argv.pop(1), 'parent', 'exec'))")
-    parent = subprocess.Popen([sys.executable, "-c", wrapped, PARENT, CHILD], stdout=subprocess.PIPE, text=True)
-    try:
-        lines = [parent.stdout.readline().strip() for _ in range(2)]
-        child = int(next(x for x in lines if x.startswith("child=")).split("=")[1])
+
+    def sigterm_neither_ignored_nor_blocked(child, lines):
         with open(f"/proc/{child}/status") as f:
             status = dict(line.split(":\t", 1) for line in f.read().splitlines() if ":\t" in line)
         term = 1 << (signal.SIGTERM - 1)
         assert not int(status["SigIgn"], 16) & term and not int(status["SigBlk"], 16) & term
-        os.kill(parent.pid, signal.SIGKILL)
-        parent.wait(10)
-        deadline = time.monotonic() + 20
-        while _alive(child):
-            assert time.monotonic() < deadline, "the child outlived its kill -9ed parent"
-            time.sleep(0.05)
-    finally:
-        if parent.poll() is None:
-            parent.kill()
+
+    _kill_9_parent_then_child_goes([wrapped, PARENT, CHILD], sigterm_neither_ignored_nor_blocked)
