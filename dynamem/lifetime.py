@@ -11,15 +11,26 @@ Why not ``subprocess.Popen(preexec_fn=...)``: that runs Python in the forked chi
 parent. Such a copy has no death signal, so it outlives the parent; Python's documentation warns of exactly this.
 Armed after exec, nothing is inherited from the fork, and the ``getppid`` check closes the window between the
 fork and the ``prctl`` call.
+
+:class:`SignalRelay` is how a long-lived process (``dynamem serve``, ``dynamem router``) acts on SIGTERM and
+SIGINT: a Python signal handler runs in the main thread between any two bytecodes, including while that thread
+holds a lock (inside ``Event.wait``, or inside the handler itself when a second signal lands). A handler that takes
+a lock (``Event.set``, a log call) can then wait forever for itself: the signal is delivered and the process never
+exits. Two signals close together (a parent-death SIGTERM and a supervisor's) hung ``dynamem serve`` this way. The
+relay's handler only writes the signal number to a pipe; a thread of its own reads it and runs the callback, where
+taking locks is safe.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
+import threading
+from collections.abc import Callable, Iterable
 
-__all__ = ["ENV_VAR", "arm_parent_death", "die_with_parent_env"]
+__all__ = ["ENV_VAR", "SignalRelay", "arm_parent_death", "die_with_parent_env"]
 
 ENV_VAR = "DYNAMEM_DIE_WITH_PARENT"
 _PR_SET_PDEATHSIG = 1
@@ -54,3 +65,46 @@ def arm_parent_death() -> bool:
     if str(os.getppid()) != want:  # the parent died before the signal was armed: nobody will stop us later
         os._exit(128 + int(signal.SIGTERM))
     return True
+
+
+class SignalRelay:
+    """Run ``callback(signum)`` on a relay thread, once per signal received, for each of ``signals``.
+
+    The installed handler takes no lock and calls nothing but ``os.write`` (non-blocking; a signal that finds the
+    pipe full is dropped, which only happens after thousands of unread signals), so it cannot deadlock however
+    the signals interleave with the main thread. Must be created in the main thread (``signal.signal``'s rule).
+    :meth:`close` restores the previous handlers and ends the thread."""
+
+    def __init__(self, signals: Iterable[int], callback: Callable[[int], None], name: str = "dynamem-signals"):
+        self._callback = callback
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        self._previous: dict[int, object] = {}
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+        for sig in signals:
+            self._previous[int(sig)] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        with contextlib.suppress(OSError):  # full pipe, or closed during close()
+            os.write(self._w, bytes((int(signum),)))
+
+    def _run(self) -> None:
+        while True:
+            try:
+                data = os.read(self._r, 64)
+            except OSError:
+                return
+            if not data:  # close(): the write end is gone
+                os.close(self._r)
+                return
+            for signum in data:
+                self._callback(signum)
+
+    def close(self) -> None:
+        for sig, old in self._previous.items():
+            with contextlib.suppress(TypeError, ValueError):  # not the main thread, or a handler set from C
+                signal.signal(sig, old)  # type: ignore[arg-type]
+        self._previous.clear()
+        with contextlib.suppress(OSError):
+            os.close(self._w)

@@ -277,13 +277,14 @@ def run_router(args) -> int:
 
     from dynamem.protocol.transport import open_session
 
+    from dynamem.lifetime import SignalRelay
+
     from .daemon import check_listen_endpoints
     from .logs import setup_logging
 
     setup_logging("text")
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    SignalRelay((signal.SIGTERM, signal.SIGINT), lambda _: stop.set())  # no lock in a signal handler
     try:
         listen = tuple(args.listen or [DEFAULT_ENDPOINT])
         check_listen_endpoints(listen, bool(getattr(args, "allow_remote", False)))

@@ -81,6 +81,8 @@ from dynamem.protocol import (
 )
 from dynamem.protocol.transport import DEFAULT_ENDPOINT, Reply, ZenohOptions, open_session
 
+from dynamem.lifetime import SignalRelay
+
 from .sessions import EpisodeSession, SessionStore
 
 __all__ = ["BatchingConfig", "PolicyServer", "ServerConfig"]
@@ -262,6 +264,7 @@ class PolicyServer:
         self._signalled = threading.Event()  # a signal came (serve_forever wakes); _stop ends the janitor
         self._stopped = threading.Event()  # shutdown() has returned (the exit watchdog stands down)
         self._signals_installed = False
+        self._signal_relay: SignalRelay | None = None
         self.meta = Meta(
             server_id=sid,
             policy=config.policy_name,
@@ -362,15 +365,14 @@ class PolicyServer:
         """SIGTERM: drain (finish the live episodes, take no new ones), then shut down; SIGINT, or a second
         signal while draining: shut down now. Call before :meth:`start` so a signal that arrives during
         start-up is not lost (``serve_forever`` acts on it)."""
-        def on_signal(signum, frame):
+        def on_signal(signum: int) -> None:  # on the relay thread, never in a signal handler (SignalRelay)
             if signum == signal.SIGTERM and not self._drain_asked.is_set():
                 self._drain_asked.set()
             else:
                 self._stop_now.set()
             self._signalled.set()
 
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, on_signal)
+        self._signal_relay = SignalRelay((signal.SIGTERM, signal.SIGINT), on_signal)
         self._signals_installed = True
 
     def serve_forever(self) -> None:
@@ -384,7 +386,7 @@ class PolicyServer:
         self._exit_watchdog()
         if self._drain_asked.is_set() and not self._stop_now.is_set():
             self.drain()
-        self.shutdown()
+        self.shutdown()  # the relay stays: a late signal finds a handler, not the default action mid-exit
 
     # a server told to stop is gone within its drain + shutdown bounds and this much more (closing Zenoh)
     EXIT_GRACE_S = 20.0

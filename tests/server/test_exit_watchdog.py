@@ -2,6 +2,7 @@
 process: serve_forever with zenoh off, SIGTERM, a shutdown that never returns (the fault injected: a Zenoh close
 stuck on a vanished peer looks the same from outside)."""
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -16,6 +17,10 @@ SERVER = textwrap.dedent("""
     server.EXIT_GRACE_S = 1.0
     if sys.argv[1] == "hang":
         server.shutdown = lambda: time.sleep(600)
+    if sys.argv[1] == "slow":  # a shutdown that takes 2 s (live episodes draining, a slow Zenoh close)
+        server.EXIT_GRACE_S = 10.0
+        real_shutdown = server.shutdown
+        server.shutdown = lambda: (time.sleep(2.0), real_shutdown())
     server.install_signal_handlers()
     server.start(zenoh=False)
     print("ready", flush=True)
@@ -48,3 +53,28 @@ def test_a_hung_shutdown_ends_the_process_after_its_bound():
 def test_a_normal_shutdown_is_not_cut_short():
     rc, _, out = _stop("normal")
     assert rc == 0 and "returned" in out
+
+
+def test_a_barrage_of_stop_signals_does_not_hang_the_server():
+    """SIGTERM and SIGINT sent without pause through a 2 s shutdown (a parent-death SIGTERM landing beside a
+    supervisor's): the shutdown finishes and serve_forever returns. A handler that took a lock (Event.set) in
+    the signal context deadlocked inside itself here, nested, about half the time (the exit watchdog then ended
+    the process with "did not finish"); dynamem.lifetime.SignalRelay keeps locks out of the handler."""
+    for _ in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", SERVER, "slow"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            deadline = time.monotonic() + 30  # the shutdown takes 2 s, the watchdog's bound is 11.5 s
+            while proc.poll() is None and time.monotonic() < deadline:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGTERM)
+                    proc.send_signal(signal.SIGINT)
+                time.sleep(0.001)
+            assert proc.poll() is not None, "the server outlived its exit watchdog"
+            out = proc.stdout.read() + proc.stderr.read()
+            assert "returned" in out and "did not finish" not in out, (proc.returncode, out[-2000:])
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10)
