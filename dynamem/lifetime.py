@@ -29,6 +29,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable
+from types import FrameType
 
 __all__ = ["ENV_VAR", "SignalRelay", "arm_parent_death", "die_with_parent_env"]
 
@@ -85,7 +86,7 @@ class SignalRelay:
         for sig in signals:
             self._previous[int(sig)] = signal.signal(sig, self._on_signal)
 
-    def _on_signal(self, signum, frame) -> None:
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         with contextlib.suppress(OSError):  # full pipe, or closed during close()
             os.write(self._w, bytes((int(signum),)))
 
