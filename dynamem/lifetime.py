@@ -73,39 +73,22 @@ class SignalRelay:
 
     The installed handler takes no lock and calls nothing but ``os.write`` (non-blocking; a signal that finds the
     pipe full is dropped, which only happens after thousands of unread signals), so it cannot deadlock however
-    the signals interleave with the main thread. Must be created in the main thread (``signal.signal``'s rule).
-    :meth:`close` restores the previous handlers and ends the thread."""
+    the signals interleave with the main thread. Must be created in the main thread (``signal.signal``'s rule);
+    it stays installed for the life of the process."""
 
     def __init__(self, signals: Iterable[int], callback: Callable[[int], None], name: str = "dynamem-signals"):
         self._callback = callback
         self._r, self._w = os.pipe()
         os.set_blocking(self._w, False)
-        self._previous: dict[int, object] = {}
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        threading.Thread(target=self._run, name=name, daemon=True).start()
         for sig in signals:
-            self._previous[int(sig)] = signal.signal(sig, self._on_signal)
+            signal.signal(sig, self._on_signal)
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        with contextlib.suppress(OSError):  # full pipe, or closed during close()
+        with contextlib.suppress(OSError):  # a full pipe
             os.write(self._w, bytes((int(signum),)))
 
     def _run(self) -> None:
-        while True:
-            try:
-                data = os.read(self._r, 64)
-            except OSError:
-                return
-            if not data:  # close(): the write end is gone
-                os.close(self._r)
-                return
+        while data := os.read(self._r, 64):
             for signum in data:
                 self._callback(signum)
-
-    def close(self) -> None:
-        for sig, old in self._previous.items():
-            with contextlib.suppress(TypeError, ValueError):  # not the main thread, or a handler set from C
-                signal.signal(sig, old)  # type: ignore[arg-type]
-        self._previous.clear()
-        with contextlib.suppress(OSError):
-            os.close(self._w)

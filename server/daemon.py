@@ -263,8 +263,7 @@ class PolicyServer:
         self._drain_asked = threading.Event()
         self._signalled = threading.Event()  # a signal came (serve_forever wakes); _stop ends the janitor
         self._stopped = threading.Event()  # shutdown() has returned (the exit watchdog stands down)
-        self._signals_installed = False
-        self._signal_relay: SignalRelay | None = None
+        self._signal_relay: SignalRelay | None = None  # install_signal_handlers() has run
         self.meta = Meta(
             server_id=sid,
             policy=config.policy_name,
@@ -373,11 +372,10 @@ class PolicyServer:
             self._signalled.set()
 
         self._signal_relay = SignalRelay((signal.SIGTERM, signal.SIGINT), on_signal)
-        self._signals_installed = True
 
     def serve_forever(self) -> None:
         """Start (if needed), then block until SIGTERM (drain, then shut down) or SIGINT (shut down now)."""
-        if not self._signals_installed:
+        if self._signal_relay is None:
             self.install_signal_handlers()
         if not self._running:
             self.start()
