@@ -1,7 +1,9 @@
 """memvla checkpoints: one ``.safetensors`` file (no pickle), the network config as JSON in its metadata.
 
     metadata: format = "memvla/1", config = MemVLAConfig JSON, plus free-form string entries (training run info)
-    tensors:  the network's state dict (weights and the data-normalisation buffers), float32
+    tensors:  the network's state dict (weights and the data-normalisation buffers): float32 as trained, or the
+              parameters rounded to float16 by ``dynamem export --dtype float16`` (buffers stay float32; the
+              loader casts every tensor to the float32 network)
 
 :func:`load_checkpoint` builds the network from the config and refuses a file whose tensors do not match it,
 naming the tensor and both shapes (or the missing and unexpected names). Writes are atomic (temp file + rename).
@@ -33,12 +35,23 @@ def _need_safetensors():
     return st
 
 
-def save_checkpoint(path: str | Path, net: MemVLANet, meta: dict[str, str] | None = None) -> None:
+SAVE_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
+def save_checkpoint(path: str | Path, net: MemVLANet, meta: dict[str, str] | None = None,
+                    dtype: str = "float32") -> None:
+    """Write ``net`` to ``path`` atomically. ``dtype="float16"`` rounds the parameters (not the buffers: the
+    normalisation statistics keep float32) to halve the file; the actions then differ from the float32 network's
+    by the rounding (measure it before shipping: ``dynamem export`` prints the weights' largest change)."""
     st = _need_safetensors()
+    if dtype not in SAVE_DTYPES:
+        raise ValueError(f"checkpoint dtype must be one of {sorted(SAVE_DTYPES)}, got {dtype!r}")
     path = Path(path)
-    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in net.state_dict().items()}
+    params = {k for k, _ in net.named_parameters()}
+    tensors = {k: v.detach().to("cpu", SAVE_DTYPES[dtype] if k in params else torch.float32).contiguous()
+               for k, v in net.state_dict().items()}
     md = {str(k): str(v) for k, v in (meta or {}).items()}
-    md.update({"format": CHECKPOINT_FORMAT, "config": net.cfg.to_json()})
+    md.update({"format": CHECKPOINT_FORMAT, "config": net.cfg.to_json(), "dtype": dtype})
     tmp = path.with_name(path.name + ".tmp")
     st.save_file(tensors, str(tmp), metadata=md)
     os.replace(tmp, path)
@@ -84,7 +97,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> MemVLANet:
         if tuple(tensors[k].shape) != tuple(v.shape):
             raise CheckpointError(f"{path}: tensor {k!r} has shape {tuple(tensors[k].shape)}, the config "
                                   f"needs {tuple(v.shape)}")
-        if tensors[k].dtype != torch.float32:
-            raise CheckpointError(f"{path}: tensor {k!r} is {tensors[k].dtype}, expected float32")
-    net.load_state_dict(tensors, strict=True)
+        if tensors[k].dtype not in (torch.float32, torch.float16):
+            raise CheckpointError(f"{path}: tensor {k!r} is {tensors[k].dtype}, expected float32 or float16")
+    net.load_state_dict({k: v.to(torch.float32) for k, v in tensors.items()}, strict=True)
     return net.to(device).eval()

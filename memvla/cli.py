@@ -76,6 +76,49 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
+    e = sub.add_parser("export", help="re-write a memvla checkpoint (e.g. float16 parameters, half the size)",
+                       description="Re-write a memvla checkpoint with its parameters in --dtype (the buffers, "
+                                   "which hold the data normalisation, stay float32). Prints the sizes and the "
+                                   "largest change to any parameter. The training metadata is kept, plus "
+                                   "exported_from (the source's file name and sha256).")
+    e.add_argument("src", help="a .safetensors file from `dynamem train`")
+    e.add_argument("-o", "--out", required=True, help="where to write the exported checkpoint")
+    e.add_argument("--dtype", choices=("float16", "float32"), default="float16")
+    e.set_defaults(func=_run_export)
+
+
+def _run_export(args) -> int:
+    import hashlib
+    from pathlib import Path
+
+    import torch
+
+    from .checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
+
+    src, out = Path(args.src), Path(args.out)
+    try:
+        net = load_checkpoint(src)
+        meta = {k: v for k, v in read_metadata(src).items() if k not in ("format", "config", "dtype")}
+        if src.resolve() == out.resolve():
+            raise ValueError("--out must differ from the source checkpoint")
+        meta["exported_from"] = f"{src.name} sha256={hashlib.sha256(src.read_bytes()).hexdigest()}"
+        save_checkpoint(out, net, meta, dtype=args.dtype)
+        back = load_checkpoint(out)
+    except (ValueError, FileNotFoundError, OSError, CheckpointError) as exc:
+        print(f"dynamem export: {exc}", file=sys.stderr)
+        return 2
+    before = dict(net.named_parameters())
+    worst, rel = 0.0, 0.0
+    with torch.no_grad():
+        for k, v in back.named_parameters():
+            d = (v - before[k]).abs().max().item() if v.numel() else 0.0
+            worst = max(worst, d)
+            scale = before[k].abs().max().item() if v.numel() else 0.0
+            rel = max(rel, d / scale if scale else 0.0)
+    print(f"{src} ({src.stat().st_size / 1e6:.2f} MB) -> {out} ({out.stat().st_size / 1e6:.2f} MB, "
+          f"{args.dtype}); largest parameter change {worst:.3g} ({rel:.2%} of that tensor's largest value)")
+    return 0
+
 
 def _run(args) -> int:
     from .train import TrainConfig, train
