@@ -1,9 +1,12 @@
-"""The committed memvla checkpoints (checkpoints/memvla/): they load, their prompt vocabulary covers the tasks'
-instructions, the control arm's memory path is exactly inert (its gate never left 0: memory zeroed throughout its
-training), and the memory arm's is not (zeroing moves its actions)."""
+"""The committed memvla checkpoints (checkpoints/memvla/): they fit the 20 MB budget, the main job's routed sets
+(configs/main.toml: the two-task 120-demo models first, the five-task model as the fallback) cover every task's
+instruction and send each task to the model the model card says, every control arm's memory path is exactly inert
+(its gate never left 0: memory zeroed throughout its training), and every memory arm's is not (zeroing moves its
+actions)."""
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +15,14 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robosuite)")
 
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints" / "memvla"
+ROOT = Path(__file__).resolve().parents[2]
+CKPT = ROOT / "checkpoints" / "memvla"
 TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
+# task -> the file that serves it in the main job (docs/memvla.md, "The shipped models")
+OWNER = {"PickPlace": "memory", "PutBackBlock": "pressbutton_putback.memory",
+         "PressButtonN": "pressbutton_putback.memory", "BinFill": "binfill_reopendrawer.memory",
+         "ReopenDrawer": "binfill_reopendrawer.memory"}
+ARMS = ("memory", "pressbutton_putback.memory", "binfill_reopendrawer.memory")
 
 
 def _net(name):
@@ -22,36 +31,55 @@ def _net(name):
     return load_checkpoint(CKPT / f"{name}.safetensors")
 
 
-def test_checkpoints_load_and_cover_every_task_prompt():
+def _served_sets() -> dict[str, str]:
+    cfg = tomllib.loads((ROOT / "configs" / "main.toml").read_text())
+    return {s["name"]: s["args"]["checkpoint"] for s in cfg["serve"] if s["backbone"] == "memvla"}
+
+
+def test_checkpoints_fit_the_budget_and_the_routed_sets_cover_every_task():
+    from dynamem.server.adapters.memvla import MemVLAPolicy
     from dynamem.sim_eval.tasks import make_task
 
-    mem, ctl = _net("memory"), _net("control")
-    assert mem.cfg == ctl.cfg and mem.cfg.scene_keys and mem.cfg.prev_action
-    assert (CKPT / "memory.safetensors").stat().st_size + (CKPT / "control.safetensors").stat().st_size < 20e6
+    assert sum(f.stat().st_size for f in CKPT.glob("*.safetensors")) < 20e6
+    sets = _served_sets()
+    assert set(sets) == {"memvla", "memvla-control"}
+    mem, ctl = MemVLAPolicy(sets["memvla"]), MemVLAPolicy(sets["memvla-control"])
+    assert [Path(p).name for p in ctl.paths] == [Path(p).name.replace("memory", "control") for p in mem.paths]
     for task in TASKS:
         env = make_task(task, image_size=32, cameras=("agentview",), privileged=True)
         try:
             for seed in (0, 1, 2):
                 obs, _ = env.reset(seed=seed)
-                assert obs["prompt"] in mem.cfg.prompts, (task, seed, obs["prompt"])
+                for pol in (mem, ctl):
+                    owner = Path(pol.describe()["routes"][obs["prompt"]]).name
+                    want = OWNER[task] if pol is mem else OWNER[task].replace("memory", "control")
+                    assert owner == f"{want}.safetensors", (task, seed, owner)
         finally:
             env.close()
-    assert float(ctl.gate.abs().max()) == 0.0 and float(mem.gate.abs().max()) > 0.0
+    for name in ARMS:
+        m, c = _net(name), _net(name.replace("memory", "control"))
+        assert m.cfg == c.cfg and m.cfg.scene_keys and m.cfg.prev_action, name
+        assert float(c.gate.abs().max()) == 0.0 and float(m.gate.abs().max()) > 0.0, name
 
 
-def test_zeroing_moves_the_memory_arm_and_not_the_control_arm():
+def test_zeroing_moves_each_memory_arm_and_not_its_control_arm():
+    for arm in ARMS:
+        _zeroing_moves(arm)
+
+
+def _zeroing_moves(arm):
     from dynamem.memvla.model import prepare_batch
 
     g = np.random.default_rng(0)
-    cfg = _net("memory").cfg
+    cfg = _net(arm).cfg
     obs = {"observation/image": g.integers(0, 256, (128, 128, 3), dtype=np.uint8),
            "observation/state": np.array([0.0, 0.0, 1.0, 3.1, 0.0, 0.0, 0.02, -0.02], np.float32),
            "observation/prev_action": np.zeros(7, np.float32), "prompt": cfg.prompts[0],
-           "privileged/block_pos": np.array([0.0, 0.1, 0.82], np.float32),
            "memory/latents": g.standard_normal((32, 16, 16, 16)).astype(np.float32),
            "memory/mask": np.arange(32) < 5, "memory/times": np.arange(32, dtype=np.float32) * 8}
+    obs |= {k: (0.1 * g.standard_normal(n)).astype(np.float32) for k, n in cfg.scene_keys}
     zeroed = {**obs, "memory/latents": np.zeros_like(obs["memory/latents"]), "memory/mask": np.zeros(32, bool)}
-    for name, moves in (("memory", True), ("control", False)):
+    for name, moves in ((arm, True), (arm.replace("memory", "control"), False)):
         net = _net(name)
         with torch.inference_mode():
             a, z = (net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene,
