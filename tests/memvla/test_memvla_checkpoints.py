@@ -59,7 +59,7 @@ def test_checkpoints_fit_the_budget_and_the_routed_sets_cover_every_task():
     for name in ARMS:
         m, c = _net(name), _net(name.replace("memory", "control"))
         assert m.cfg == c.cfg and m.cfg.scene_keys and m.cfg.prev_action, name
-        assert float(c.gate.abs().max()) == 0.0 and float(m.gate.abs().max()) > 0.0, name
+        assert float(c.gate.detach().abs().max()) == 0.0 and float(m.gate.detach().abs().max()) > 0.0, name
 
 
 def test_zeroing_moves_each_memory_arm_and_not_its_control_arm():
