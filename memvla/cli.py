@@ -108,15 +108,15 @@ def _run_export(args) -> int:
         print(f"dynamem export: {exc}", file=sys.stderr)
         return 2
     before = dict(net.named_parameters())
-    worst, rel = 0.0, 0.0
+    worst, rel = 0.0, 0.0   # the largest absolute change, and the largest relative to its own tensor's scale
     with torch.no_grad():
         for k, v in back.named_parameters():
-            d = (v - before[k]).abs().max().item() if v.numel() else 0.0
-            worst = max(worst, d)
-            scale = before[k].abs().max().item() if v.numel() else 0.0
-            rel = max(rel, d / scale if scale else 0.0)
+            if not v.numel():
+                continue
+            d, scale = (v - before[k]).abs().max().item(), before[k].abs().max().item()
+            worst, rel = max(worst, d), max(rel, d / scale if scale else 0.0)
     print(f"{src} ({src.stat().st_size / 1e6:.2f} MB) -> {out} ({out.stat().st_size / 1e6:.2f} MB, "
-          f"{args.dtype}); largest parameter change {worst:.3g} ({rel:.2%} of that tensor's largest value)")
+          f"{args.dtype}); largest parameter change {worst:.3g}, at most {rel:.2%} of a tensor's largest value")
     return 0
 
 
