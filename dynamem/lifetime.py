@@ -19,6 +19,11 @@ a lock (``Event.set``, a log call) can then wait forever for itself: the signal 
 exits. Two signals close together (a parent-death SIGTERM and a supervisor's) hung ``dynamem serve`` this way. The
 relay's handler only writes the signal number to a pipe; a thread of its own reads it and runs the callback, where
 taking locks is safe.
+
+:func:`sigterm_exits` is how a batch command (``dynamem eval``, ``dynamem study``) acts on SIGTERM: the first one
+raises ``SystemExit(143)`` in the main thread, so the command's ``finally`` blocks stop its workers and servers;
+any later one (a scheduler that repeats its SIGTERM, a parent-death signal on top of a supervisor's) is absorbed
+until the context exits, so it cannot cut that cleanup short and leave the children orphaned.
 """
 
 from __future__ import annotations
@@ -28,10 +33,10 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from types import FrameType
 
-__all__ = ["ENV_VAR", "SignalRelay", "arm_parent_death", "die_with_parent_env"]
+__all__ = ["ENV_VAR", "SignalRelay", "arm_parent_death", "die_with_parent_env", "sigterm_exits"]
 
 ENV_VAR = "DYNAMEM_DIE_WITH_PARENT"
 _PR_SET_PDEATHSIG = 1
@@ -40,6 +45,30 @@ _PR_SET_PDEATHSIG = 1
 def die_with_parent_env() -> dict[str, str]:
     """The environment entry that makes a ``dynamem`` child SIGTERM itself when this process dies."""
     return {ENV_VAR: str(os.getpid())}
+
+
+@contextlib.contextmanager
+def sigterm_exits() -> Iterator[None]:
+    """While the context is on (in the main thread): the first SIGTERM raises ``SystemExit(128 + SIGTERM)``; later
+    ones are absorbed, so the cleanup that the exception runs is not interrupted. The previous handler comes back
+    on exit. Outside the main thread (where ``signal.signal`` is refused) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = False
+
+    def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+        nonlocal fired
+        if fired:
+            return                  # the first one's SystemExit is already unwinding: let its cleanup finish
+        fired = True
+        raise SystemExit(128 + signum)
+
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def arm_parent_death() -> bool:

@@ -542,20 +542,16 @@ def _stop(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
         proc.wait()
 
 
-def _stop_on_sigterm(signum, frame) -> None:
-    """SIGTERM (``kill``, a batch scheduler's preemption) as an exception, so that the running children are
-    terminated on the way out (:func:`_stop`, from :meth:`Study._parallel` and :meth:`Study._run`) instead of
-    being left orphaned by the default action."""
-    raise SystemExit(128 + signum)
-
-
 def _cli(args) -> int:
-    import signal
+    from dynamem.lifetime import sigterm_exits
 
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    # SIGTERM (``kill``, a batch scheduler's preemption) as SystemExit, so that the running children are terminated
+    # on the way out (:func:`_stop`, from :meth:`Study._parallel` and :meth:`Study._run`) instead of being left
+    # orphaned by the default action; a second SIGTERM does not cut that short
     try:
-        cfg = load_study_config(args.config, args)
-        Study(cfg).run()
+        with sigterm_exits():
+            cfg = load_study_config(args.config, args)
+            Study(cfg).run()
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         print(f"dynamem study: {exc}", file=sys.stderr)
         return 2

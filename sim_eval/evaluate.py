@@ -13,13 +13,12 @@ This module composes them (:func:`run_eval`) and re-exports their public names.
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
-from contextlib import contextmanager
 from pathlib import Path
+
+from dynamem.lifetime import sigterm_exits
 
 from .embedded import EmbeddedServer, free_port
 from .plan import (
@@ -82,22 +81,6 @@ def start_embedded(plan: EvalPlan, serve: Sequence[ServeSpec], run_dir: Path,
                     plan.max_retries)
 
 
-@contextmanager
-def _sigterm_raises():
-    """SIGTERM raises SystemExit in the main thread while the run is on, so its ``finally`` stops the
-    workers and servers too."""
-    def _terminate(signum, frame):
-        raise SystemExit(128 + signum)
-
-    main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGTERM, _terminate) if main else None
-    try:
-        yield
-    finally:
-        if main:
-            signal.signal(signal.SIGTERM, old)
-
-
 def _missing(plan: EvalPlan, records: list[dict]) -> int:
     items = {(a, t, s) for t, s, a in work_items(plan)}
     return len(items) - len({episode_key(r) for r in records} & items)
@@ -110,7 +93,7 @@ def run_eval(plan: EvalPlan, run_dir: str | Path, num_shards: int, *, serve: Seq
     servers: list[EmbeddedServer] = []
     sup: Supervisor | None = None
     t0 = time.perf_counter()
-    with _sigterm_raises():
+    with sigterm_exits():
         try:
             if serve:
                 plan = start_embedded(plan, serve, run_dir, servers)

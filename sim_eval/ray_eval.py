@@ -380,8 +380,10 @@ def run_ray_eval(plan: EvalPlan, run_dir: str | Path, *, address: str = RAY_DEFA
 
     ``serve_gpus``: start the ``serve`` servers as Ray actors with that many GPUs each (:class:`ServerActor`)
     instead of as the driver's subprocesses."""
+    from dynamem.lifetime import sigterm_exits
+
     from .embedded import EmbeddedServer
-    from .evaluate import _sigterm_raises, start_embedded
+    from .evaluate import start_embedded
     from .summary import format_summary, summarize
 
     ray = _ray()
@@ -392,7 +394,7 @@ def run_ray_eval(plan: EvalPlan, run_dir: str | Path, *, address: str = RAY_DEFA
     drv: _Driver | None = None
     started = False
     t0 = time.perf_counter()
-    with _sigterm_raises():
+    with sigterm_exits():
         try:
             if serve and serve_gpus is None:
                 plan = start_embedded(plan, serve, run_dir, servers)

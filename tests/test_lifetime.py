@@ -101,3 +101,39 @@ def test_an_inherited_ignored_or_blocked_sigterm_does_not_keep_the_child_alive()
         assert not int(status["SigIgn"], 16) & term and not int(status["SigBlk"], 16) & term
 
     _kill_9_parent_then_child_goes([wrapped, PARENT, CHILD], sigterm_neither_ignored_nor_blocked)
+
+
+# a batch command under sigterm_exits: its cleanup (the `finally` that stops workers and servers) takes a while
+CLEANUP = textwrap.dedent("""
+    import signal, sys, time
+    from dynamem.lifetime import sigterm_exits
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        with sigterm_exits():
+            try:
+                print("ready", flush=True)
+                time.sleep(60)
+            finally:
+                print("cleaning", flush=True)
+                time.sleep(1.5)                 # a second SIGTERM lands here
+                print("cleaned", flush=True)
+    finally:
+        print(f"restored={signal.getsignal(signal.SIGTERM) is before}", flush=True)
+""")
+
+
+def test_a_second_sigterm_does_not_cut_the_cleanup_short():
+    """The first SIGTERM exits (143) through the cleanup; one sent during that cleanup is absorbed, and the
+    handler from before the context is back afterwards."""
+    proc = subprocess.Popen([sys.executable, "-c", CLEANUP], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.stdout.readline().strip() == "cleaning"
+        proc.send_signal(signal.SIGTERM)
+        rest = proc.stdout.read().split()
+        assert proc.wait(20) == 128 + signal.SIGTERM
+        assert rest == ["cleaned", "restored=True"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()

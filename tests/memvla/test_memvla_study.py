@@ -202,9 +202,10 @@ def test_sigterm_to_the_study_stops_its_children(tmp_path):
 
     driver = tmp_path / "driver.py"
     driver.write_text(
-        "import signal, sys, pathlib\n"
+        "import sys, pathlib\n"
+        "from dynamem.lifetime import sigterm_exits\n"
         "from dynamem.memvla import study as S\n"
-        "signal.signal(signal.SIGTERM, S._stop_on_sigterm)\n"
+        "_on = sigterm_exits(); _on.__enter__()     # kept referenced: collected, it would restore the default\n"
         "d = pathlib.Path(sys.argv[2])\n"
         "child = [sys.executable, '-c', 'import os, sys, time; open(sys.argv[1], \"w\").write(str(os.getpid()));"
         " time.sleep(120)']\n"
