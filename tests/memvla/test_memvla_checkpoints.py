@@ -1,6 +1,6 @@
 """The committed memvla checkpoints (checkpoints/memvla/): they fit the 20 MB budget, the main job's routed sets
-(configs/main.toml: the two-task 120-demo models first, the five-task model as the fallback) cover every task's
-instruction and send each task to the model the model card says, every control arm's memory path is exactly inert
+(configs/main.toml: three two-task models, PickPlace + PutBackBlock first, so that it serves PutBackBlock) cover
+every task's instruction and send each task to the model the model card says, every control arm's memory path is exactly inert
 (its gate never left 0: memory zeroed throughout its training), and every memory arm's is not (zeroing moves its
 actions)."""
 
@@ -19,10 +19,10 @@ ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "memvla"
 TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
 # task -> the file that serves it in the main job (docs/memvla.md, "The shipped models")
-OWNER = {"PickPlace": "memory", "PutBackBlock": "pressbutton_putback.memory",
+OWNER = {"PickPlace": "pickplace_putback.memory", "PutBackBlock": "pickplace_putback.memory",
          "PressButtonN": "pressbutton_putback.memory", "BinFill": "binfill_reopendrawer.memory",
          "ReopenDrawer": "binfill_reopendrawer.memory"}
-ARMS = ("memory", "pressbutton_putback.memory", "binfill_reopendrawer.memory")
+ARMS = ("pickplace_putback.memory", "pressbutton_putback.memory", "binfill_reopendrawer.memory")
 
 
 def _net(name):
