@@ -136,7 +136,7 @@ LATER_FIELDS = {"prev_action_dropout": 0.0}
 class Episode:
     name: str
     prompt: str
-    frames: np.ndarray        # (T, H, W, 3) uint8
+    frames: np.ndarray | None  # (T, H, W, 3) uint8; None once :func:`train` has prepped them (its own data only)
     states: np.ndarray        # (T, Ds) float32
     actions: np.ndarray       # (T, A) float32
     stage_before: np.ndarray  # (T,) stages completed before the action of step t (StepLabels.stages_done)
@@ -294,7 +294,8 @@ def sample_inputs(ep: Episode, t: int, zeroed: bool) -> dict:
 
     r = ep.reads
     v = int(r.version[t])
-    o = {"observation/image": ep.frames[t], "image_prepped": None if ep.prepped is None else ep.prepped[t],
+    o = {"observation/image": None if ep.frames is None else ep.frames[t],
+         "image_prepped": None if ep.prepped is None else ep.prepped[t],
          "observation/state": ep.states[t], "prompt": ep.prompt, "scene": None if ep.scene is None else ep.scene[t],
          "observation/prev_action": ep.prev_actions[t]}
     if zeroed:
@@ -465,6 +466,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         log(f"{out} already finished {done['steps_done']} steps; nothing to do")
         log(json.dumps(done))
         return done
+    owned = data is None      # the run loaded the data itself: nothing else reads its frames once they are prepped
     if data is None:
         data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene)
     ep0 = data.episodes[0]
@@ -499,6 +501,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                 e.pooled = net.pool_entries(torch.from_numpy(np.asarray(e.reads.pool, np.float32)))
             e.prepped = torch.cat([net.prep_image(torch.from_numpy(e.frames[i:i + 256]))
                                    for i in range(0, len(e.frames), 256)])
+            if owned:         # the loop reads only the prepped frames: holding both doubled the image memory
+                e.frames = None
         entries = torch.cat([e.pooled for e in data.episodes if len(e.pooled)])
         if len(entries):
             net.entry_mean.copy_(entries.mean(0))

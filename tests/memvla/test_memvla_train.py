@@ -60,6 +60,27 @@ def test_resume_continues_bit_for_bit(dataset, tmp_path):
         train(TrainConfig(out=str(tmp_path / "b"), steps=7, **{**kw, "batch_size": 4}), data, log=lambda *_: None)
 
 
+def test_a_run_that_loads_its_own_data_drops_the_raw_frames_and_trains_the_same(dataset, tmp_path, monkeypatch):
+    """The loop reads the prepped frames only, so a run that loaded the demos itself frees the raw ones (half the
+    image memory of a large study); the weights are bit for bit those of a run given the same data, whose frames
+    stay (the caller may still read them)."""
+    from dynamem.memvla import train as tr
+
+    demos, cache, _, _ = dataset
+    kw = {"demos": (demos,), "caches": (cache,), "steps": 4, "batch_size": 4, "dim": 32, "warmup": 1,
+          "progress": False}
+    given = tr.load_training_data([demos], [cache])
+    tr.train(tr.TrainConfig(out=str(tmp_path / "given"), **kw), given, log=lambda *_: None)
+    assert all(e.frames is not None and e.prepped is not None for e in given.episodes)
+    loaded = []
+    real_load = tr.load_training_data
+    monkeypatch.setattr(tr, "load_training_data", lambda *a, **k: loaded.append(real_load(*a, **k)) or loaded[-1])
+    tr.train(tr.TrainConfig(out=str(tmp_path / "own"), **kw), log=lambda *_: None)
+    assert len(loaded) == 1 and all(e.frames is None and e.prepped is not None for e in loaded[0].episodes)
+    a, b = _tensors(tmp_path / "given" / "model.safetensors"), _tensors(tmp_path / "own" / "model.safetensors")
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_rerun_of_a_finished_run_loads_no_data(dataset, tmp_path):
     """A study re-run passes finished runs again: it must return at once, not load every demo first."""
     from dynamem.memvla.train import TrainConfig, train
