@@ -81,6 +81,33 @@ def test_a_run_that_loads_its_own_data_drops_the_raw_frames_and_trains_the_same(
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_the_loader_keeps_nothing_it_read_once_it_returns(dataset):
+    """In a fresh process (the first import of the task suite happens inside the loader), no cache episode it read
+    outlives the call: PyOpenGL keeps the traceback of an import error it caught, which kept the loader's frame,
+    and with it every cache's per-version bank states (628 MiB on 160 PressButtonN demos), alive for good."""
+    import subprocess
+    import sys
+
+    demos, cache, _, _ = dataset
+    code = ("import gc, sys\n"
+            "from dynamem.memvla.train import load_training_data\n"
+            "assert 'dynamem.sim_eval.tasks' not in sys.modules\n"
+            f"data = load_training_data([{demos!r}], [{cache!r}])\n"
+            "assert 'dynamem.sim_eval.tasks' in sys.modules\n"
+            "gc.collect()\n"
+            "print(len(data.episodes), sum(type(o).__name__ == 'EpisodeCache' for o in gc.get_objects()))\n")
+    out = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == [str(_demo_count(demos)), "0"]
+
+
+def _demo_count(demos) -> int:
+    from dynamem.sim_eval.demos import DemoReader
+
+    with DemoReader(demos) as r:
+        return len(r)
+
+
 def test_rerun_of_a_finished_run_loads_no_data(dataset, tmp_path):
     """A study re-run passes finished runs again: it must return at once, not load every demo first."""
     from dynamem.memvla.train import TrainConfig, train
