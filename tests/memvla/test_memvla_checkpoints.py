@@ -20,9 +20,9 @@ CKPT = ROOT / "checkpoints" / "memvla"
 TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
 # task -> the file that serves it in the main job (docs/memvla.md, "The shipped models")
 OWNER = {"PickPlace": "pickplace_putback.memory", "PutBackBlock": "pickplace_putback.memory",
-         "PressButtonN": "pressbutton_putback.memory", "BinFill": "binfill_reopendrawer.memory",
+         "PressButtonN": "pressbutton_binfill.memory", "BinFill": "pressbutton_binfill.memory",
          "ReopenDrawer": "binfill_reopendrawer.memory"}
-ARMS = ("pickplace_putback.memory", "pressbutton_putback.memory", "binfill_reopendrawer.memory")
+ARMS = ("pickplace_putback.memory", "pressbutton_binfill.memory", "binfill_reopendrawer.memory")
 
 
 def _net(name):
