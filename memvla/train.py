@@ -244,38 +244,11 @@ def _hidden_variant_fn(env_name: str):
     """The task's :meth:`~dynamem.sim_eval.tasks.base.MemoryTask.hidden_variant` (a label the stage names do not
     carry, e.g. PutBackBlock's home mat); a constant for an unknown task name or where the tasks cannot load."""
     try:
-        get_task_class = _import_on_own_stack("dynamem.sim_eval.tasks").get_task_class
+        from dynamem.sim_eval.tasks import get_task_class
+
         return get_task_class(env_name).hidden_variant
     except (ImportError, ValueError):
         return lambda first_obs: 0
-
-
-def _import_on_own_stack(module: str):
-    """``importlib.import_module`` run on a short-lived thread, so that no frame of the caller is on the importing
-    stack. A library that keeps an exception it caught while importing keeps that exception's traceback, and with
-    it every frame below: PyOpenGL (under robosuite) keeps its ``ModuleNotFoundError`` for ``OpenGL_accelerate``,
-    which, imported first from :func:`load_training_data`, kept the loader's frame and its locals alive for the
-    life of the process (on 160 PressButtonN demos, 628 MiB of the cache's per-version bank states)."""
-    import importlib
-    import sys
-    import threading
-
-    if module in sys.modules:
-        return sys.modules[module]
-    out: dict = {}
-
-    def run():
-        try:
-            out["module"] = importlib.import_module(module)
-        except BaseException as e:  # noqa: BLE001 - re-raised on the caller's thread
-            out["error"] = e
-
-    t = threading.Thread(target=run, name=f"import {module}", daemon=True)
-    t.start()
-    t.join()
-    if "error" in out:
-        raise out.pop("error")
-    return out["module"]
 
 
 def _prev_actions(obs: dict, actions) -> np.ndarray:

@@ -58,8 +58,36 @@ def import_robosuite() -> ModuleType:
     if not any(isinstance(f, _DropImportNoise) for f in logger.filters):
         logger.addFilter(_DropImportNoise())   # robosuite adds its handler on import but keeps our filter
     try:
-        import robosuite
+        robosuite = _import_on_own_stack("robosuite")
     except ImportError as exc:
         raise ImportError(missing_sim_message(exc, "dynamem.sim_eval")) from exc
     logger.setLevel(logging.ERROR)             # robosuite set INFO while importing
     return robosuite
+
+
+def _import_on_own_stack(module: str) -> ModuleType:
+    """``importlib.import_module`` on a short-lived thread, so that no frame of the caller is on the importing
+    stack. A library that keeps an exception it caught while importing keeps that exception's traceback, and with
+    it every frame below: PyOpenGL (under robosuite) keeps its ``ImportError`` for ``OpenGL_accelerate``
+    (``OpenGL._dispatch._IMPORT_ERROR``). Imported from the memvla training loader, that kept the loader's frame
+    and its locals alive for the life of the process (on 160 PressButtonN demos, 628 MiB of cached bank states)."""
+    import importlib
+    import sys
+    import threading
+
+    if module in sys.modules:
+        return sys.modules[module]
+    out: dict = {}
+
+    def run():
+        try:
+            out["module"] = importlib.import_module(module)
+        except BaseException as e:  # noqa: BLE001 - re-raised on the caller's thread
+            out["error"] = e
+
+    t = threading.Thread(target=run, name=f"import {module}", daemon=True)
+    t.start()
+    t.join()
+    if "error" in out:
+        raise out.pop("error")
+    return out["module"]
