@@ -60,6 +60,9 @@ def register(sub) -> None:
                         "memory heads' own decision")
     p.add_argument("--head-scene", action="store_true",
                    help="--inject belief: the memory heads also read the current scene vector and proprio")
+    p.add_argument("--head-prev-action", action="store_true",
+                   help="--inject belief --head-scene: the memory heads also read observation/prev_action (tells a "
+                        "press just made from one about to be made)")
     p.add_argument("--gate-scale", type=float, default=1.0,
                    help="--inject belief: the gate is tanh(scale * gate) (still 0 at init); > 1 opens it sooner, "
                         "before the trunk has fitted the demos without the belief")
@@ -133,6 +136,7 @@ def _run(args) -> int:
                           prev_action=not args.no_prev_action, prev_action_dropout=args.prev_action_dropout,
                           scene=not args.no_scene, inject=args.inject,
                           belief_teacher=args.belief_teacher, head_scene=args.head_scene,
+                          head_prev_action=args.head_prev_action,
                           gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task,
                           aux_stage=args.aux_stage, init_from=args.init_from,
                           freeze_trunk=args.freeze_trunk,

@@ -40,7 +40,7 @@ def head_scores(net, episodes, variant_id: dict[str, int], every: int = 2) -> di
         kw = collate([sample_inputs(e, int(t), False) for t in ts], vocab)
         with torch.no_grad():
             tl, sl, valid = net.decision(kw["prompt"], None, kw["mask"], kw["times"], kw["pooled"],
-                                         kw.get("scene"), kw["state"])
+                                         kw.get("scene"), kw["state"], kw.get("prev_action"))
         v = valid.numpy()
         v_ok = tl.argmax(-1).numpy() == variant_id[e.variant]
         s_ok = sl.argmax(-1).numpy() == np.minimum(e.stage_before[ts], net.cfg.stage_classes - 1)

@@ -87,7 +87,9 @@ class MemVLAConfig:
     zero-initialised gate, ``x' = x + tanh(gate_scale * gate) * W_b b`` (``x' == x`` bit for bit while ``gate == 0``,
     and where no slot is valid; ``gate_scale`` > 1 opens the gate sooner). ``head_scene``: the heads also read
     the current scene vector and proprio (what the cameras show now), which tells a press in progress from one
-    done. In training the trunk is fed the labels' one-hot (or, per sample, the heads' own decision),
+    done; ``head_prev_action``: they read ``observation/prev_action`` too, which tells the gripper rising from a
+    press just made from the gripper coming down to make it (the bank is not written in between). In training the
+    trunk is fed the labels' one-hot (or, per sample, the heads' own decision),
     so the motor path learns to follow a belief that carries only the hidden variable and the stages done; the
     memory encoder and heads are trained by the label losses alone (no action gradient reaches them)."""
 
@@ -112,12 +114,16 @@ class MemVLAConfig:
     task_variants: tuple[str, ...] = ()
     head_scene: bool = False
     gate_scale: float = 1.0
+    head_prev_action: bool = False
 
     def __post_init__(self):
         if self.inject not in INJECTIONS:
             raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
         if self.head_scene and (self.inject != "belief" or not self.scene_keys):
             raise ValueError("head_scene needs inject='belief' and a scene vector (scene_keys)")
+        if self.head_prev_action and not (self.head_scene and self.prev_action):
+            raise ValueError("head_prev_action needs head_scene and prev_action (the heads read the previous action "
+                             "beside the scene vector and proprio)")
         if self.inject in ("decision", "belief") and (self.task_classes < 1 or self.stage_classes < 1):
             raise ValueError(f"inject={self.inject!r} needs task_classes >= 1 and stage_classes >= 1 (the labels its "
                              "decision vector is trained on)")
@@ -229,8 +235,8 @@ class MemVLANet(nn.Module):
         if cfg.inject == "belief":
             self.belief_in = nn.Linear(zdim, d, bias=False)
             if cfg.head_scene:     # the heads also see what the cameras show now (scene vector + proprio)
-                self.head_now = nn.Sequential(nn.Linear(cfg.scene_dim + cfg.state_dim, d), nn.GELU(),
-                                              nn.Linear(d, d))
+                now_in = cfg.scene_dim + cfg.state_dim + (cfg.action_dim if cfg.head_prev_action else 0)
+                self.head_now = nn.Sequential(nn.Linear(now_in, d), nn.GELU(), nn.Linear(d, d))
         if cfg.inject == "decision":
             self.res_head = nn.Sequential(nn.LayerNorm(d + zdim), nn.Linear(d + zdim, 2 * d), nn.GELU(),
                                           nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
@@ -324,17 +330,23 @@ class MemVLANet(nn.Module):
 
     def decision(self, prompt: torch.Tensor, latents: torch.Tensor | None, mask: torch.Tensor,
                  times: torch.Tensor | None = None, pooled: torch.Tensor | None = None,
-                 scene: torch.Tensor | None = None, state: torch.Tensor | None = None):
+                 scene: torch.Tensor | None = None, state: torch.Tensor | None = None,
+                 prev_action: torch.Tensor | None = None):
         """``inject='decision'``/``'belief'``: -> (task logits, stage logits, any_valid), from the memory tokens and
-        the prompt (and, with ``head_scene``, the current scene vector and proprio; never the frame)."""
+        the prompt (and, with ``head_scene``, the current scene vector and proprio, with ``head_prev_action`` the
+        previous action; never the frame)."""
         m, safe, any_valid = self.memory_tokens(latents, mask, times, pooled)
         q = self.dec_query + self.prompt_emb(prompt).detach()
         now = None
         if self.cfg.head_scene:
             if scene is None or state is None:
                 raise ValueError("this memvla model's memory heads read the scene vector and the state; give both")
-            now = self.head_now(torch.cat([(scene - self.scene_mean) / self.scene_std,
-                                           (state - self.state_mean) / self.state_std], -1))
+            parts = [(scene - self.scene_mean) / self.scene_std, (state - self.state_mean) / self.state_std]
+            if self.cfg.head_prev_action:
+                if prev_action is None:
+                    raise ValueError("this memvla model's memory heads read observation/prev_action; give it")
+                parts.append((prev_action - self.action_mean) / self.action_std)
+            now = self.head_now(torch.cat(parts, -1))
             q = q + now
         s = self.dec_attn(q[:, None, :], self.mem_norm2(m), safe)[:, 0]
         s = s + self.count_emb(mask.sum(dim=1).clamp(max=self.cfg.max_slots))
@@ -361,7 +373,7 @@ class MemVLANet(nn.Module):
             extra = None
             if latents is not None or pooled is not None:
                 task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled,
-                                                                     scene, state)
+                                                                     scene, state, prev_action)
                 b = self.belief(task_logits, stage_logits)
                 if belief is not None:
                     b = belief if belief_use is None else torch.where(belief_use[:, None], belief, b)

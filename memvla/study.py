@@ -77,6 +77,7 @@ class StudyConfig:
     inject: str = "trunk"     # where memory enters (dynamem train --inject); "belief" needs aux_task/aux_stage > 0
     belief_teacher: float = 0.5
     head_scene: bool = False
+    head_prev_action: bool = False  # dynamem train --head-prev-action: the memory heads read the previous action
     prev_action: bool = True  # the policy reads observation/prev_action (false: dynamem train --no-prev-action)
     prev_action_dropout: float = 0.0  # dynamem train --prev-action-dropout: P(a sample's prev_action is zeroed)
     gate_scale: float = 1.0
@@ -283,6 +284,7 @@ class Study:
                 "--inject", "trunk" if (arm, c.inject) == ("control", "decision") else c.inject,
                 "--belief-teacher", str(c.belief_teacher), "--aux-task", str(c.aux_task),
                 *(["--head-scene"] if c.head_scene and c.inject == "belief" else []),
+                *(["--head-prev-action"] if c.head_prev_action and c.inject == "belief" else []),
                 *([] if c.prev_action else ["--no-prev-action"]),
                 *(["--prev-action-dropout", str(c.prev_action_dropout)] if c.prev_action_dropout else []),
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),

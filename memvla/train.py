@@ -67,6 +67,7 @@ class TrainConfig:
     inject: str = "trunk"
     belief_teacher: float = 0.5
     head_scene: bool = False
+    head_prev_action: bool = False     # the memory heads also read observation/prev_action (needs head_scene)
     gate_scale: float = 1.0
     aux_task: float = 0.0
     aux_stage: float = 0.0
@@ -101,8 +102,11 @@ class TrainConfig:
             if self.aux_task <= 0 or self.aux_stage <= 0:
                 raise ValueError(f"inject={self.inject!r} trains its memory heads on the labels alone: give "
                                  "aux_task > 0 and aux_stage > 0")
-        elif self.head_scene or self.gate_scale != 1.0:
-            raise ValueError("head_scene and gate_scale apply to inject='belief' only")
+        elif self.head_scene or self.head_prev_action or self.gate_scale != 1.0:
+            raise ValueError("head_scene, head_prev_action and gate_scale apply to inject='belief' only")
+        if self.head_prev_action and not (self.head_scene and self.prev_action):
+            raise ValueError("head_prev_action needs head_scene and the prev_action input (--head-scene, no "
+                             "--no-prev-action)")
         if self.freeze_trunk and not self.init_from:
             raise ValueError("freeze_trunk keeps the trunk and action head of --init-from fixed; give --init-from")
         if self.inject == "decision" and self.arm == "control":
@@ -129,7 +133,7 @@ class TrainConfig:
 
 # TrainConfig fields added after training runs had stored their resume key: at these defaults they are left out
 # of the key, so that those runs still resume (and a finished one is still recognised)
-LATER_FIELDS = {"prev_action_dropout": 0.0}
+LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False}
 
 
 @dataclass
@@ -165,11 +169,13 @@ class TrainData:
 
 
 def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_critical", upweight: float = 1.0,
-                       scene: bool = True) -> TrainData:
+                       scene: bool = True, layout=None) -> TrainData:
     """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos.
 
     ``scene``: build the scene vector (:mod:`dynamem.memvla.scene`) from the demos' ``privileged/*`` keys (the
-    union of the keys over all demos); demos without such keys give a model without a scene input."""
+    union of the keys over all demos); demos without such keys give a model without a scene input. ``layout``: a
+    trained network's scene layout (``net.cfg.scene_keys``) instead of the union, to score a checkpoint on demos
+    of a subset of its tasks or on other demos."""
     import h5py
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.reads import episode_reads, step_labels
@@ -231,7 +237,15 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
         for k, v in e.scene_raw.items():
             if shapes.setdefault(k, v.shape[1:]) != v.shape[1:]:
                 raise ValueError(f"{e.name}: {k!r} is {v.shape[1:]} per step, other demos have {shapes[k]}")
-    layout = scene_layout(shapes)
+    if layout is None:
+        layout = scene_layout(shapes)
+    else:
+        layout = tuple((str(k), int(n)) for k, n in layout)
+        known = dict(layout)
+        for k, shp in shapes.items():
+            if known.get(k) != int(np.prod(shp, dtype=np.int64)):
+                raise ValueError(f"the demos' scene key {k!r} ({shp} per step) is not in the given layout "
+                                 f"{[k for k, _ in layout]} with that size")
     for e in episodes:
         e.scene = scene_matrix(e.scene_raw, layout, len(e.actions), e.states) if layout else None
         e.scene_raw = {}
@@ -481,7 +495,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                         entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
                         mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action,
-                        **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale}
+                        **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale,
+                                     "head_prev_action": cfg.head_prev_action}
                                   if cfg.inject == "belief" else {}))
     torch.manual_seed(cfg.seed)
     net = MemVLANet(mcfg)

@@ -30,7 +30,8 @@ variant_id = {v: i for i, v in enumerate(net.cfg.task_variants)}
 t0 = time.time()
 res = {}
 for dpath, cpath in zip(args.demos, args.cache):
-    data = load_training_data([dpath], [cpath], "memory_critical", 3.0, bool(net.cfg.scene_keys))
+    data = load_training_data([dpath], [cpath], "memory_critical", 3.0, bool(net.cfg.scene_keys),
+                              layout=net.cfg.scene_keys or None)
     res[dpath] = head_scores(net, data.episodes, variant_id, args.every)
 print(json.dumps(res, indent=1))
 print(f"{time.time() - t0:.0f}s")

@@ -2,15 +2,18 @@
 which they never saw (held out), per task. How well memory tells the hidden variable and the stages done, without
 training a policy (a few minutes on one core):
 
-    python scripts/memvla_heads_fit.py --study runs/study [--head-scene] [--mem-pool 8] [--steps 1500]
+    python scripts/memvla_heads_fit.py --study runs/study [--head-scene [--head-prev-action]] [--mem-pool 8]
+        [--steps 1500]
 
-Reads ``STUDY/demos/TASK.h5`` + ``STUDY/cache/dynamem/TASK.h5`` (training) and ``STUDY/dagger/TASK.h5`` +
-``STUDY/cache/dynamem/dagger-TASK.h5`` (held out). Prints one JSON object: per split and task,
+Reads ``STUDY/demos/TASK.h5`` + ``STUDY/cache/dynamem/TASK.h5`` (training) and ``STUDY/dagger/dynamem/TASK.h5``
+(or, in a study folder of before 2026-12-20, ``STUDY/dagger/TASK.h5``) + ``STUDY/cache/dynamem/dagger-TASK.h5``
+(held out). Prints one JSON object: per split and task,
 :func:`dynamem.memvla.heads.head_scores` (variant head ``v``, stage head ``s``, the same on the ``memory_critical``
 steps ``cv``/``cs``, and ``ep``: episodes whose heads are right on every critical step).
 docs/memvla.md ("The memory heads on held-out episodes") gives its output."""
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -33,21 +36,24 @@ ap.add_argument("--no-slotpos", action="store_true")
 ap.add_argument("--lr", type=float, default=1e-3)
 ap.add_argument("--mem-pool", type=int, default=4)
 ap.add_argument("--head-scene", action="store_true")
+ap.add_argument("--head-prev-action", action="store_true", help="the heads also read observation/prev_action")
 a = ap.parse_args()
 torch.set_num_threads(1)
 S = a.study
 tasks = a.tasks.split(",")
 t0 = time.time()
 tr = load_training_data([f"{S}/demos/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/{t}.h5" for t in tasks], upweight=3.0, scene=True)
-te = load_training_data([f"{S}/dagger/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/dagger-{t}.h5" for t in tasks], upweight=3.0, scene=True)
+dg = f"{S}/dagger/dynamem" if os.path.isdir(f"{S}/dagger/dynamem") else f"{S}/dagger"
+te = load_training_data([f"{dg}/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/dagger-{t}.h5" for t in tasks], upweight=3.0, scene=True)
 print("load", round(time.time() - t0), "s", file=sys.stderr)
 variants = sorted({e.variant for e in tr.episodes} | {e.variant for e in te.episodes})
 vid = {v: i for i, v in enumerate(variants)}
 nst = max(e.n_stages for e in tr.episodes + te.episodes) + 1
 prompts = tuple(sorted(set(tr.prompts) | set(te.prompts)))
 cfg = MemVLAConfig(prompts=prompts, dim=a.dim, max_slots=tr.slots, inject="belief", task_classes=len(variants),
-                   stage_classes=nst, use_times=not a.no_times, image_size=64, prev_action=False,
-                   mem_pool=a.mem_pool, head_scene=a.head_scene, scene_keys=tuple(tr.scene_keys))
+                   stage_classes=nst, use_times=not a.no_times, image_size=64, prev_action=a.head_prev_action,
+                   mem_pool=a.mem_pool, head_scene=a.head_scene, scene_keys=tuple(tr.scene_keys),
+                   head_prev_action=a.head_prev_action)
 torch.manual_seed(0)
 net = MemVLANet(cfg)
 if a.no_slotpos:
@@ -59,6 +65,8 @@ with torch.no_grad():
     allsc = np.concatenate([e.scene for e in tr.episodes]); allst = np.concatenate([e.states for e in tr.episodes])
     net.scene_mean.copy_(torch.from_numpy(allsc.mean(0))); net.scene_std.copy_(torch.from_numpy(np.maximum(allsc.std(0), 1e-3)))
     net.state_mean.copy_(torch.from_numpy(allst.mean(0))); net.state_std.copy_(torch.from_numpy(np.maximum(allst.std(0), 1e-3)))
+    alla = np.concatenate([e.actions for e in tr.episodes])
+    net.action_mean.copy_(torch.from_numpy(alla.mean(0))); net.action_std.copy_(torch.from_numpy(np.maximum(alla.std(0), 1e-3)))
     ent = torch.cat([e.pooled for e in tr.episodes if len(e.pooled)])
     net.entry_mean.copy_(ent.mean(0)); net.entry_std.copy_(ent.std(0, unbiased=False).clamp(min=1e-3))
 vocab = {p: i for i, p in enumerate(prompts)}
@@ -78,7 +86,8 @@ def batch(data, pairs, drop=0.0):
               "times": torch.from_numpy(np.stack([o["memory/times"] for o in obs])),
               "pooled": torch.stack([o["memory/pooled"] for o in obs]),
               "scene": torch.from_numpy(np.stack([data.episodes[i].scene[t] for i, t in pairs])),
-              "state": torch.from_numpy(np.stack([data.episodes[i].states[t] for i, t in pairs]))}
+              "state": torch.from_numpy(np.stack([data.episodes[i].states[t] for i, t in pairs])),
+              "prev_action": torch.from_numpy(np.stack([data.episodes[i].prev_actions[t] for i, t in pairs]))}
     yv = torch.tensor([vid[data.episodes[i].variant] for i, _ in pairs])
     ys = torch.tensor([min(int(data.episodes[i].stage_before[t]), nst - 1) for i, t in pairs])
     return kw, yv, ys
@@ -86,7 +95,8 @@ def batch(data, pairs, drop=0.0):
 for step in range(a.steps):
     pairs = [tuple(idx[j]) for j in g.integers(0, len(idx), 128)]
     kw, yv, ys = batch(tr, pairs, a.slot_dropout)
-    tl, sl, valid = net.decision(kw["prompt"], None, kw["mask"], kw["times"], kw["pooled"], kw["scene"], kw["state"])
+    tl, sl, valid = net.decision(kw["prompt"], None, kw["mask"], kw["times"], kw["pooled"], kw["scene"], kw["state"],
+                               kw.get("prev_action"))
     loss = F.cross_entropy(tl[valid], yv[valid]) + F.cross_entropy(sl[valid], ys[valid])
     opt.zero_grad(); loss.backward(); opt.step()
     if step % 500 == 0 or step == a.steps - 1:

@@ -157,3 +157,35 @@ def test_head_scene_and_gate_scale():
     assert not torch.equal(a, b)                              # the heads read the current scene
     with pytest.raises(ValueError, match="scene vector and the state"):
         net.decision(prompt, lat, mask)
+
+
+def test_heads_read_the_previous_action_where_asked():
+    """``head_prev_action``: the memory heads' decision depends on observation/prev_action (the gripper rising from
+    a press just made, or coming down to make it), an untrained gate still leaves the actions inert, and a batch
+    without the previous action is refused; the option needs the heads' scene input and the prev_action input."""
+    from dynamem.memvla.model import MemVLAConfig
+
+    for bad in ({"head_scene": False}, {"prev_action": False}):
+        with pytest.raises(ValueError, match="head_prev_action needs head_scene and prev_action"):
+            MemVLAConfig(prompts=("p",), inject="belief", task_classes=2, stage_classes=2,
+                         scene_keys=(("privileged/x", 3),), **({"head_scene": True, "prev_action": True} | bad),
+                         head_prev_action=True)
+    net = _net(scene_keys=(("privileged/x", 3),), head_scene=True, gate_scale=10.0).eval()
+    assert not net.cfg.head_prev_action
+    from dynamem.memvla.model import MemVLANet
+
+    torch.manual_seed(0)
+    cfg = MemVLAConfig(**(vars(net.cfg) | {"prev_action": True, "head_prev_action": True}))
+    net = MemVLANet(cfg).eval()
+    assert MemVLAConfig.from_json(cfg.to_json()) == cfg
+    image, state, prompt, lat, mask = _inputs()
+    scene = torch.randn(5, cfg.scene_dim)
+    prev = torch.randn(5, cfg.action_dim)
+    with torch.no_grad():
+        free = net(image, state, prompt, scene=scene, prev_action=prev)["actions"]
+        assert torch.equal(net(image, state, prompt, lat, mask, scene=scene, prev_action=prev)["actions"], free)
+        a = net.decision(prompt, lat, mask, scene=scene, state=state, prev_action=prev)[1]
+        b = net.decision(prompt, lat, mask, scene=scene, state=state, prev_action=-prev)[1]
+    assert not torch.equal(a, b)
+    with pytest.raises(ValueError, match="read observation/prev_action"):
+        net.decision(prompt, lat, mask, scene=scene, state=state)

@@ -76,6 +76,10 @@ def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
         st = Study(StudyConfig(prev_action_dropout=p, **kw), log=lambda *_: None)
         ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
         assert ns.prev_action_dropout == p
+    for on in (True, False):
+        st = Study(StudyConfig(head_scene=True, head_prev_action=on, **kw), log=lambda *_: None)
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
+        assert ns.head_scene and ns.head_prev_action is on
 
 
 def test_study_dagger_rounds_chain_their_policies_data_and_seeds(tmp_path, monkeypatch):

@@ -101,6 +101,74 @@ def test_the_loader_keeps_nothing_it_read_once_it_returns(dataset):
     assert out.stdout.split()[-2:] == [str(_demo_count(demos)), "0"]
 
 
+def _with_scene_keys(src: str, tmp_path) -> str:
+    """A copy of the fixture's demo file with two ``privileged/*`` keys per step (random: what they hold does not
+    matter here), under the same file name, which the cache's episode names carry."""
+    import shutil
+
+    import h5py
+
+    demos = str(tmp_path / Path(src).name)
+    shutil.copy(src, demos)
+    g = np.random.default_rng(0)
+    with h5py.File(demos, "a") as f:
+        for name in f["data"]:
+            T = f["data"][name]["actions"].shape[0]
+            f["data"][name].create_dataset("obs/privileged/button_pos", data=g.standard_normal((T, 3)))
+            f["data"][name].create_dataset("obs/privileged/button_q", data=g.standard_normal((T, 1)))
+    return demos
+
+
+def test_the_loader_builds_the_scene_with_a_given_layout(dataset, tmp_path):
+    """A checkpoint trained on more tasks than a demo file holds (``scripts/memvla_heads.py`` on one task's demos)
+    reads the scene in its own layout: the demos' keys in their columns, the other tasks' keys absent (zeros,
+    presence flag 0); a demo key the layout lacks is refused by name."""
+    from dynamem.memvla.scene import scene_dim
+    from dynamem.memvla.train import load_training_data
+
+    src, cache, _, _ = dataset
+    demos = _with_scene_keys(src, tmp_path)
+    own = load_training_data([demos], [cache])
+    assert [k for k, _ in own.scene_keys] == ["privileged/button_pos", "privileged/button_q"]
+    wider = (*own.scene_keys, ("privileged/zz_other_pos", 3))
+    data = load_training_data([demos], [cache], layout=wider)
+    assert data.scene_keys == wider
+    n = scene_dim(own.scene_keys)
+    for a, b in zip(own.episodes, data.episodes):
+        assert b.scene.shape == (len(b.actions), n + scene_dim(wider[-1:]))
+        assert np.array_equal(b.scene[:, :n], a.scene) and not b.scene[:, n:].any()
+    missing = own.scene_keys[0][0]
+    with pytest.raises(ValueError, match=f"scene key '{missing}'.*not in the given layout"):
+        load_training_data([demos], [cache], layout=own.scene_keys[1:])
+
+
+def test_train_verb_trains_heads_that_read_the_previous_action(dataset, tmp_path):
+    """``dynamem train --head-scene --head-prev-action``: the checkpoint's memory heads read the scene, the proprio
+    and the previous action (their first layer's width says so), and their decision moves with the previous
+    action; the option is refused without ``--head-scene``."""
+    from dynamem.memvla.checkpoint import load_checkpoint
+    from dynamem.memvla.model import prepare_batch
+    from dynamem.memvla.train import load_training_data, sample_obs
+
+    src, cache, _, _ = dataset
+    demos = _with_scene_keys(src, tmp_path)
+    flags = ("--steps", "6", "--inject", "belief", "--aux-task", "1", "--aux-stage", "1", "--batch-size", "4",
+             "--dim", "32", "--warmup", "1", "--lr", "3e-2", "--gate-scale", "10")
+    out = tmp_path / "hp"
+    train_cli(demos, cache, out, *flags, "--head-scene", "--head-prev-action")
+    net = load_checkpoint(out / "model.safetensors").eval()
+    assert net.cfg.head_prev_action and net.cfg.head_scene
+    assert net.head_now[0].in_features == net.cfg.scene_dim + net.cfg.state_dim + net.cfg.action_dim
+    ep = load_training_data([demos], [cache]).episodes[1]
+    b = prepare_batch([sample_obs(ep, t, False) for t in (40, 80, 120)], net.cfg, use_memory=True)
+    with torch.no_grad():
+        s1 = net.decision(b.prompt, b.latents, b.mask, b.times, None, b.scene, b.state, b.prev_action)[1]
+        s2 = net.decision(b.prompt, b.latents, b.mask, b.times, None, b.scene, b.state, -b.prev_action - 1)[1]
+    assert not torch.equal(s1, s2)
+    with pytest.raises(Exception, match="head_prev_action needs head_scene"):
+        train_cli(demos, cache, tmp_path / "bad", *flags, "--head-prev-action")
+
+
 def _demo_count(demos) -> int:
     from dynamem.sim_eval.demos import DemoReader
 
