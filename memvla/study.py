@@ -91,6 +91,9 @@ class StudyConfig:
     dagger_beta: float = 0.5
     dagger_seed_start: int = 2000
     dagger_rounds: int = 1    # rounds of dagger_episodes each; round r >= 2 rolls out round r-1's memory arm
+    # an existing memory checkpoint that DAgger round 1 rolls out instead of a round 0 trained here (a finished
+    # study's train/BANK/memory/model.safetensors: the demos-alone memory arm, which is what round 0 is); one bank
+    dagger_round0: str = ""
     stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
 
     def __post_init__(self):
@@ -125,6 +128,9 @@ class StudyConfig:
                              f"{self.demo_seed_start}: move demo_seed_start past them")
         if self.dagger_rounds < 1:
             raise ValueError(f"dagger_rounds must be >= 1, got {self.dagger_rounds}")
+        if self.dagger_round0 and (not self.dagger_episodes or len(self.banks) != 1):
+            raise ValueError("dagger_round0 gives the policy of one bank's first DAgger round: it needs "
+                             "dagger_episodes > 0 and a single bank")
         if not 0.0 <= self.prev_action_dropout <= 1.0:
             raise ValueError(f"prev_action_dropout must be in [0, 1], got {self.prev_action_dropout}")
         dagger_range = set(range(self.dagger_seed_start,
@@ -294,7 +300,9 @@ class Study:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the
         DAgger rollouts run); the final arms are trained by :meth:`dagger`."""
         for bank in self.cfg.banks:
-            if self.cfg.dagger_episodes:
+            if self.cfg.dagger_episodes and self.cfg.dagger_round0:
+                self.log(f"round 0: {self.cfg.dagger_round0} (dagger_round0), not trained here")
+            elif self.cfg.dagger_episodes:
                 self._train_arm(bank, "memory", self.round_dir(bank, 0), rounds=0)
             else:
                 self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=0)
@@ -313,9 +321,19 @@ class Study:
             for rnd in range(1, c.dagger_rounds + 1):
                 if rnd > 1:
                     self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
-                self._dagger_round(bank, rnd, self.round_dir(bank, rnd - 1) / "model.safetensors")
+                self._dagger_round(bank, rnd, self.round_policy(bank, rnd))
             self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
                             for arm in ("memory", "control")])
+
+    def round_policy(self, bank: str, rnd: int) -> Path:
+        """The checkpoint DAgger round ``rnd`` rolls out: round ``rnd - 1``'s memory arm, or for round 1 the
+        ``dagger_round0`` checkpoint where one is given (refused if it is not there)."""
+        if rnd == 1 and self.cfg.dagger_round0:
+            path = Path(self.cfg.dagger_round0)
+            if not path.is_file():
+                raise FileNotFoundError(f"dagger_round0 = {str(path)!r}: no such checkpoint")
+            return path
+        return self.round_dir(bank, rnd - 1) / "model.safetensors"
 
     def _dagger_round(self, bank: str, rnd: int, ckpt: Path) -> None:
         from .relabel import is_relabelled, relabel_file

@@ -234,3 +234,31 @@ def test_sigterm_to_the_study_stops_its_children(tmp_path):
         for pid in pids:                                    # each child is gone (reaped by the study), not orphaned
             with pytest.raises(ProcessLookupError):
                 os.kill(pid, 0)
+
+
+def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
+    """``dagger_round0 = CKPT`` (a finished study's demos-alone memory arm): the train stage trains nothing, round 1
+    rolls that checkpoint out, the final arms still train; a missing file and a config it cannot apply to are
+    refused."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    ckpt = tmp_path / "prev" / "model.safetensors"
+    with pytest.raises(ValueError, match="dagger_round0 .* needs dagger_episodes > 0 and a single bank"):
+        StudyConfig(out=str(tmp_path), dagger_round0=str(ckpt))
+    with pytest.raises(ValueError, match="a single bank"):
+        StudyConfig(out=str(tmp_path), dagger_episodes=2, banks=("dynamem", "slot"), dagger_round0=str(ckpt))
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
+                      dagger_round0=str(ckpt))
+    logs: list[str] = []
+    st = Study(cfg, log=logs.append)
+    trained: list = []
+    st._train_arm = lambda *a: trained.append(a)
+    st._parallel = lambda jobs: trained.extend(j[1] for j in jobs)
+    st.train()
+    assert trained == [] and any("not trained here" in x for x in logs)
+    with pytest.raises(FileNotFoundError, match="dagger_round0 .*no such checkpoint"):
+        st.dagger()
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    assert st.round_policy("dynamem", 1) == ckpt
+    assert st.round_policy("dynamem", 2) == st.round_dir("dynamem", 1) / "model.safetensors"
