@@ -9,7 +9,8 @@ with a valid memory slot the stage head's argmax (the belief the trunk acts on) 
 before the step (the task's stage flags, the label the head is trained on). Prints one JSON line per episode:
 success, steps, the fraction of steps where the head is right, behind (fewer stages than done) and ahead, and the
 longest run of steps behind; ``--trace`` also prints ``step:done/belief`` for every second step (``*``: a task's
-``privileged/button_q`` cap pressed, on PressButtonN).
+``privileged/button_q`` cap pressed, on PressButtonN; ``@x,y``: where the task has a ``privileged/button_pos``, the
+gripper's offset from that button in cm, shown while the gripper is within 1 cm of the button's top).
 
 Found with it (docs/memvla.md, "What limits it"): the PressButtonN + BinFill memory arm's stage head falls one count
 behind for about 8 steps after each release, until the next bank write, and the policy goes back for one press too
@@ -74,7 +75,12 @@ def main() -> None:
                     rows.append((done, belief))
                 if a.trace and t % 2 == 0:
                     pressed = "*" if float(np.asarray(obs.get("privileged/button_q", [0.0]))[0]) < -0.003 else ""
-                    trace.append(f"{t}:{done}/{belief}{pressed}")
+                    where = ""
+                    if "privileged/button_pos" in obs:
+                        off = np.asarray(obs["observation/state"][:3]) - np.asarray(obs["privileged/button_pos"])
+                        if off[2] < 0.01:          # low enough to press: where it pushes
+                            where = f"@{100 * off[0]:.1f},{100 * off[1]:.1f}"
+                    trace.append(f"{t}:{done}/{belief}{pressed}{where}")
                 obs, _, term, trunc, info = env.step(np.clip(chunk[k], -1, 1))
                 k += 1
                 if term or trunc:
