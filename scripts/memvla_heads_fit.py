@@ -44,7 +44,8 @@ tasks = a.tasks.split(",")
 t0 = time.time()
 tr = load_training_data([f"{S}/demos/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/{t}.h5" for t in tasks], upweight=3.0, scene=True)
 dg = f"{S}/dagger/dynamem" if os.path.isdir(f"{S}/dagger/dynamem") else f"{S}/dagger"
-te = load_training_data([f"{dg}/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/dagger-{t}.h5" for t in tasks], upweight=3.0, scene=True)
+te = load_training_data([f"{dg}/{t}.h5" for t in tasks], [f"{S}/cache/dynamem/dagger-{t}.h5" for t in tasks], upweight=3.0, scene=True,
+                        layout=tr.scene_keys)   # the held-out files read in the training layout
 print("load", round(time.time() - t0), "s", file=sys.stderr)
 variants = sorted({e.variant for e in tr.episodes} | {e.variant for e in te.episodes})
 vid = {v: i for i, v in enumerate(variants)}
