@@ -15,9 +15,12 @@ the scene after k cubes looks like a fresh layout with k fewer red cubes. Only a
 of one's own drops) tells how many are in. The expert remembers how many red cubes it saw at the start; the
 number binned is that minus the red cubes still on the table. Its memoryless version cannot count: after each
 cube it presses with probability 1/N (the rule of PressButtonN's memoryless expert), which succeeds with
-probability ((N-1)/N)^(N-1)/N: 25 / 15 / 11% for N = 2 / 3 / 4, ~17% on average. (The red cubes left on the
-table are a weak cue, since their starting number is N + 1 or N + 2; a memoryless policy that reasoned about it
-could do better than 17%, not reliably: docs/sim_eval.md calls the ceiling "low".)
+probability ((N-1)/N)^(N-1)/N: 25 / 15 / 11% for N = 2 / 3 / 4, ~17% on average. That is the expert's figure,
+not the task's bound: the red cubes left on the table are in view and the prompt gives N, so with r red cubes left
+the bin holds N - (r - spares). At r = 1 it holds N if it is not already over; at r = 2 "N in, two spares" and
+"N - 1 in, one spare" look alike, and whatever a memoryless policy does there it is right half the time. A
+memoryless policy that reads the count reaches 50% (more only from weaker cues, such as which cells the remaining
+cubes sit in); scripts/memvla_binfill_spares.py splits a run's outcomes by spare count.
 """
 
 from __future__ import annotations

@@ -181,3 +181,38 @@ def test_n_cubes_option_validated():
         make_task("BinFill", cameras=(), n_cubes=9)
     with pytest.raises(ValueError, match="no cube count"):
         parse_count("put some cubes in")
+
+
+def test_spares_script_draws_the_environments_layout(tmp_path, capsys):
+    """scripts/memvla_binfill_spares.py splits BinFill outcomes by spare count from the seed alone: its draw must
+    be the environment's (N asked, N + spares red cubes on the table) for every seed it is given."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "memvla_binfill_spares.py"
+    spec = importlib.util.spec_from_file_location("memvla_binfill_spares", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    e = make_task("BinFill", cameras=())
+    try:
+        seen = set()
+        for seed in range(6):
+            e.reset(seed=seed)
+            lay = e.task.layout
+            assert script.layout(seed) == (lay["n"], lay["n_red"] - lay["n"])
+            seen.add(lay["n_red"] - lay["n"])
+        assert seen == {1, 2}  # both spare counts occur in these seeds, so the check covers both
+    finally:
+        e.close()
+    one = next(s for s in range(6) if script.layout(s)[1] == 1)
+    two = next(s for s in range(6) if script.layout(s)[1] == 2)
+    (tmp_path / "results").mkdir()
+    recs = [{"task": "BinFill", "arm": "control", "seed": one, "success": True, "failed": False},
+            {"task": "BinFill", "arm": "control", "seed": two, "success": False, "failed": True,
+             "stages_completed": 2 * script.layout(two)[0]},
+            {"task": "PickPlace", "arm": "control", "seed": 0, "success": True}]
+    (tmp_path / "results" / "shard-0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert script.main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "control: 1/2 | 1 spare: 1/1 | 2 spares: 0/1 (extra 1)" in out
