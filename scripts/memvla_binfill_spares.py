@@ -3,7 +3,7 @@
     .venv/bin/python scripts/memvla_binfill_spares.py RUN_DIR [RUN_DIR ...]
 
 Each RUN_DIR is a run folder (its ``results/*.jsonl``, as ``dynamem eval`` and ``dynamem study`` write them).
-For every BinFill episode the seed's layout is drawn again with the task's own ``_sample_layout`` (no simulator):
+For every BinFill episode the seed's layout is drawn again with the task's own ``BinFillTask.draw_layout`` (no simulator):
 N red cubes asked, N + 1 or N + 2 on the table. Prints, per folder and arm, successes by spare count and how the
 failures ended: ``early`` (the fail rule before N red cubes were in: a press too early or a wrong cube),
 ``extra`` (the fail rule after N were in: one red cube too many) and ``horizon``.
@@ -22,16 +22,14 @@ import collections
 import json
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
-import numpy as np
+from dynamem.sim_eval.tasks.base import layout_rng
 from dynamem.sim_eval.tasks.bin_fill import BinFillTask
 
 
 def layout(seed: int) -> tuple[int, int]:
     """(N, spares) of a BinFill episode, drawn exactly as the environment draws it (``SimEnv.reset``)."""
-    rng = np.random.default_rng([int(seed), 1])
-    lay = BinFillTask._sample_layout(SimpleNamespace(n_cubes_option=None), rng)
+    lay = BinFillTask.draw_layout(layout_rng(seed))
     return int(lay["n"]), int(lay["n_red"] - lay["n"])
 
 

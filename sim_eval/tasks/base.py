@@ -101,6 +101,7 @@ __all__ = [
     "TaskConfig",
     "TaskEnv",
     "get_task_class",
+    "layout_rng",
     "make_task",
     "register_task",
     "task_names",
@@ -166,6 +167,13 @@ def _look_at_quat(pos, target) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------- registry
 _REGISTRY: dict[str, type[MemoryTask]] = {}
+
+
+def layout_rng(seed: int) -> np.random.Generator:
+    """The generator an episode's layout is drawn from (``TaskEnv.reset(seed=...)``): the layout stream of the
+    episode seed, independent of the robot's joint-noise stream. Scripts that redraw a seed's layout without a
+    simulator use this, so they cannot drift from the environment."""
+    return np.random.default_rng([int(seed), 1])
 
 
 def register_task(name: str) -> Callable[[type], type]:
@@ -456,7 +464,7 @@ class TaskEnv(_gym().Env):
         self.seed_value = int(seed)
         # Two independent streams from the episode seed: robot joint noise (robosuite's self.rng) and layout.
         self.task.rng = np.random.default_rng([self.seed_value, 0])
-        self.task._layout_rng = np.random.default_rng([self.seed_value, 1])
+        self.task._layout_rng = layout_rng(self.seed_value)
         self.task.reset()
         self._prev_action = np.zeros(7, dtype=np.float32)
         self.tracker = self._tracker_cls(len(self.task.stage_names()))

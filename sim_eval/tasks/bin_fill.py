@@ -101,7 +101,14 @@ class BinFillTask(MemoryTask):
         self.button_qadr = m.get_joint_qpos_addr(self.button.joints[0])
 
     def _sample_layout(self, rng):
-        n = int(rng.integers(2, 5)) if self.n_cubes_option is None else int(self.n_cubes_option)
+        return self.draw_layout(rng, self.n_cubes_option)
+
+    @staticmethod
+    def draw_layout(rng: np.random.Generator, n_cubes: int | None = None) -> dict[str, Any]:
+        """One episode's layout from ``rng`` (no simulator): N asked (``n_cubes``, else drawn from 2-4), N + 1 or
+        N + 2 red cubes, the distractors, bin and button. ``draw_layout(layout_rng(seed))`` is the layout
+        ``TaskEnv.reset(seed=seed)`` builds."""
+        n = int(rng.integers(2, 5)) if n_cubes is None else int(n_cubes)
         n_red = n + int(rng.integers(1, 3))
         n_other = int(rng.integers(1, MAX_OTHER + 1))
         side = float(rng.choice([-1.0, 1.0]))
