@@ -28,7 +28,7 @@ from dynamem.sim_eval.tasks.bin_fill import BinFillTask
 
 
 def layout(seed: int) -> tuple[int, int]:
-    """(N, spares) of a BinFill episode, drawn exactly as the environment draws it (``SimEnv.reset``)."""
+    """(N, spares) of a BinFill episode, drawn exactly as the environment draws it (``TaskEnv.reset``)."""
     lay = BinFillTask.draw_layout(layout_rng(seed))
     return int(lay["n"]), int(lay["n_red"] - lay["n"])
 
