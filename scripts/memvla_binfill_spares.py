@@ -1,19 +1,20 @@
 """BinFill outcomes split by the number of spare red cubes: what a memoryless policy can read off the table.
 
-    .venv/bin/python scripts/memvla_binfill_spares.py RUN_DIR [RUN_DIR ...]
+    .venv/bin/python scripts/memvla_binfill_spares.py [--spares S] RUN_DIR [RUN_DIR ...]
 
 Each RUN_DIR is a run folder (its ``results/*.jsonl``, as ``dynamem eval`` and ``dynamem study`` write them).
 For every BinFill episode the seed's layout is drawn again with the task's own ``BinFillTask.draw_layout`` (no simulator):
-N red cubes asked, N + 1 or N + 2 on the table. Prints, per folder and arm, successes by spare count and how the
+N red cubes asked, N + s on the table, s uniform in 1..S (``--spares S``: the task's ``spares`` option the run used;
+5 by default, 2 for runs made before 2026-12-23). Prints, per folder and arm, successes by spare count and how the
 failures ended: ``early`` (the fail rule before N red cubes were in: a press too early or a wrong cube),
 ``extra`` (the fail rule after N were in: one red cube too many) and ``horizon``.
 
 Why it matters (docs/memvla.md, "BinFill's memoryless bound"): a binned cube leaves the scene, so the current
-frame shows the red cubes still on the table, r, and the prompt gives N. With s spares (s drawn uniformly from
-{1, 2}) the bin holds N exactly when r = s. At r = 2 a memoryless policy cannot tell "N in, two spares" from
-"N - 1 in, one spare", and whatever it does there (press with any probability p) it succeeds with probability
-p / 2 + (1 - p) / 2 = 1/2. So no memoryless policy, however good its motor control, exceeds 50 % on BinFill,
-and every one that always finishes reaches it; the scripted memoryless expert's 22 % is not that bound.
+frame shows the red cubes still on the table, r, and the prompt gives N. With s spares the bin holds N exactly
+when r = s, and the frame cannot tell "N in, s spares" from "N - 1 in, s - 1 spares". With S spare counts no
+memoryless policy, however good its motor control, exceeds 1/S: 50 % for the layout before 2026-12-23 (S = 2,
+which a control arm trained without memory reached), 20 % for today's default (S = 5), close to the scripted
+memoryless expert's ~17 %.
 """
 
 from __future__ import annotations
@@ -24,12 +25,12 @@ import sys
 from pathlib import Path
 
 from dynamem.sim_eval.tasks.base import layout_rng
-from dynamem.sim_eval.tasks.bin_fill import BinFillTask
+from dynamem.sim_eval.tasks.bin_fill import MAX_SPARES, BinFillTask
 
 
-def layout(seed: int) -> tuple[int, int]:
+def layout(seed: int, spares: int = MAX_SPARES) -> tuple[int, int]:
     """(N, spares) of a BinFill episode, drawn exactly as the environment draws it (``TaskEnv.reset``)."""
-    lay = BinFillTask.draw_layout(layout_rng(seed))
+    lay = BinFillTask.draw_layout(layout_rng(seed), spares=spares)
     return int(lay["n"]), int(lay["n_red"] - lay["n"])
 
 
@@ -55,6 +56,17 @@ def ending(r: dict, n: int) -> str:
 
 
 def main(argv: list[str]) -> int:
+    spares = MAX_SPARES
+    if argv[:1] == ["--spares"]:
+        try:
+            spares = int(argv[1])
+        except (IndexError, ValueError):
+            print("--spares takes an int (the task's spares option)", file=sys.stderr)
+            return 2
+        if not 1 <= spares <= MAX_SPARES:
+            print(f"--spares must be in 1..{MAX_SPARES}, got {spares}", file=sys.stderr)
+            return 2
+        argv = argv[2:]
     if not argv:
         print(__doc__, file=sys.stderr)
         return 2
@@ -67,21 +79,22 @@ def main(argv: list[str]) -> int:
             print(f"{folder}: no BinFill episodes in results/*.jsonl")
             continue
         for arm in sorted({r.get("arm", "") for r in found}):
-            table: dict[int, collections.Counter] = {1: collections.Counter(), 2: collections.Counter()}
+            table = {s: collections.Counter() for s in range(1, spares + 1)}
             for r in found:
                 if r.get("arm", "") == arm:
-                    n, spares = layout(r["seed"])
-                    table[spares][ending(r, n)] += 1
+                    n, s = layout(r["seed"], spares)
+                    table[s][ending(r, n)] += 1
             cells = []
-            for spares, c in table.items():
+            for s, c in table.items():
                 total = sum(c.values())
                 ends = ", ".join(f"{k} {c[k]}" for k in ("early", "extra", "horizon") if c[k])
-                cells.append(f"{spares} spare{'s' if spares > 1 else ''}: {c['success']}/{total}"
+                cells.append(f"{s} spare{'s' if s > 1 else ''}: {c['success']}/{total}"
                              + (f" ({ends})" if ends else ""))
             wins = sum(c["success"] for c in table.values())
             total = sum(sum(c.values()) for c in table.values())
             print(f"{folder.name} {arm}: {wins}/{total} | " + " | ".join(cells))
-    print("memoryless bound: 50 % (any policy that sees the table and the prompt but remembers nothing)")
+    print(f"memoryless bound: {100 / spares:.0f} % (any policy that sees the table and the prompt but remembers "
+          f"nothing; {spares} spare counts)")
     return 0
 
 

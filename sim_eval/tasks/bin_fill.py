@@ -2,8 +2,9 @@
 
 Layout: red and other-coloured cubes on a jittered grid in the middle of the table, an opaque bin on one side and
 a yellow spring button on the other (the side drawn from the seed). The instruction asks for N red cubes in the
-bin, N in {2, 3, 4} (drawn from the seed, or fixed by the ``n_cubes`` option). The table holds N + 1 or N + 2 red
-cubes and one or two green/blue ones, so the right number is never "all the red cubes".
+bin, N in {2, 3, 4} (drawn from the seed, or fixed by the ``n_cubes`` option). The table holds N + s red cubes,
+s spares drawn uniformly from 1..5 (the ``spares`` option; ``spares=2`` is the layout before 2026-12-23, s in
+{1, 2}), and one or two green/blue ones, so the right number is never "all the red cubes".
 
 Stages (2N + 1): for i = 1..N: a red cube lifted > 5 cm -> the i-th red cube dropped in the bin and released;
 then the button pressed while the bin holds exactly N. Fail: a press before N cubes are in (early press), a cube
@@ -15,12 +16,14 @@ the scene after k cubes looks like a fresh layout with k fewer red cubes. Only a
 of one's own drops) tells how many are in. The expert remembers how many red cubes it saw at the start; the
 number binned is that minus the red cubes still on the table. Its memoryless version cannot count: after each
 cube it presses with probability 1/N (the rule of PressButtonN's memoryless expert), which succeeds with
-probability ((N-1)/N)^(N-1)/N: 25 / 15 / 11% for N = 2 / 3 / 4, ~17% on average. That is the expert's figure,
-not the task's bound: the red cubes left on the table are in view and the prompt gives N, so with r red cubes left
-the bin holds N - (r - spares). At r = 1 it holds N if it is not already over; at r = 2 "N in, two spares" and
-"N - 1 in, one spare" look alike, and whatever a memoryless policy does there it is right half the time. A
-memoryless policy that reads the count reaches 50% (more only from weaker cues, such as which cells the remaining
-cubes sit in); scripts/memvla_binfill_spares.py splits a run's outcomes by spare count.
+probability ((N-1)/N)^(N-1)/N: 25 / 15 / 11% for N = 2 / 3 / 4, ~17% on average. The task's bound for any
+memoryless policy is 1/S for S spare counts (20% at the default S = 5): the red cubes left on the table are in
+view and the prompt gives N, so with r red cubes left the bin holds N - (r - s); it holds N exactly when r = s,
+and the current frame alone cannot tell which of the S spare counts the layout drew ("N in, s spares" and "N - 1
+in, s - 1 spares" look alike). Pressing at a fixed r is right for one spare count in S, and no mixture does better
+(more only from weaker cues, such as which cells the remaining cubes sit in). With S = 2, the layout before
+2026-12-23, that bound was 50% and a control arm trained without memory reached it; scripts/memvla_binfill_spares.py
+splits a run's outcomes by spare count.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ from .pick_place import yaw_of, yaw_quat
 
 WORDS = {2: "two", 3: "three", 4: "four"}
 CUBE_HALF = 0.02
-MAX_RED = 6  # N + 2 for N = 4
+MAX_SPARES = 5  # the default spare counts: s in 1..5
+MAX_RED = 4 + MAX_SPARES  # N + s for N = 4, s = 5: with 2 others, 11 of the 12 grid cells
 MAX_OTHER = 2
 OTHER_RGBA = ((0.15, 0.7, 0.25, 1.0), (0.15, 0.35, 0.9, 1.0))  # green, blue
 RED_RGBA = (0.85, 0.08, 0.08, 1.0)
@@ -70,10 +74,14 @@ def _bin_object(name: str):
 class BinFillTask(MemoryTask):
     default_horizon = 700
 
-    def __init__(self, config=None, n_cubes: int | None = None, **options: Any):
+    def __init__(self, config=None, n_cubes: int | None = None, spares: int = MAX_SPARES, **options: Any):
         if n_cubes is not None and n_cubes not in WORDS:
             raise ValueError(f"n_cubes must be one of {sorted(WORDS)} or None (drawn from the seed), got {n_cubes!r}")
+        if isinstance(spares, bool) or not isinstance(spares, int) or not 1 <= spares <= MAX_SPARES:
+            raise ValueError(f"spares must be an int in 1..{MAX_SPARES} (spare red cubes drawn from 1..spares), "
+                             f"got {spares!r}")
         self.n_cubes_option = n_cubes
+        self.spares_option = spares
         self.counter = objects.PressCounter()
         self.binned_red = 0
         self.binned_other = 0
@@ -101,15 +109,15 @@ class BinFillTask(MemoryTask):
         self.button_qadr = m.get_joint_qpos_addr(self.button.joints[0])
 
     def _sample_layout(self, rng):
-        return self.draw_layout(rng, self.n_cubes_option)
+        return self.draw_layout(rng, self.n_cubes_option, self.spares_option)
 
     @staticmethod
-    def draw_layout(rng: np.random.Generator, n_cubes: int | None = None) -> dict[str, Any]:
-        """One episode's layout from ``rng`` (no simulator): N asked (``n_cubes``, else drawn from 2-4), N + 1 or
-        N + 2 red cubes, the distractors, bin and button. ``draw_layout(layout_rng(seed))`` is the layout
-        ``TaskEnv.reset(seed=seed)`` builds."""
+    def draw_layout(rng: np.random.Generator, n_cubes: int | None = None, spares: int = MAX_SPARES) -> dict[str, Any]:
+        """One episode's layout from ``rng`` (no simulator): N asked (``n_cubes``, else drawn from 2-4), N + s red
+        cubes (s uniform in 1..``spares``, independent of N), the distractors, bin and button.
+        ``draw_layout(layout_rng(seed))`` is the layout ``TaskEnv.reset(seed=seed)`` builds."""
         n = int(rng.integers(2, 5)) if n_cubes is None else int(n_cubes)
-        n_red = n + int(rng.integers(1, 3))
+        n_red = n + int(rng.integers(1, spares + 1))
         n_other = int(rng.integers(1, MAX_OTHER + 1))
         side = float(rng.choice([-1.0, 1.0]))
         cells = np.array([(x, y) for x in GRID_X for y in GRID_Y])

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from dynamem.sim_eval.experts import ButtonPressSkill, WaypointExpert
 from dynamem.sim_eval.tasks import make_task
-from dynamem.sim_eval.tasks.base import TABLE_TOP
-from dynamem.sim_eval.tasks.bin_fill import CUBE_HALF, MAX_RED, parse_count
+from dynamem.sim_eval.tasks.base import TABLE_TOP, layout_rng
+from dynamem.sim_eval.tasks.bin_fill import CUBE_HALF, MAX_RED, MAX_SPARES, BinFillTask, parse_count
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_layout_counts_and_prompt(env):
             seen_n.add(n)
             lay = e.task.layout
             total, red = visible(obs)
-            assert n == lay["n"] and red == lay["n_red"] and red in (n + 1, n + 2)
+            assert n == lay["n"] and red == lay["n_red"] and n + 1 <= red <= n + MAX_SPARES
             assert total == lay["n_red"] + lay["n_other"]
             assert info["num_stages"] == 2 * n + 1
             # packed rows: every valid row before every padding row
@@ -197,16 +197,16 @@ def test_spares_script_draws_the_environments_layout(tmp_path, capsys):
     e = make_task("BinFill", cameras=())
     try:
         seen = set()
-        for seed in range(6):
+        for seed in range(12):
             e.reset(seed=seed)
             lay = e.task.layout
             assert script.layout(seed) == (lay["n"], lay["n_red"] - lay["n"])
             seen.add(lay["n_red"] - lay["n"])
-        assert seen == {1, 2}  # both spare counts occur in these seeds, so the check covers both
+        assert seen == set(range(1, MAX_SPARES + 1))  # every spare count occurs in these seeds
     finally:
         e.close()
-    one = next(s for s in range(6) if script.layout(s)[1] == 1)
-    two = next(s for s in range(6) if script.layout(s)[1] == 2)
+    one = next(s for s in range(12) if script.layout(s)[1] == 1)
+    two = next(s for s in range(12) if script.layout(s)[1] == 2)
     (tmp_path / "results").mkdir()
     recs = [{"task": "BinFill", "arm": "control", "seed": one, "success": True, "failed": False},
             {"task": "BinFill", "arm": "control", "seed": two, "success": False, "failed": True,
@@ -215,4 +215,19 @@ def test_spares_script_draws_the_environments_layout(tmp_path, capsys):
     (tmp_path / "results" / "shard-0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     assert script.main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "control: 1/2 | 1 spare: 1/1 | 2 spares: 0/1 (extra 1)" in out
+    assert "control: 1/2 | 1 spare: 1/1 | 2 spares: 0/1 (extra 1) | 3 spares: 0/0" in out
+    assert "memoryless bound: 20 %" in out
+    # a run made with the layout before 2026-12-23 (spares=2) is read with --spares 2: the script's draw follows
+    old = [s for s in range(12) if script.layout(s, 2) != script.layout(s)]
+    assert old  # the two draws differ on some seed, so the option is not a no-op
+    lay2 = BinFillTask.draw_layout(layout_rng(old[0]), spares=2)
+    assert script.layout(old[0], 2) == (lay2["n"], lay2["n_red"] - lay2["n"])
+    assert script.main(["--spares", "2", str(tmp_path)]) == 0
+    assert "memoryless bound: 50 %" in capsys.readouterr().out
+
+
+def test_spares_option_is_checked():
+    with pytest.raises(ValueError, match="spares must be an int in 1..5"):
+        make_task("BinFill", cameras=(), spares=0)
+    rng_layouts = [BinFillTask.draw_layout(np.random.default_rng(s), spares=2) for s in range(40)]
+    assert {lay["n_red"] - lay["n"] for lay in rng_layouts} == {1, 2}

@@ -1,0 +1,63 @@
+"""scripts/memvla_widen_scene.py: a checkpoint widened to more scene entries loads, acts exactly as the original
+on the entries it knew and ignores the new ones (the DAgger round 0 of the BinFill layout with five spare counts)."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = ROOT / "checkpoints" / "memvla" / "pressbutton_binfill.memory.safetensors"
+WIDER = {"privileged/cube_pos": 33, "privileged/cube_red": 11, "privileged/cube_valid": 11, "privileged/cube_yaw": 11}
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("memvla_widen_scene", ROOT / "scripts" / "memvla_widen_scene.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_widened_checkpoint_acts_as_the_original_on_known_entries(tmp_path):
+    from dynamem.memvla.checkpoint import load_checkpoint
+
+    script = _script()
+    out = tmp_path / "wide.safetensors"
+    assert script.main([str(SHIPPED), str(out), *(f"{k}={v}" for k, v in WIDER.items())]) == 0
+    old, new = load_checkpoint(SHIPPED), load_checkpoint(out)
+    assert dict(new.cfg.scene_keys)["privileged/cube_pos"] == 33 and new.cfg.scene_dim == old.cfg.scene_dim + 2 * 9 + 3 * 3
+    _, src = script.column_map(old.cfg.scene_keys, WIDER)
+    g = torch.Generator().manual_seed(0)
+    x_old = torch.randn(4, old.cfg.scene_dim, generator=g) * 3
+    x_new = torch.randn(4, new.cfg.scene_dim, generator=g) * 3  # the new entries hold anything
+    keep = torch.from_numpy(src >= 0)
+    x_new[:, keep] = x_old[:, torch.from_numpy(src[src >= 0])]
+    with torch.no_grad():
+        a = old.scene_in((x_old - old.scene_mean) / old.scene_std)
+        b = new.scene_in((x_new - new.scene_mean) / new.scene_std)
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+        rest = torch.randn(4, old.head_now[0].in_features - old.cfg.scene_dim, generator=g)
+        ha = old.head_now[0](torch.cat([(x_old - old.scene_mean) / old.scene_std, rest], -1))
+        hb = new.head_now[0](torch.cat([(x_new - new.scene_mean) / new.scene_std, rest], -1))
+        torch.testing.assert_close(ha, hb, rtol=0, atol=1e-5)
+    # every other tensor is untouched
+    from safetensors.numpy import load_file
+
+    t_old, t_new = load_file(SHIPPED), load_file(out)
+    widened = {"scene_mean", "scene_std", "scene_in.weight", "head_now.0.weight"}
+    assert all(np.array_equal(t_old[k], t_new[k]) for k in t_old if k not in widened)
+
+
+def test_widen_refuses_narrowing_and_unknown_keys(tmp_path):
+    script = _script()
+    cfg_layout = [("privileged/cube_pos", 24), ("privileged/cube_red", 8)]
+    with pytest.raises(ValueError, match="only widens"):
+        script.column_map(cfg_layout, {"privileged/cube_pos": 21})
+    with pytest.raises(ValueError, match="multiple of 3"):
+        script.column_map(cfg_layout, {"privileged/cube_pos": 25})
+    with pytest.raises(ValueError, match="not scene keys"):
+        script.column_map(cfg_layout, {"privileged/drawer_q": 3})
+    assert script.main([str(SHIPPED), str(tmp_path / "x.safetensors"), "privileged/cube_pos=abc"]) == 2
