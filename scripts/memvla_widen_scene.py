@@ -20,9 +20,8 @@ import json
 import sys
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
-
 from dynamem.memvla.scene import _relative, scene_dim
+from safetensors.numpy import load_file, save_file
 
 
 def column_map(old_layout, new_sizes: dict[str, int]) -> tuple[list[tuple[str, int]], np.ndarray]:
