@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
 # memoryless ceilings of the task table in docs/sim_eval.md (a reference printed next to the measured figures)
-CEILING = {"PutBackBlock": "25%", "PressButtonN": "~1/N", "BinFill": "low", "ReopenDrawer": "33%",
+CEILING = {"PutBackBlock": "25%", "PressButtonN": "~1/N", "BinFill": "20%", "ReopenDrawer": "33%",
            "PickPlace": "~100%"}
 
 

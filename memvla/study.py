@@ -46,7 +46,8 @@ BANKS = ("dynamem", "multibank", "tokenmerge", "slot")
 # issue targets (TSR %): memory arm; zeroed/control arms at most the memoryless-expert ceiling + 10
 MEMORY_TARGET = {"PickPlace": 90.0, "PutBackBlock": 80.0, "PressButtonN": 80.0, "BinFill": 80.0,
                  "ReopenDrawer": 80.0}
-MEMORYLESS_CEILING = {"PutBackBlock": 22.0, "PressButtonN": 34.0, "BinFill": 22.0, "ReopenDrawer": 30.0}
+# (docs/sim_eval.md; BinFill: its bound with five spare counts, 20, over its memoryless expert's 14)
+MEMORYLESS_CEILING = {"PutBackBlock": 22.0, "PressButtonN": 34.0, "BinFill": 20.0, "ReopenDrawer": 30.0}
 
 
 @dataclass(frozen=True)

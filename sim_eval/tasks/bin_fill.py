@@ -42,7 +42,7 @@ from .pick_place import yaw_of, yaw_quat
 WORDS = {2: "two", 3: "three", 4: "four"}
 CUBE_HALF = 0.02
 MAX_SPARES = 5  # the default spare counts: s in 1..5
-MAX_RED = 4 + MAX_SPARES  # N + s for N = 4, s = 5: with 2 others, 11 of the 12 grid cells
+MAX_RED = 4 + MAX_SPARES  # the most red cubes (N = 4, s = 5): with 2 others, 11 of the 12 grid cells
 MAX_OTHER = 2
 OTHER_RGBA = ((0.15, 0.7, 0.25, 1.0), (0.15, 0.35, 0.9, 1.0))  # green, blue
 RED_RGBA = (0.85, 0.08, 0.08, 1.0)
@@ -82,6 +82,9 @@ class BinFillTask(MemoryTask):
                              f"got {spares!r}")
         self.n_cubes_option = n_cubes
         self.spares_option = spares
+        # red cube bodies built: N + s at most. The scene arrays (privileged/cube_*) have max_red + MAX_OTHER rows,
+        # so spares=2 gives the 8 rows of the layout before 2026-12-23 (models trained on it can serve it)
+        self.max_red = 4 + spares
         self.counter = objects.PressCounter()
         self.binned_red = 0
         self.binned_other = 0
@@ -92,7 +95,7 @@ class BinFillTask(MemoryTask):
 
     # ----- model ---------------------------------------------------------------------------------------------
     def _build_objects(self):
-        self.reds = [objects.block(f"red{j}", CUBE_HALF, rgba=RED_RGBA) for j in range(MAX_RED)]
+        self.reds = [objects.block(f"red{j}", CUBE_HALF, rgba=RED_RGBA) for j in range(self.max_red)]
         self.others = [objects.block(f"other{j}", CUBE_HALF, rgba=OTHER_RGBA[j]) for j in range(MAX_OTHER)]
         self.cubes = self.reds + self.others
         self.bin = _bin_object("bin")
@@ -136,7 +139,7 @@ class BinFillTask(MemoryTask):
 
     def _apply_layout(self, layout):
         m = self.sim.model
-        used = [*range(layout["n_red"]), *range(MAX_RED, MAX_RED + layout["n_other"])]
+        used = [*range(layout["n_red"]), *range(self.max_red, self.max_red + layout["n_other"])]
         self.on_table = [False] * len(self.cubes)
         for j in range(len(self.cubes)):
             self._park(j)
@@ -180,7 +183,7 @@ class BinFillTask(MemoryTask):
         moved = False
         for j, c in enumerate(self.cubes):
             if self.on_table[j] and self.in_bin(self.body_pos(self.cube_bid[j])) and not self.touching(c):
-                if j < MAX_RED:
+                if j < self.max_red:
                     self.binned_red += 1
                 else:
                     self.binned_other += 1
@@ -205,7 +208,7 @@ class BinFillTask(MemoryTask):
         return (*names, "press the button with N cubes in")
 
     def red_lifted(self) -> bool:
-        for j in range(MAX_RED):
+        for j in range(self.max_red):
             if self.on_table[j]:
                 pos = self.body_pos(self.cube_bid[j])
                 if pos[2] > TABLE_TOP + CUBE_HALF + LIFT_HEIGHT:
@@ -232,7 +235,7 @@ class BinFillTask(MemoryTask):
             if self.on_table[j]:
                 pos[row] = self.body_pos(self.cube_bid[j])
                 yaw[row] = yaw_of(np.array(self.sim.data.body_xquat[self.cube_bid[j]]))
-                red[row] = float(j < MAX_RED)
+                red[row] = float(j < self.max_red)
                 valid[row] = 1.0
                 row += 1
         return {

@@ -102,7 +102,7 @@ def test_binned_cube_is_counted_and_hidden(env):
 
 def test_wrong_colour_in_bin_fails(env):
     env.reset(seed=1)
-    drop_into_bin(env, MAX_RED)  # the green cube
+    drop_into_bin(env, env.task.max_red)  # the green cube
     _, info = step_idle(env, 15)
     assert env.task.binned_other == 1 and info["failed"]
 
@@ -231,3 +231,18 @@ def test_spares_option_is_checked():
         make_task("BinFill", cameras=(), spares=0)
     rng_layouts = [BinFillTask.draw_layout(np.random.default_rng(s), spares=2) for s in range(40)]
     assert {lay["n_red"] - lay["n"] for lay in rng_layouts} == {1, 2}
+
+
+def test_spares_two_keeps_the_scene_arrays_of_the_earlier_layout():
+    """spares=2 builds N + 2 <= 6 red cubes and 8-row scene arrays, the shapes models trained before 2026-12-23
+    read; the default (five spare counts) has 11 rows."""
+    for spares, rows in ((2, 8), (MAX_SPARES, MAX_RED + 2)):
+        e = make_task("BinFill", cameras=(), spares=spares)
+        try:
+            obs, _ = e.reset(seed=3)
+            assert obs["privileged/cube_pos"].shape == (rows, 3) and obs["privileged/cube_red"].shape == (rows,)
+            lay = e.task.layout
+            assert lay["n_red"] == BinFillTask.draw_layout(layout_rng(3), spares=spares)["n_red"]
+            assert int(obs["privileged/cube_red"].sum()) == lay["n_red"] <= 4 + spares
+        finally:
+            e.close()
