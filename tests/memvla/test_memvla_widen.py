@@ -1,5 +1,5 @@
 """scripts/memvla_widen_scene.py: a checkpoint widened to more scene entries loads, acts exactly as the original
-on the entries it knew and ignores the new ones (the DAgger round 0 of the BinFill layout with five spare counts)."""
+on the entries it knew and ignores the new ones (how the five-spare BinFill study got its DAgger round 0 from a two-spare model)."""
 
 import importlib.util
 from pathlib import Path
@@ -10,7 +10,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parents[2]
-SHIPPED = ROOT / "checkpoints" / "memvla" / "pressbutton_binfill.memory.safetensors"
+# a committed model trained on the two-spare BinFill (8-row cube arrays), as the study's round 0 was
+SHIPPED = ROOT / "checkpoints" / "memvla" / "binfill_reopendrawer.memory.safetensors"
 WIDER = {"privileged/cube_pos": 33, "privileged/cube_red": 11, "privileged/cube_valid": 11, "privileged/cube_yaw": 11}
 
 
