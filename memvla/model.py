@@ -115,8 +115,12 @@ class MemVLAConfig:
     head_scene: bool = False
     gate_scale: float = 1.0
     head_prev_action: bool = False
+    entry_ndim: int = 3
 
     def __post_init__(self):
+        if self.entry_ndim not in (1, 3):
+            raise ValueError(f"entry_ndim must be 3 (latents (C, h, w)) or 1 (vectors (D,), the slot memory's "
+                             f"reads), got {self.entry_ndim}")
         if self.inject not in INJECTIONS:
             raise ValueError(f"inject must be one of {INJECTIONS}, got {self.inject!r}")
         if self.head_scene and (self.inject != "belief" or not self.scene_keys):
@@ -159,6 +163,8 @@ class MemVLAConfig:
 
     @property
     def entry_features(self) -> int:
+        if self.entry_ndim == 1:
+            return self.entry_channels
         return self.entry_channels * self.mem_pool * self.mem_pool
 
 
@@ -286,7 +292,10 @@ class MemVLANet(nn.Module):
 
     def pool_entries(self, latents: torch.Tensor) -> torch.Tensor:
         """(..., C, h, w) latents -> (..., C * p * p) pooled features (fixed, no weights: training may pool each
-        distinct bank entry once and gather, the served path pools what it gets; the same op either way)."""
+        distinct bank entry once and gather, the served path pools what it gets; the same op either way).
+        Vector entries (``entry_ndim`` 1: the slot memory's (D,) slots) are features already: returned as float."""
+        if self.cfg.entry_ndim == 1:
+            return latents.float()
         lead = latents.shape[:-3]
         x = latents.reshape(-1, *latents.shape[-3:]).float()
         p = F.adaptive_avg_pool2d(x, self.cfg.mem_pool)
@@ -498,7 +507,10 @@ def prepare_batch(obs: list[dict], cfg: MemVLAConfig, use_memory: bool = True) -
     lat = [np.asarray(o["memory/latents"], np.float32) for o in obs]
     if len({a.shape for a in lat}) > 1:
         raise ValueError(f"memory/latents in one batch differ in shape: {sorted({a.shape for a in lat})}")
-    if lat[0].ndim != 4 or lat[0].shape[1] != cfg.entry_channels:
+    if cfg.entry_ndim == 1 and (lat[0].ndim != 2 or lat[0].shape[1] != cfg.entry_channels):
+        raise ValueError(f"memory/latents must be (S, {cfg.entry_channels}) (this model reads vector slots, as the "
+                         f"slot memory writes them), got {lat[0].shape}")
+    if cfg.entry_ndim == 3 and (lat[0].ndim != 4 or lat[0].shape[1] != cfg.entry_channels):
         raise ValueError(f"memory/latents must be (S, {cfg.entry_channels}, h, w), got {lat[0].shape}")
     b.latents = torch.from_numpy(np.stack(lat))
     b.mask = torch.from_numpy(np.stack([np.asarray(o["memory/mask"], bool) for o in obs]))

@@ -95,6 +95,11 @@ class StudyConfig:
     # an existing memory checkpoint that DAgger round 1 rolls out instead of a round 0 trained here (a finished
     # study's train/BANK/memory/model.safetensors: the demos-alone memory arm, which is what round 0 is); one bank
     dagger_round0: str = ""
+    # several banks, one comparison (the model card's bank rows): every bank trains on the same DAgger episodes,
+    # rolled out once by the first bank's policy and cached with each bank, and one control arm, trained with the
+    # first bank, serves every bank's control column (memory is zeroed throughout its training, so its gate never
+    # opens and no bank reaches its actions); the final arms of all banks train side by side, ``jobs`` at once
+    share_across_banks: bool = False
     stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
 
     def __post_init__(self):
@@ -129,9 +134,11 @@ class StudyConfig:
                              f"{self.demo_seed_start}: move demo_seed_start past them")
         if self.dagger_rounds < 1:
             raise ValueError(f"dagger_rounds must be >= 1, got {self.dagger_rounds}")
-        if self.dagger_round0 and (not self.dagger_episodes or len(self.banks) != 1):
+        if self.dagger_round0 and (not self.dagger_episodes
+                                   or (len(self.banks) != 1 and not self.share_across_banks)):
             raise ValueError("dagger_round0 gives the policy of one bank's first DAgger round: it needs "
-                             "dagger_episodes > 0 and a single bank")
+                             "dagger_episodes > 0 and a single bank (or share_across_banks = true, where the "
+                             "first bank's rollouts serve every bank)")
         if not 0.0 <= self.prev_action_dropout <= 1.0:
             raise ValueError(f"prev_action_dropout must be in [0, 1], got {self.prev_action_dropout}")
         dagger_range = set(range(self.dagger_seed_start,
@@ -231,11 +238,19 @@ class Study:
         return self.out / "train" / bank / arm
 
     def dagger_demo(self, bank: str, task: str, rnd: int = 1) -> Path:
-        """A bank's DAgger episodes of round ``rnd``: rolled out by that bank's own previous-round memory arm."""
-        return self.out / "dagger" / bank / ("" if rnd == 1 else f"round{rnd}") / f"{task}.h5"
+        """A bank's DAgger episodes of round ``rnd``: rolled out by that bank's own previous-round memory arm (with
+        ``share_across_banks``: the first bank's, for every bank)."""
+        src = self.cfg.banks[0] if self.cfg.share_across_banks else bank
+        return self.out / "dagger" / src / ("" if rnd == 1 else f"round{rnd}") / f"{task}.h5"
 
     def dagger_cache(self, bank: str, task: str, rnd: int = 1) -> Path:
         return self.out / "cache" / bank / f"dagger{'' if rnd == 1 else rnd}-{task}.h5"
+
+    def arms(self, bank: str) -> tuple[str, ...]:
+        """The arms trained (and served from their own checkpoint) for ``bank``: memory and control, or with
+        ``share_across_banks`` the memory arm alone for every bank after the first."""
+        shared = self.cfg.share_across_banks and bank != self.cfg.banks[0]
+        return ("memory",) if shared else ("memory", "control")
 
     def round_dir(self, bank: str, rnd: int) -> Path:
         """The memory arm that DAgger round ``rnd + 1`` rolls out: round 0 on the demos alone, round k on the demos
@@ -300,14 +315,26 @@ class Study:
     def train(self) -> None:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the
         DAgger rollouts run); the final arms are trained by :meth:`dagger`."""
-        for bank in self.cfg.banks:
-            if self.cfg.dagger_episodes and self.cfg.dagger_round0:
-                self.log(f"round 0: {self.cfg.dagger_round0} (dagger_round0), not trained here")
-            elif self.cfg.dagger_episodes:
-                self._train_arm(bank, "memory", self.round_dir(bank, 0), rounds=0)
+        c = self.cfg
+        if not c.dagger_episodes:
+            self._final_arms(rounds=0)
+            return
+        for bank in (c.banks[:1] if c.share_across_banks else c.banks):
+            if c.dagger_round0:
+                self.log(f"round 0: {c.dagger_round0} (dagger_round0), not trained here")
             else:
-                self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=0)
-                                for arm in ("memory", "control")])
+                self._train_arm(bank, "memory", self.round_dir(bank, 0), rounds=0)
+
+    def _final_arms(self, rounds: int) -> None:
+        """The final arms (:meth:`arms`) on demos + DAgger rounds 1..``rounds``: bank by bank, the two arms side
+        by side; with ``share_across_banks`` every bank's arms in one batch (``jobs`` at once)."""
+        if self.cfg.share_across_banks:   # the multibank's arm first: it reads 3x the entries, the longest job
+            jobs = [(b, a) for b in self.cfg.banks for a in self.arms(b)]
+            batches = [sorted(jobs, key=lambda j: j[0] != "multibank")]
+        else:
+            batches = [[(b, a) for a in self.arms(b)] for b in self.cfg.banks]
+        for batch in batches:
+            self._parallel([self._train_job(b, a, self.run_dir(b, a), rounds=rounds) for b, a in batch])
 
     def dagger(self) -> None:
         """``dagger_rounds`` DAgger rounds per bank. Round r rolls the memory arm of round r-1 (round 0: trained on
@@ -318,13 +345,23 @@ class Study:
         c = self.cfg
         if not c.dagger_episodes:
             return
+        if c.share_across_banks:        # the first bank's rounds, then every bank caches those episodes
+            first = c.banks[0]
+            for rnd in range(1, c.dagger_rounds + 1):
+                if rnd > 1:
+                    self._train_arm(first, "memory", self.round_dir(first, rnd - 1), rounds=rnd - 1)
+                self._dagger_round(first, rnd, self.round_policy(first, rnd))
+                for bank in c.banks[1:]:
+                    self._dagger_caches(bank, rnd)
+            self._final_arms(rounds=c.dagger_rounds)
+            return
         for bank in c.banks:
             for rnd in range(1, c.dagger_rounds + 1):
                 if rnd > 1:
                     self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
                 self._dagger_round(bank, rnd, self.round_policy(bank, rnd))
             self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
-                            for arm in ("memory", "control")])
+                            for arm in self.arms(bank)])
 
     def round_policy(self, bank: str, rnd: int) -> Path:
         """The checkpoint DAgger round ``rnd`` rolls out: round ``rnd - 1``'s memory arm, or for round 1 the
@@ -361,6 +398,12 @@ class Study:
             path = self.dagger_demo(bank, task, rnd)
             if not is_relabelled(path):
                 self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
+        self._dagger_caches(bank, rnd)
+
+    def _dagger_caches(self, bank: str, rnd: int) -> None:
+        """``dynamem memory cache`` of round ``rnd``'s DAgger episodes with ``bank`` (rebuilt when older)."""
+        for task in self.cfg.tasks:
+            path = self.dagger_demo(bank, task, rnd)
             cache = self.dagger_cache(bank, task, rnd)
             if not cache.exists() or cache.stat().st_mtime < path.stat().st_mtime:
                 self._run("memory", "cache", str(path), "-o", str(cache), "--memory", bank, "--quiet")
@@ -381,7 +424,8 @@ class Study:
             f"shards = {c.eval_shards}",
             f"output = {json.dumps(str(d))}",
             'policy = "memvla"',
-            'arms = ["memory", "zeroed", "control=memvla-control"]',
+            "arms = " + json.dumps(["memory", "zeroed", *(["control=memvla-control"]
+                                                           if "control" in self.arms(bank) else [])]),
             f"image_size = {c.image_size}",
             'cameras = ["agentview"]',
             f"replan = {c.replan}",
@@ -392,6 +436,8 @@ class Study:
         if c.horizon:
             lines.append(f"horizon = {int(c.horizon)}")
         for name, arm in (("memvla", "memory"), ("memvla-control", "control")):
+            if arm not in self.arms(bank):
+                continue
             ckpt = (self.run_dir(bank, arm) / "model.safetensors").resolve()
             lines += ["", "[[serve]]", 'backbone = "memvla"', f"name = {json.dumps(name)}",
                       f"flags = {json.dumps(mem_flags)}", "[serve.args]", f"checkpoint = {json.dumps(str(ckpt))}"]
@@ -454,6 +500,12 @@ def study_table(out: Path, cfg: StudyConfig) -> dict:
                              "tsr_ci": list(wilson(c["successes"], c["n"])), "csr": c["csr"]}
                          for t, c in cells.items()}
         table["banks"][bank] = rows
+    first = table["banks"].get(cfg.banks[0], {})
+    if cfg.share_across_banks and "control" in first:   # one control arm serves every bank (StudyConfig)
+        for bank in cfg.banks[1:]:
+            if bank in table["banks"]:
+                table["banks"][bank]["control"] = first["control"]
+        table["control_from"] = cfg.banks[0]
     return table
 
 
@@ -509,7 +561,13 @@ def render_study(table: dict) -> str:
                 c = rows[arm].get(t)
                 cells.append("—" if c is None else
                              f"{c['tsr']:.0f} [{c['tsr_ci'][0]:.0f}, {c['tsr_ci'][1]:.0f}] ({c['successes']}/{c['n']})")
-            lines.append(f"| {bank} | {arm} | " + " | ".join(cells) + " |")
+            src = table.get("control_from")
+            label = f"{arm} ({src}'s)" if arm == "control" and src not in (None, bank) else arm
+            lines.append(f"| {bank} | {label} | " + " | ".join(cells) + " |")
+    if table.get("control_from"):
+        lines += ["", (f"One control arm, trained with the {table['control_from']} bank, serves every bank's "
+                       "control row (share_across_banks: its memory is zeroed throughout training, so no bank "
+                       "reaches its actions).")]
     lines += ["", "Targets: memory arm >= " + ", ".join(f"{t} {v:.0f}" for t, v in MEMORY_TARGET.items()) +
               "; zeroed and control arms <= memoryless ceiling + 10 (" +
               ", ".join(f"{t} {v + 10:.0f}" for t, v in MEMORYLESS_CEILING.items()) + ")."]

@@ -492,7 +492,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         if cfg.inject in ("decision", "belief") else {}
     mcfg = MemVLAConfig(prompts=data.prompts, state_dim=ep0.states.shape[1], action_dim=ep0.actions.shape[1],
                         chunk_len=cfg.chunk_len, dim=cfg.dim, max_slots=max(data.slots, 1),
-                        entry_channels=int(ep0.reads.pool.shape[1]), progress_bins=cfg.progress_bins,
+                        entry_channels=int(ep0.reads.pool.shape[1]), entry_ndim=ep0.reads.pool.ndim - 1,
+                        progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
                         mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action,
                         **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale,

@@ -15,6 +15,8 @@ import numpy as np
 MEM_CONFIGS = {
     "dynamem": {"bank": {"type": "dynamem", "capacity": 8}, "encoder": {"width": 16}},
     "multibank": {"bank": {"type": "multibank", "n_banks": 2, "n_slots": 4}, "encoder": {"width": 16}},
+    "tokenmerge": {"bank": {"type": "tokenmerge", "capacity": 6}, "encoder": {"width": 16}},
+    "slot": {"bank": {"type": "slot", "n_slots": 4, "dim": 64}, "encoder": {"width": 16}},
 }
 PROMPTS = ("press the red button two times, then press the green button",
            "pick up the orange block and place it on the blue square")

@@ -262,3 +262,83 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
     ckpt.write_bytes(b"")
     assert st.round_policy("dynamem", 1) == ckpt
     assert st.round_policy("dynamem", 2) == st.round_dir("dynamem", 1) / "model.safetensors"
+
+
+def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monkeypatch):
+    """``share_across_banks``: one DAgger rollout (the first bank's policy) that every bank caches with its own
+    bank and trains on, every bank's memory arm and a single control arm in one side-by-side batch, and eval
+    configs that serve that control once. The commands are recorded, not run."""
+    from dynamem.memvla.study import Study, StudyConfig
+    from dynamem.sim_eval.eval_cli import eval_config
+
+    from dynamem.cli import build_parser
+
+    ckpt = tmp_path / "r0.safetensors"
+    ckpt.write_bytes(b"")
+    banks = ("dynamem", "multibank", "slot")
+    with pytest.raises(ValueError, match="share_across_banks"):       # without sharing: one bank only
+        StudyConfig(out=str(tmp_path), dagger_episodes=2, banks=banks, dagger_round0=str(ckpt))
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PutBackBlock",), banks=banks, dagger_episodes=2,
+                      dagger_round0=str(ckpt), share_across_banks=True, jobs=2)
+    st = Study(cfg, log=lambda *_: None)
+    assert st.arms("dynamem") == ("memory", "control") and st.arms("slot") == ("memory",)
+    assert len({st.dagger_demo(b, "PutBackBlock") for b in banks}) == 1
+    assert st.dagger_cache("slot", "PutBackBlock") != st.dagger_cache("dynamem", "PutBackBlock")
+    rolled, batches, cached = [], [], []
+
+    def parallel(jobs):
+        if jobs and jobs[0][1][2] == "dynamem.memvla.dagger":
+            for _, argv, _ in jobs:
+                rolled.append(argv)
+                out = Path(argv[argv.index("-o") + 1])
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.touch()
+        else:
+            batches.append([build_parser().parse_args(argv[3:]) for _, argv, _ in jobs])
+
+    st._parallel = parallel
+    st._run = lambda *args: cached.append(args) if args[:2] == ("memory", "cache") else None
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
+    st.train()
+    st.dagger()
+    assert len(rolled) == 1 and rolled[0][rolled[0].index("--checkpoint") + 1] == str(ckpt)
+    assert sorted(a[a.index("--memory") + 1] for a in cached) == sorted(banks)      # one cache per bank
+    assert len(batches) == 1                                                     # every final arm at once
+    runs = sorted(ns.out.split("/train/")[1] for ns in batches[0])
+    assert runs == ["dynamem/control", "dynamem/memory", "multibank/memory", "slot/memory"]
+    for ns in batches[0]:
+        bank = ns.out.split("/train/")[1].split("/")[0]
+        assert ns.demos == [str(st.demo("PutBackBlock")), str(st.dagger_demo(bank, "PutBackBlock"))]
+        assert ns.cache == [str(st.cache(bank, "PutBackBlock")), str(st.dagger_cache(bank, "PutBackBlock"))]
+    first = eval_config(argparse.Namespace(config=st.eval_config("dynamem")))
+    other = eval_config(argparse.Namespace(config=st.eval_config("slot")))
+    assert first.arms == ("memory", "zeroed", "control=memvla-control")
+    assert other.arms == ("memory", "zeroed") and [s.name for s in other.serve] == ["memvla"]
+    assert other.serve[0].args["checkpoint"].endswith("train/slot/memory/model.safetensors")
+    assert "slot" in other.serve[0].flags
+
+
+def test_share_across_banks_table_gives_every_bank_the_one_control_row(tmp_path):
+    """The study table of a shared study: each bank's memory and zeroed rows from its own eval folder, the
+    control row of the first bank's folder in every bank, labelled as borrowed in study.md."""
+    from dynamem.memvla.study import StudyConfig, render_study, study_table
+
+    def rec(arm, seed, ok):
+        return {"arm": arm, "task": "PutBackBlock", "seed": seed, "success": ok, "csr": 100.0 if ok else 50.0,
+                "episode_id": f"{arm}-PutBackBlock-{seed}", "failed": False, "steps": 100, "wall_s": 1.0}
+
+    wins = {"dynamem": {"memory": 3, "zeroed": 1, "control": 0}, "slot": {"memory": 2, "zeroed": 0}}
+    for bank, arms in wins.items():
+        (tmp_path / "eval" / bank / "results").mkdir(parents=True)
+        with open(tmp_path / "eval" / bank / "results" / "shard-0-of-1.jsonl", "w") as f:
+            for arm, k in arms.items():
+                f.writelines(json.dumps(rec(arm, s, s < k)) + "\n" for s in range(4))
+    cfg = StudyConfig(out=str(tmp_path), tasks=("PutBackBlock",), banks=("dynamem", "slot"),
+                      share_across_banks=True)
+    t = study_table(tmp_path, cfg)
+    assert t["control_from"] == "dynamem"
+    assert {a: t["banks"]["slot"][a]["PutBackBlock"]["successes"] for a in t["banks"]["slot"]} == \
+        {"memory": 2, "zeroed": 0, "control": 0}
+    assert t["banks"]["dynamem"]["memory"]["PutBackBlock"]["successes"] == 3
+    md = render_study(t)
+    assert "| slot | control (dynamem's) |" in md and "| dynamem | control |" in md

@@ -396,3 +396,40 @@ def test_training_inputs_equal_the_served_observation(dataset, tmp_path):
                        image_prepped=kw.get("image_prepped"))["actions"]
         assert torch.equal(fast, served)
         assert torch.equal(fast, bare) == zeroed    # memory moves the actions; zeroed memory is exactly none
+
+
+@pytest.mark.parametrize("bank", ["tokenmerge", "slot"])
+def test_the_other_banks_train_and_serve_what_they_trained_on(tmp_path, bank):
+    """A tokenmerge cache (latent entries, merged) and a slot-memory cache (vector entries (D,): the model reads
+    them unpooled) train; the trained model's pooled-once training inputs equal the served observation path bit
+    for bit, and a served bank of the other layout is refused with the shape it expects."""
+    import torch
+    from dynamem.memvla import train as tr
+    from dynamem.memvla.checkpoint import load_checkpoint
+    from dynamem.memvla.model import prepare_batch
+
+    demos, cache, _, _ = make_dataset(tmp_path, bank)
+    data = tr.load_training_data([demos], [cache])
+    tr.train(tr.TrainConfig(demos=(demos,), caches=(cache,), out=str(tmp_path / "e"), steps=3, batch_size=4,
+                            dim=32, progress=False), data, log=lambda *_: None)
+    net = load_checkpoint(tmp_path / "e" / "model.safetensors")
+    assert net.cfg.entry_ndim == (1 if bank == "slot" else 3)
+    assert net.cfg.entry_channels == (64 if bank == "slot" else 16)
+    with torch.no_grad():
+        net.gate.fill_(0.5)
+    vocab = {p: i for i, p in enumerate(net.cfg.prompts)}
+    ep = data.episodes[1]
+    steps = [len(ep.actions) // 2, len(ep.actions) - 1]
+    obs = [tr.sample_obs(ep, t, False) for t in steps]
+    kw = tr.collate([tr.sample_inputs(ep, t, False) for t in steps], vocab)
+    b = prepare_batch(obs, net.cfg)
+    with torch.inference_mode():
+        fast = net(**kw)["actions"]
+        served = net(b.image, b.state, b.prompt, b.latents, b.mask, b.times, b.scene,
+                     prev_action=b.prev_action)["actions"]
+        bare = net(kw["image"], kw["state"], kw["prompt"], prev_action=kw["prev_action"],
+                   image_prepped=kw.get("image_prepped"))["actions"]
+    assert torch.equal(fast, served) and not torch.equal(fast, bare)
+    wrong = np.zeros((4, 64), np.float32) if bank != "slot" else np.zeros((4, 16, 8, 8), np.float32)
+    with pytest.raises(ValueError, match=r"memory/latents must be \(S, "):
+        prepare_batch([{**obs[0], "memory/latents": wrong, "memory/mask": np.ones(4, bool)}], net.cfg)
