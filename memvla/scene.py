@@ -39,12 +39,16 @@ def scene_layout(shapes: Mapping[str, tuple[int, ...]]) -> tuple[tuple[str, int]
     return tuple(out)
 
 
-def _relative(key: str, size: int) -> bool:
+def is_relative(key: str, size: int) -> bool:
+    """Whether a scene key holds points (x, y, z): a ``*_pos`` key of a multiple of 3 values, which the scene
+    vector gives twice (as observed, and relative to the end effector), each block followed by its columns'
+    presence flag at the end. Tools that rewrite a trained model's scene columns (scripts/memvla_widen_scene.py)
+    follow this rule rather than restating it."""
     return key.endswith("_pos") and size % 3 == 0
 
 
 def _width(key: str, size: int) -> int:
-    return size * (2 if _relative(key, size) else 1) + 1
+    return size * (2 if is_relative(key, size) else 1) + 1
 
 
 def scene_dim(layout) -> int:
@@ -64,7 +68,7 @@ def scene_vector(obs: Mapping, layout) -> np.ndarray:
         if a.size != size:
             raise ValueError(f"{key!r} has {a.size} values; this memvla model was trained with {size}")
         parts.append(a)
-        if _relative(key, size):
+        if is_relative(key, size):
             if eef is None:
                 raise ValueError("the scene vector needs observation/state (relative positions)")
             parts.append((a.reshape(-1, 3) - eef[None]).reshape(-1))
@@ -86,7 +90,7 @@ def scene_matrix(arrays: Mapping[str, np.ndarray], layout, T: int, states: np.nd
         if a.shape[1] != size:
             raise ValueError(f"{key!r} has {a.shape[1]} values per step; the layout says {size}")
         parts.append(a)
-        if _relative(key, size):
+        if is_relative(key, size):
             if eef is None:
                 raise ValueError("scene_matrix needs the states (relative positions)")
             parts.append((a.reshape(T, -1, 3) - eef[:, None, :]).reshape(T, -1))

@@ -19,6 +19,7 @@ memoryless expert's ~17 %.
 
 from __future__ import annotations
 
+import argparse
 import collections
 import json
 import sys
@@ -56,21 +57,17 @@ def ending(r: dict, n: int) -> str:
 
 
 def main(argv: list[str]) -> int:
-    spares = MAX_SPARES
-    if argv[:1] == ["--spares"]:
-        try:
-            spares = int(argv[1])
-        except (IndexError, ValueError):
-            print("--spares takes an int (the task's spares option)", file=sys.stderr)
-            return 2
-        if not 1 <= spares <= MAX_SPARES:
-            print(f"--spares must be in 1..{MAX_SPARES}, got {spares}", file=sys.stderr)
-            return 2
-        argv = argv[2:]
-    if not argv:
-        print(__doc__, file=sys.stderr)
-        return 2
-    for folder in map(Path, argv):
+    ap = argparse.ArgumentParser(prog="memvla_binfill_spares.py", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--spares", type=int, default=MAX_SPARES, choices=range(1, MAX_SPARES + 1), metavar="S",
+                    help=f"the BinFill spares option the runs used (1..{MAX_SPARES}; 2 for runs before 2026-12-23)")
+    ap.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:        # argparse has printed what is wrong
+        return int(exc.code or 0)
+    spares = args.spares
+    for folder in args.run_dirs:
         if not folder.is_dir():
             print(f"{folder}: not a folder", file=sys.stderr)
             return 2

@@ -20,7 +20,7 @@ import json
 import sys
 
 import numpy as np
-from dynamem.memvla.scene import _relative, scene_dim
+from dynamem.memvla.scene import is_relative, scene_dim
 from safetensors.numpy import load_file, save_file
 
 
@@ -33,9 +33,9 @@ def column_map(old_layout, new_sizes: dict[str, int]) -> tuple[list[tuple[str, i
         new = int(new_sizes.get(key, size))
         if new < size:
             raise ValueError(f"{key}: {size} -> {new}: this script only widens")
-        if _relative(key, size) and new % 3:
+        if is_relative(key, size) and new % 3:
             raise ValueError(f"{key} holds points (x, y, z): its new size must be a multiple of 3, got {new}")
-        blocks = 2 if _relative(key, size) else 1
+        blocks = 2 if is_relative(key, size) else 1
         for _ in range(blocks):
             src += list(range(col, col + size)) + [-1] * (new - size)
             col += size

@@ -224,6 +224,8 @@ def test_spares_script_draws_the_environments_layout(tmp_path, capsys):
     assert script.layout(old[0], 2) == (lay2["n"], lay2["n_red"] - lay2["n"])
     assert script.main(["--spares", "2", str(tmp_path)]) == 0
     assert "memoryless bound: 50 %" in capsys.readouterr().out
+    assert script.main(["--spares", "9", str(tmp_path)]) == 2           # outside the task's 1..5
+    assert "invalid choice: 9" in capsys.readouterr().err
 
 
 def test_spares_option_is_checked():
