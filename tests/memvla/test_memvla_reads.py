@@ -30,7 +30,7 @@ class Recorder(BasePolicy):
         return ActionChunk(np.zeros((10, 7), np.float32))
 
 
-@pytest.mark.parametrize("bank", ["dynamem", "multibank"])
+@pytest.mark.parametrize("bank", ["dynamem", "multibank", "tokenmerge", "slot"])
 def test_cached_reads_equal_online_observation(bank, tmp_path):
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.middleware import DynaMem
