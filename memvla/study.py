@@ -23,6 +23,11 @@ running children too):
 6. ``dynamem report`` per bank, then ``study.md`` / ``study.json`` in ``out``: TSR with Wilson 95% intervals,
    per bank, arm and task, beside the targets.
 
+With several banks and ``share_across_banks`` (``configs/study_banks.toml``: the model card's bank rows), the banks
+differ in their memory alone: DAgger rolls out once (the first bank's policy; ``dagger_round0`` may give it), each
+bank caches those episodes, one control arm is trained (with the first bank; its memory is zeroed throughout, so
+no bank reaches it) and serves every bank's control row, and every bank's final arms train in one batch.
+
 Layout of ``out``: ``demos/TASK.h5``, ``dagger/BANK/[roundR/]TASK.{h5,log}`` (round 1 at the top),
 ``cache/BANK/[daggerR-]TASK.h5`` (round 1: ``dagger-``), ``train/BANK/{round0..,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
