@@ -507,11 +507,11 @@ def prepare_batch(obs: list[dict], cfg: MemVLAConfig, use_memory: bool = True) -
     lat = [np.asarray(o["memory/latents"], np.float32) for o in obs]
     if len({a.shape for a in lat}) > 1:
         raise ValueError(f"memory/latents in one batch differ in shape: {sorted({a.shape for a in lat})}")
-    if cfg.entry_ndim == 1 and (lat[0].ndim != 2 or lat[0].shape[1] != cfg.entry_channels):
-        raise ValueError(f"memory/latents must be (S, {cfg.entry_channels}) (this model reads vector slots, as the "
-                         f"slot memory writes them), got {lat[0].shape}")
-    if cfg.entry_ndim == 3 and (lat[0].ndim != 4 or lat[0].shape[1] != cfg.entry_channels):
-        raise ValueError(f"memory/latents must be (S, {cfg.entry_channels}, h, w), got {lat[0].shape}")
+    if lat[0].ndim != 1 + cfg.entry_ndim or lat[0].shape[1] != cfg.entry_channels:
+        want = ("(this model reads vector slots, as the slot memory writes them)" if cfg.entry_ndim == 1
+                else "(this model reads latent maps, as the dynamem, multibank and tokenmerge banks write them)")
+        layout = f"(S, {cfg.entry_channels})" if cfg.entry_ndim == 1 else f"(S, {cfg.entry_channels}, h, w)"
+        raise ValueError(f"memory/latents must be {layout} {want}, got {lat[0].shape}")
     b.latents = torch.from_numpy(np.stack(lat))
     b.mask = torch.from_numpy(np.stack([np.asarray(o["memory/mask"], bool) for o in obs]))
     if b.mask.shape != b.latents.shape[:2]:
