@@ -489,6 +489,11 @@ class AppendOnlyConfig:
     initial_write: bool = False
     name: ClassVar[str] = "dynamem"
 
+    @property
+    def slots(self) -> int:
+        """The read's slot count (the built bank's ``slots``), known before any encoder gives an entry shape."""
+        return self.capacity
+
     def build(self, entry_shape) -> AppendOnlyBank:
         return _built(AppendOnlyBank(entry_shape, capacity=self.capacity), self.initial_write)
 
@@ -506,6 +511,10 @@ class MultiBankConfig:
     initial_write: bool = True
     name: ClassVar[str] = "multibank"
 
+    @property
+    def slots(self) -> int:
+        return self.n_banks * self.n_slots
+
     def build(self, entry_shape) -> MultiBank:
         return _built(MultiBank(entry_shape, self.n_banks, self.n_slots, self.view_dim, self.fill_init, self.seed),
                       self.initial_write)
@@ -519,6 +528,10 @@ class TokenMergeConfig:
     capacity: int = 32
     initial_write: bool = False
     name: ClassVar[str] = "tokenmerge"
+
+    @property
+    def slots(self) -> int:
+        return self.capacity
 
     def build(self, entry_shape) -> TokenMergeBank:
         return _built(TokenMergeBank(entry_shape, capacity=self.capacity), self.initial_write)
@@ -534,6 +547,10 @@ class SlotMemoryConfig:
     seed: int = 0
     initial_write: bool = False
     name: ClassVar[str] = "slot"
+
+    @property
+    def slots(self) -> int:
+        return self.n_slots
 
     def build(self, entry_shape) -> SlotMemory:
         return _built(SlotMemory(entry_shape, self.n_slots, self.dim, self.seed), self.initial_write)

@@ -333,9 +333,10 @@ class Study:
     def _final_arms(self, rounds: int) -> None:
         """The final arms (:meth:`arms`) on demos + DAgger rounds 1..``rounds``: bank by bank, the two arms side
         by side; with ``share_across_banks`` every bank's arms in one batch (``jobs`` at once)."""
-        if self.cfg.share_across_banks:   # the multibank's arm first: it reads 3x the entries, the longest job
+        if self.cfg.share_across_banks:   # the bank that reads the most slots first (the multibank's 96): longest job
+            from ..memory.banks import BANK_CONFIGS
             jobs = [(b, a) for b in self.cfg.banks for a in self.arms(b)]
-            batches = [sorted(jobs, key=lambda j: j[0] != "multibank")]
+            batches = [sorted(jobs, key=lambda j: -BANK_CONFIGS[j[0]]().slots)]
         else:
             batches = [[(b, a) for a in self.arms(b)] for b in self.cfg.banks]
         for batch in batches:

@@ -160,11 +160,17 @@ def test_banks_are_deterministic_and_reads_are_fixed_size(cfg):
         a.write(x, i)
         b.write(x.copy(), i)
         ra = a.read()
-        assert ra.latents.shape[0] == ra.mask.shape[0] == a.slots
+        assert ra.latents.shape[0] == ra.mask.shape[0] == a.slots == cfg.slots   # the config knows it unbuilt
     sa, sb = a.state(), b.state()
     assert sa.keys() == sb.keys()
     assert all(sa[k].tobytes() == sb[k].tobytes() and sa[k].dtype == sb[k].dtype for k in sa)
     assert not a.read().latents.flags.writeable     # shared read arrays are protected
+
+
+def test_default_configs_read_slots():
+    """The defaults' read sizes, which the study orders its training jobs by (the longest first)."""
+    assert [c().slots for c in (MultiBankConfig, AppendOnlyConfig, TokenMergeConfig, SlotMemoryConfig)] == [96, 32, 32, 8]
+    assert MultiBankConfig().slots == MultiBankConfig().build(E).slots
 
 
 def test_bank_refuses_wrong_latents():

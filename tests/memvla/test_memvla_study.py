@@ -306,6 +306,8 @@ def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monk
     assert len(batches) == 1                                                     # every final arm at once
     runs = sorted(ns.out.split("/train/")[1] for ns in batches[0])
     assert runs == ["dynamem/control", "dynamem/memory", "multibank/memory", "slot/memory"]
+    order = [ns.out.split("/train/")[1] for ns in batches[0]]     # most slots read first (96, 32, 32, 8)
+    assert order == ["multibank/memory", "dynamem/memory", "dynamem/control", "slot/memory"]
     for ns in batches[0]:
         bank = ns.out.split("/train/")[1].split("/")[0]
         assert ns.demos == [str(st.demo("PutBackBlock")), str(st.dagger_demo(bank, "PutBackBlock"))]
