@@ -82,9 +82,6 @@ class BinFillTask(MemoryTask):
                              f"got {spares!r}")
         self.n_cubes_option = n_cubes
         self.spares_option = spares
-        # red cube bodies built: N + s at most. The scene arrays (privileged/cube_*) have max_red + MAX_OTHER rows,
-        # so spares=2 gives the 8 rows of the layout before 2026-12-23 (models trained on it can serve it)
-        self.max_red = 4 + spares
         self.counter = objects.PressCounter()
         self.binned_red = 0
         self.binned_other = 0
@@ -92,6 +89,13 @@ class BinFillTask(MemoryTask):
         self.early_press = False
         self.on_table: list[bool] = []
         super().__init__(config, **options)
+
+    @property
+    def max_red(self) -> int:
+        """Red cube bodies built: N + s at most (N <= 4). The scene arrays (privileged/cube_*) have max_red +
+        MAX_OTHER rows, so spares=2 gives the 8 rows of the layout before 2026-12-23 (models trained on it can
+        serve it)."""
+        return max(WORDS) + self.spares_option
 
     # ----- model ---------------------------------------------------------------------------------------------
     def _build_objects(self):
