@@ -45,6 +45,18 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
     assert cfg.steps == 9 and cfg.tasks == ("PickPlace", "BinFill")      # a flag wins over the file
 
 
+@pytest.mark.parametrize("name", ["study.toml", "study_banks.toml", "study_banks_pressbutton.toml"])
+def test_the_shipped_study_configs_load(name):
+    """The model card's study commands (``dynamem study --config configs/NAME``) start: every key is known and
+    every check of StudyConfig passes."""
+    from dynamem.memvla.study import load_study_config
+
+    cfg = load_study_config(Path(__file__).resolve().parents[2] / "configs" / name)
+    assert cfg.tasks and cfg.banks
+    if name.startswith("study_banks"):
+        assert cfg.share_across_banks and len(cfg.banks) > 1
+
+
 def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
     from dynamem.memvla.study import Study, StudyConfig
     from dynamem.sim_eval.eval_cli import eval_config
