@@ -41,8 +41,9 @@ def scene_layout(shapes: Mapping[str, tuple[int, ...]]) -> tuple[tuple[str, int]
 
 def is_relative(key: str, size: int) -> bool:
     """Whether a scene key holds points (x, y, z): a ``*_pos`` key of a multiple of 3 values, which the scene
-    vector gives twice (as observed, and relative to the end effector), then one presence flag, like every key. Tools that rewrite a trained model's scene columns (scripts/memvla_widen_scene.py)
-    follow this rule rather than restating it."""
+    vector gives twice (as observed, and relative to the end effector), then one presence flag, like every key.
+    Tools that rewrite a trained model's scene columns (scripts/memvla_widen_scene.py) follow this rule rather
+    than restating it."""
     return key.endswith("_pos") and size % 3 == 0
 
 
