@@ -48,24 +48,59 @@ def check_keys(where: str, table: Mapping[str, Any], known: Iterable[str]) -> No
 
 
 def load_toml(path: str | Path | None, tables: Iterable[str]) -> dict[str, Any]:
-    """The parsed TOML file (``{}`` without one); top-level names outside ``tables`` are refused."""
+    """The parsed TOML file (``{}`` without one); top-level names outside ``tables`` are refused.
+
+    A top-level ``base = "other.toml"`` (a path relative to the file that names it) reads that file first and
+    lays this one over it: a key given here replaces the base's, tables merge key by key (nested tables too),
+    arrays are replaced whole. Bases may chain; a file that reaches itself again is refused. So a variant of
+    a recipe keeps only what differs::
+
+        base = "study_banks.toml"
+        [study]
+        tasks = ["BinFill"]
+    """
     if not path:
         return {}
-    path = Path(path)
+    return _load_layered(Path(path), sorted(tables), ())
+
+
+def _load_layered(path: Path, tables: list[str], chain: tuple[Path, ...]) -> dict[str, Any]:
+    where = " (the base of " + " <- ".join(str(p) for p in reversed(chain)) + ")" if chain else ""
     try:
         conf = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
+        raise ConfigError(f"config file {path} does not exist{where}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    tables = sorted(tables)
+    base = conf.pop("base", None)
     for name, value in conf.items():
         if name not in tables:
             raise ConfigError(f"{path}: unknown table [{name}]{suggest(name, tables)} (known: "
-                              f"{', '.join(f'[{t}]' for t in tables)})")
+                              f"{', '.join(f'[{t}]' for t in tables)}, and base = \"FILE.toml\")")
         if not isinstance(value, (dict, list)):
             raise ConfigError(f"{path}: {name!r} must be a table, got {type(value).__name__}")
-    return conf
+    if base is None:
+        return conf
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base must be the path of a TOML file (relative to {path.parent}), "
+                          f"got {base!r}")
+    base_path = (path.parent / base).resolve()
+    seen = (*chain, path.resolve())
+    if base_path in seen:
+        raise ConfigError(f"{path}: base = {base!r} leads back to {base_path} (a cycle: "
+                          + " -> ".join(str(p) for p in (*seen, base_path)) + ")")
+    return _layer(_load_layered(base_path, tables, seen), conf)
+
+
+def _layer(under: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``under`` with ``over`` laid on it: dicts merge key by key, anything else is replaced."""
+    out = dict(under)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _layer(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def field_defaults(cls: type) -> dict[str, Any]:

@@ -169,6 +169,36 @@ def test_serve_flags_override_the_file_and_unknown_keys_are_refused(tmp_path):
             serve_config(p.parse_args(["serve", "--config", str(f)]))
 
 
+def test_a_config_file_lays_itself_over_its_base(tmp_path):
+    """``base = "FILE"`` (relative to the file naming it): keys here win, tables merge key by key, arrays are
+    replaced whole, bases chain; a cycle, a missing base and a base that is not a path are refused by name."""
+    from dynamem.config import load_toml
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "root.toml").write_text('[server]\nnamespace = "root"\nttl_s = 9\nlisten = ["tcp/127.0.0.1:1", '
+                                        '"tcp/127.0.0.1:2"]\n[batching]\nmax_batch = 3\n')
+    (tmp_path / "sub" / "mid.toml").write_text('base = "../root.toml"\n[server]\nttl_s = 4\n'
+                                               'listen = ["tcp/127.0.0.1:3"]\n')
+    (tmp_path / "sub" / "top.toml").write_text('base = "mid.toml"\n[batching]\nworkers = 2\n')
+    conf = load_toml(tmp_path / "sub" / "top.toml", ("server", "batching"))
+    assert conf == {"server": {"namespace": "root", "ttl_s": 4, "listen": ["tcp/127.0.0.1:3"]},
+                    "batching": {"max_batch": 3, "workers": 2}}
+    c = serve_config(build_parser().parse_args(["serve", "--config", str(tmp_path / "sub" / "top.toml")]))
+    assert c.namespace == "root" and c.ttl_s == 4 and c.batching == BatchingConfig(max_batch=3, workers=2)
+    (tmp_path / "root.toml").write_text('base = "sub/top.toml"\n')
+    with pytest.raises(ConfigError, match="a cycle"):
+        load_toml(tmp_path / "sub" / "top.toml", ("server", "batching"))
+    (tmp_path / "root.toml").write_text('base = "gone.toml"\n')
+    with pytest.raises(ConfigError, match=r"gone.toml does not exist \(the base of .*mid.toml"):
+        load_toml(tmp_path / "sub" / "top.toml", ("server", "batching"))
+    (tmp_path / "root.toml").write_text("base = 3\n")
+    with pytest.raises(ConfigError, match="base must be the path of a TOML file"):
+        load_toml(tmp_path / "sub" / "top.toml", ("server", "batching"))
+    (tmp_path / "root.toml").write_text('[sever]\nname = "x"\n')
+    with pytest.raises(ConfigError, match="root.toml: unknown table .*did you mean 'server'"):
+        load_toml(tmp_path / "sub" / "top.toml", ("server", "batching"))
+
+
 def test_eval_flags_override_the_file_and_unknown_keys_are_refused(tmp_path):
     from dynamem.sim_eval.eval_cli import build_plan, eval_config
 

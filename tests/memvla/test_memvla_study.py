@@ -45,7 +45,8 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
     assert cfg.steps == 9 and cfg.tasks == ("PickPlace", "BinFill")      # a flag wins over the file
 
 
-@pytest.mark.parametrize("name", ["study.toml", "study_banks.toml", "study_banks_pressbutton.toml"])
+@pytest.mark.parametrize("name", ["study.toml", "study_banks.toml", "study_banks_pressbutton.toml",
+                                  "study_banks_binfill.toml"])
 def test_the_shipped_study_configs_load(name):
     """The model card's study commands (``dynamem study --config configs/NAME``) start: every key is known and
     every check of StudyConfig passes."""
