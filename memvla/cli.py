@@ -77,6 +77,10 @@ def register(sub) -> None:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--stream-frames", action="store_true",
+                   help="read each batch's camera frames from the demo files instead of holding every frame in "
+                        "memory (the same batches, bit for bit; for data that does not fit, or two arms side by "
+                        "side sharing the page cache)")
     p.set_defaults(func=_run)
 
     e = sub.add_parser("export", help="re-write a memvla checkpoint (e.g. float16 parameters, half the size)",
@@ -141,7 +145,7 @@ def _run(args) -> int:
                           aux_stage=args.aux_stage, init_from=args.init_from,
                           freeze_trunk=args.freeze_trunk,
                           checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, stream_frames=args.stream_frames)
         train(cfg)
     except (ValueError, FileNotFoundError, OSError) as exc:
         print(f"dynamem train: {exc}", file=sys.stderr)

@@ -31,10 +31,11 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
-__all__ = ["TrainConfig", "TrainData", "load_training_data", "train"]
+__all__ = ["DemoFrames", "TrainConfig", "TrainData", "load_training_data", "train"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class TrainConfig:
     log_every: int = 10
     threads: int = 0
     progress: bool = True
+    stream_frames: bool = False        # read each batch's frames from the demo files instead of holding them all
 
     def __post_init__(self):
         if self.arm not in ("memory", "control"):
@@ -121,9 +123,10 @@ class TrainConfig:
         return d
 
     def resume_key(self) -> dict:
-        """What must match for a resume (everything but the run length, logging and display)."""
+        """What must match for a resume (everything but the run length, logging, display and where the frames are
+        read from: streamed or held, the batches are the same bytes)."""
         d = self.to_dict()
-        for k in ("steps", "progress", "log_every", "checkpoint_every", "threads"):
+        for k in ("steps", "progress", "log_every", "checkpoint_every", "threads", "stream_frames"):
             d.pop(k)
         for k, default in LATER_FIELDS.items():   # added after runs were stored: left out at their default
             if d[k] == default:
@@ -140,7 +143,8 @@ LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False}
 class Episode:
     name: str
     prompt: str
-    frames: np.ndarray | None  # (T, H, W, 3) uint8; None once :func:`train` has prepped them (its own data only)
+    frames: object            # (T, H, W, 3) uint8 array, a DemoFrames (streamed) or None once :func:`train` has
+    #                           prepped them (its own data only)
     states: np.ndarray        # (T, Ds) float32
     actions: np.ndarray       # (T, A) float32
     stage_before: np.ndarray  # (T,) stages completed before the action of step t (StepLabels.stages_done)
@@ -168,14 +172,52 @@ class TrainData:
         return len(self.index)
 
 
+class DemoFrames:
+    """One demo's camera frames, read from its HDF5 file step by step (``frames[t]``, ``frames[a:b]``) instead of
+    held in memory: the demo files store a frame per chunk, so a step is one chunk to inflate, and every process
+    reading the same file shares the OS page cache of it (two arms side by side hold no frames of their own).
+    The file is opened on first use, once per process (again if another handle of it closed it)."""
+
+    _open: ClassVar[dict] = {}     # (pid, path) -> h5py.File
+
+    def __init__(self, path: str | Path, key: str, length: int):
+        self.path, self.key, self.length = str(path), key, int(length)
+        self._ds = None      # the open dataset (this process's), resolved once: a path lookup per step costs more
+        self._pid = -1
+
+    def __len__(self) -> int:
+        return self.length
+
+    def _dataset(self):
+        import h5py
+
+        if self._ds is not None and self._pid == os.getpid() and self._ds.id.valid:
+            return self._ds
+        k = (os.getpid(), self.path)
+        f = DemoFrames._open.get(k)
+        if f is None or not f.id.valid:     # closing any handle of a file closes them all (h5py's strong close)
+            f = DemoFrames._open[k] = h5py.File(self.path, "r")
+        self._ds, self._pid = f[self.key], os.getpid()
+        return self._ds
+
+    def __getitem__(self, t):
+        if isinstance(t, slice):
+            return self._dataset()[t]
+        t = int(t)
+        if not 0 <= t < self.length:
+            raise IndexError(f"{self.path}:{self.key}: step {t} of {self.length}")
+        return self._dataset()[t]
+
+
 def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_critical", upweight: float = 1.0,
-                       scene: bool = True, layout=None) -> TrainData:
+                       scene: bool = True, layout=None, stream_frames: bool = False) -> TrainData:
     """Demos + caches -> per-episode arrays and memory reads. Refuses a cache that was not built from the demos.
 
     ``scene``: build the scene vector (:mod:`dynamem.memvla.scene`) from the demos' ``privileged/*`` keys (the
     union of the keys over all demos); demos without such keys give a model without a scene input. ``layout``: a
     trained network's scene layout (``net.cfg.scene_keys``) instead of the union, to score a checkpoint on demos
-    of a subset of its tasks or on other demos."""
+    of a subset of its tasks or on other demos. ``stream_frames``: each episode's ``frames`` is a
+    :class:`DemoFrames` (read on demand; the images are not even inflated here) instead of an array."""
     import h5py
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.reads import episode_reads, step_labels
@@ -190,7 +232,8 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
         attrs, caches = read_cache(str(cpath))
         mem_cfg = config_from_cache(attrs)
         by_name = {c.name: c for c in caches}
-        with DemoReader(dpath) as reader, h5py.File(dpath, "r") as raw:
+        with DemoReader(dpath, _non_image_keys(dpath) if stream_frames else None) as reader, \
+                h5py.File(dpath, "r") as raw:
             if not len(reader):
                 raise ValueError(f"{dpath} has no complete demos")
             hidden = _hidden_variant_fn(reader.env_name)
@@ -223,7 +266,8 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     if scene else {}
                 episodes.append(Episode(
                     name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
-                    frames=np.asarray(demo.obs["observation/image"]), states=states,
+                    frames=DemoFrames(dpath, f"data/{demo.name}/obs/observation/image", len(demo)) if stream_frames
+                    else np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
                     n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene,
                     variant=json.dumps([demo.instruction, list(demo.stage_names),
@@ -252,6 +296,20 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     prompts = tuple(sorted({e.prompt for e in episodes}))
     index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e.actions))], np.int64)
     return TrainData(episodes, prompts, int(slots), bool(multi), layout, index)
+
+
+def _non_image_keys(path) -> list[str]:
+    """The observation keys of a demo file but its camera images (every demo of a file has the same keys)."""
+    import h5py
+
+    keys: list[str] = []
+    with h5py.File(path, "r") as f:
+        groups = list(f["data"].values())
+        if not groups or "observation/image" not in groups[0]["obs"]:
+            raise ValueError(f"{path}: no observation/image to stream")
+        groups[0]["obs"].visititems(lambda k, v: keys.append(k) if hasattr(v, "shape") and not (
+            v.dtype == np.uint8 and len(v.shape) == 4) else None)
+    return keys
 
 
 def _hidden_variant_fn(env_name: str):
@@ -482,7 +540,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         return done
     owned = data is None      # the run loaded the data itself: nothing else reads its frames once they are prepped
     if data is None:
-        data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene)
+        data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene,
+                                  stream_frames=cfg.stream_frames)
     ep0 = data.episodes[0]
     variants = sorted({e.variant for e in data.episodes})
     variant_id = {v: i for i, v in enumerate(variants)}
@@ -515,6 +574,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         for e in data.episodes:   # each distinct bank entry pooled once (fixed op; see sample_inputs)
             if e.pooled is None or e.pooled.shape[1] != mcfg.entry_features:
                 e.pooled = net.pool_entries(torch.from_numpy(np.asarray(e.reads.pool, np.float32)))
+            if isinstance(e.frames, DemoFrames):     # streamed: each batch's frames are prepped as they are read
+                continue
             e.prepped = torch.cat([net.prep_image(torch.from_numpy(e.frames[i:i + 256]))
                                    for i in range(0, len(e.frames), 256)])
             if owned:         # the loop reads only the prepped frames: holding both doubled the image memory

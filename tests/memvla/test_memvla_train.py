@@ -81,6 +81,34 @@ def test_a_run_that_loads_its_own_data_drops_the_raw_frames_and_trains_the_same(
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_streamed_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
+    """``stream_frames``: the loader holds no frame (each episode reads its steps from the demo file), each
+    batch is prepped as it is read, and the weights and losses are bit for bit those of the run that held every
+    prepped frame, through the pooling of prep_image (64 px demos to 32 px) and history/slot dropout."""
+    from dynamem.memvla import train as tr
+
+    demos, cache, _, _ = dataset
+    streamed = tr.load_training_data([demos], [cache], stream_frames=True)
+    held = tr.load_training_data([demos], [cache])
+    assert all(isinstance(e.frames, tr.DemoFrames) for e in streamed.episodes)
+    for s, h in zip(streamed.episodes, held.episodes):
+        assert len(s.frames) == len(h.frames) and np.array_equal(s.frames[len(h.frames) - 1], h.frames[-1])
+        assert np.array_equal(s.frames[2:5], h.frames[2:5])
+        with pytest.raises(IndexError):
+            s.frames[len(h.frames)]
+    kw = {"demos": (demos,), "caches": (cache,), "steps": 5, "batch_size": 6, "dim": 32, "warmup": 1,
+          "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False}
+    tr.train(tr.TrainConfig(out=str(tmp_path / "held"), **kw), log=lambda *_: None)
+    tr.train(tr.TrainConfig(out=str(tmp_path / "streamed"), stream_frames=True, **kw), log=lambda *_: None)
+    a, b = _tensors(tmp_path / "held" / "model.safetensors"), _tensors(tmp_path / "streamed" / "model.safetensors")
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+    la = [json.loads(x)["loss"] for x in (tmp_path / "held" / "loss.jsonl").read_text().splitlines()]
+    assert la == [json.loads(x)["loss"] for x in (tmp_path / "streamed" / "loss.jsonl").read_text().splitlines()]
+    # a finished run is recognised whichever way its frames are read (stream_frames is not in the resume key)
+    s = tr.train(tr.TrainConfig(out=str(tmp_path / "held"), stream_frames=True, **kw), log=lambda *_: None)
+    assert s["steps_done"] == 5
+
+
 def test_the_loader_keeps_nothing_it_read_once_it_returns(dataset):
     """In a fresh process (the first import of the task suite happens inside the loader), no cache episode it read
     outlives the call: PyOpenGL keeps the traceback of an import error it caught, which kept the loader's frame,
