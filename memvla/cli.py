@@ -127,25 +127,32 @@ def _run_export(args) -> int:
     return 0
 
 
+def train_config(args):
+    """The :class:`~dynamem.memvla.train.TrainConfig` of parsed ``dynamem train`` flags (raises ValueError)."""
+    from .train import TrainConfig
+
+    return TrainConfig(demos=tuple(args.demos), caches=tuple(args.cache), out=args.out, arm=args.arm,
+                      steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=args.warmup,
+                      seed=args.seed, dim=args.dim, chunk_len=args.chunk_len,
+                      history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
+                      upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
+                      aux_past=args.aux_past, progress_bins=args.progress_bins,
+                      prev_action=not args.no_prev_action, prev_action_dropout=args.prev_action_dropout,
+                      scene=not args.no_scene, inject=args.inject,
+                      belief_teacher=args.belief_teacher, head_scene=args.head_scene,
+                      head_prev_action=args.head_prev_action,
+                      gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task,
+                      aux_stage=args.aux_stage, init_from=args.init_from,
+                      freeze_trunk=args.freeze_trunk,
+                      checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
+                      progress=not args.no_progress, stream_frames=args.stream_frames)
+
+
 def _run(args) -> int:
-    from .train import TrainConfig, train
+    from .train import train
 
     try:
-        cfg = TrainConfig(demos=tuple(args.demos), caches=tuple(args.cache), out=args.out, arm=args.arm,
-                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=args.warmup,
-                          seed=args.seed, dim=args.dim, chunk_len=args.chunk_len,
-                          history_dropout=args.history_dropout, slot_dropout=args.slot_dropout,
-                          upweight=args.upweight, upweight_key=args.upweight_key, aux_progress=args.aux_progress,
-                          aux_past=args.aux_past, progress_bins=args.progress_bins,
-                          prev_action=not args.no_prev_action, prev_action_dropout=args.prev_action_dropout,
-                          scene=not args.no_scene, inject=args.inject,
-                          belief_teacher=args.belief_teacher, head_scene=args.head_scene,
-                          head_prev_action=args.head_prev_action,
-                          gate_scale=args.gate_scale, mem_pool=args.mem_pool, aux_task=args.aux_task,
-                          aux_stage=args.aux_stage, init_from=args.init_from,
-                          freeze_trunk=args.freeze_trunk,
-                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
-                          progress=not args.no_progress, stream_frames=args.stream_frames)
+        cfg = train_config(args)
         train(cfg)
     except (ValueError, FileNotFoundError, OSError) as exc:
         print(f"dynamem train: {exc}", file=sys.stderr)

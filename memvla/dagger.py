@@ -64,7 +64,8 @@ def dagger_episode(env, expert, policy, seed: int, beta: float, rng: np.random.G
 
 
 def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: int = 2000, beta: float = 0.5,
-               image_size: int = 128, replan: int = 5, seed: int = 0, log=print, max_steps: int = 0) -> dict:
+               image_size: int = 128, replan: int = 5, seed: int = 0, log=print, max_steps: int = 0,
+               task_kwargs: dict | None = None) -> dict:
     import h5py
     import torch
     from dynamem.memory.config import MemoryConfig
@@ -74,7 +75,8 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
     from dynamem.sim_eval.tasks import get_task_class, make_task
 
     torch.set_num_threads(1)
-    env = make_task(task, image_size=image_size, cameras=("agentview",), privileged=True)
+    task_kwargs = dict(task_kwargs or {})      # the task's options (e.g. BinFill's spares), as `dynamem collect`'s
+    env = make_task(task, image_size=image_size, cameras=("agentview",), privileged=True, **task_kwargs)
     policy = DynaMem(MemVLAPolicy(checkpoint), MemoryConfig())
     expert = get_task_class(task).make_expert()
     rng = np.random.default_rng(seed)
@@ -86,7 +88,8 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps({"env_name": task, "type": "dynamem-sim",
-                                             "env_kwargs": {"image_size": image_size, "cameras": ["agentview"]}})
+                                             "env_kwargs": {"image_size": image_size, "cameras": ["agentview"],
+                                                            **task_kwargs}})
         data.attrs["task"] = task
         data.attrs["dagger"] = json.dumps({"checkpoint": str(checkpoint), "beta": beta, "replan": replan})
         for i in range(episodes):
@@ -116,12 +119,16 @@ def main(argv=None) -> int:
     p.add_argument("--replan", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="seed of the per-step expert/policy coin")
     p.add_argument("--max-steps", type=int, default=0, help="stop every episode after N steps (0: the task's horizon)")
+    p.add_argument("--task-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="a task option (JSON value), as `dynamem collect --task-arg` (e.g. spares=2 for BinFill)")
     p.add_argument("-o", "--out", required=True)
     a = p.parse_args(argv)
+    from dynamem.sim_eval.cli import _parse_task_kwargs
+
     try:
         print(json.dumps(run_dagger(a.checkpoint, a.task, a.episodes, a.out, a.seed_start, a.beta, a.image_size,
                                     a.replan, a.seed, log=lambda msg: print(msg, flush=True),
-                                    max_steps=a.max_steps)))
+                                    max_steps=a.max_steps, task_kwargs=dict(_parse_task_kwargs(a.task_arg)))))
     except (ValueError, FileNotFoundError) as exc:
         print(f"dagger: {exc}", file=sys.stderr)
         return 2

@@ -41,7 +41,7 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 __all__ = ["Study", "StudyConfig", "load_study_config", "render_study", "study_table"]
@@ -106,12 +106,21 @@ class StudyConfig:
     # first bank, serves every bank's control column (memory is zeroed throughout its training, so its gate never
     # opens and no bank reaches its actions); the final arms of all banks train side by side, ``jobs`` at once
     share_across_banks: bool = False
+    # per-task options of the tasks (``[study.task_options.BinFill] spares = 2``: the layout before 2026-12-23),
+    # given to the collection, the DAgger rollouts and the evaluation alike; a table of the TOML file only
+    task_options: dict = field(default_factory=dict)
     stages: tuple[str, ...] = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in ALL_TASKS]
         if bad:
             raise ValueError(f"unknown task(s) {bad}; tasks: {list(ALL_TASKS)}")
+        if not isinstance(self.task_options, dict) or not all(isinstance(v, dict)
+                                                             for v in self.task_options.values()):
+            raise ValueError("task_options is a table of tables: [study.task_options.TASK] key = value")
+        bad = [t for t in self.task_options if t not in self.tasks]
+        if bad:
+            raise ValueError(f"task_options for {bad}, which the study does not run (tasks: {list(self.tasks)})")
         bad = [b for b in self.banks if b not in BANKS]
         if bad:
             raise ValueError(f"unknown bank(s) {bad}; banks: {list(BANKS)}")
@@ -269,7 +278,12 @@ class Study:
         for task in c.tasks:
             self._run("collect", task, "--episodes", str(c.demos_per_task), "--workers", str(c.collect_workers),
                       "--seed-start", str(c.demo_seed_start), "--image-size", str(c.image_size),
-                      "-o", str(self.demo(task)), "--no-progress")
+                      *self.task_args(task), "-o", str(self.demo(task)), "--no-progress")
+
+    def task_args(self, task: str) -> list[str]:
+        """``--task-arg key=JSON`` for each of ``task``'s options (``dynamem collect`` and the DAgger rollouts)."""
+        return [x for k, v in sorted(self.cfg.task_options.get(task, {}).items())
+                for x in ("--task-arg", f"{k}={json.dumps(v)}")]
 
     def relabel(self) -> None:
         from .relabel import is_relabelled, relabel_file
@@ -397,7 +411,7 @@ class Study:
             args = ["--checkpoint", str(ckpt), "--task", task, "--episodes", str(c.dagger_episodes),
                     "--seed-start", str(c.dagger_seed(rnd)), "--beta", str(c.dagger_beta),
                     "--image-size", str(c.image_size), "--replan", str(c.replan), "--max-steps", str(c.horizon),
-                    "-o", str(path)]
+                    *self.task_args(task), "-o", str(path)]
             jobs.append(("python -m dynamem.memvla.dagger " + " ".join(shlex.quote(a) for a in args),
                          [sys.executable, "-m", "dynamem.memvla.dagger", *args],
                          path.with_name(f"{task}.log")))
@@ -443,6 +457,8 @@ class Study:
         ]
         if c.horizon:
             lines.append(f"horizon = {int(c.horizon)}")
+        for task, opts in sorted(c.task_options.items()):
+            lines += ["", f"[eval.task_options.{task}]", *(f"{k} = {json.dumps(v)}" for k, v in sorted(opts.items()))]
         for name, arm in (("memvla", "memory"), ("memvla-control", "control")):
             if arm not in self.arms(bank):
                 continue
@@ -589,6 +605,8 @@ def register(sub) -> None:
     p.add_argument("--config", type=Path, help="TOML file with a [study] table (configs/study.toml)")
     for f in fields(StudyConfig):
         flag = "--" + f.name.replace("_", "-")
+        if f.name == "task_options":     # a table of tables: the TOML file only
+            continue
         if f.name in ("tasks", "banks", "stages"):
             p.add_argument(flag, nargs="+", default=None)
         elif f.type in ("int", int):

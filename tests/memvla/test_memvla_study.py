@@ -45,8 +45,11 @@ def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
     assert cfg.steps == 9 and cfg.tasks == ("PickPlace", "BinFill")      # a flag wins over the file
 
 
-@pytest.mark.parametrize("name", ["study.toml", "study_banks.toml", "study_banks_pressbutton.toml",
-                                  "study_banks_binfill.toml"])
+_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+@pytest.mark.parametrize("name", sorted(str(p.relative_to(_CONFIGS)) for p in
+                                        [*_CONFIGS.glob("study*.toml"), *_CONFIGS.glob("recipes/*.toml")]))
 def test_the_shipped_study_configs_load(name):
     """The model card's study commands (``dynamem study --config configs/NAME``) start: every key is known and
     every check of StudyConfig passes."""
@@ -56,6 +59,44 @@ def test_the_shipped_study_configs_load(name):
     assert cfg.tasks and cfg.banks
     if name.startswith("study_banks"):
         assert cfg.share_across_banks and len(cfg.banks) > 1
+
+
+@pytest.mark.parametrize("recipe,files", [("pickplace_putback", "pickplace_putback"),
+                                           ("pressbutton_binfill", "pressbutton_binfill"),
+                                           ("binfill_reopendrawer", "binfill_reopendrawer")])
+def test_the_recipes_train_the_shipped_files(recipe, files, tmp_path):
+    """``configs/recipes/RECIPE.toml``'s final arms are trained by exactly the ``dynamem train`` config stored in
+    the shipped files (every training key but the paths and display; a key added since is at its default), on
+    its tasks' demos (+ DAgger episodes where the recipe has a round), in the same order."""
+    from dataclasses import fields
+
+    from dynamem.memvla.cli import train_config
+    from dynamem.memvla.study import Study, load_study_config
+    from dynamem.memvla.train import TrainConfig
+    from safetensors import safe_open
+
+    from dynamem.cli import build_parser
+
+    root = Path(__file__).resolve().parents[2]
+    cfg = load_study_config(root / "configs" / "recipes" / f"{recipe}.toml")
+    st = Study(cfg, log=lambda *_: None)
+    rounds = cfg.dagger_rounds if cfg.dagger_episodes else 0
+    for arm in ("memory", "control"):
+        ours = train_config(build_parser().parse_args(st._train_args("dynamem", arm, tmp_path / arm, rounds)))
+        with safe_open(str(root / "checkpoints" / "memvla" / f"{files}.{arm}.safetensors"), "pt") as f:
+            stored = json.loads(f.metadata()["train_config"])
+        mine = ours.to_dict()
+        skip = {"demos", "caches", "out", "progress", "log_every", "checkpoint_every", "threads"}
+        assert {k: v for k, v in stored.items() if k not in skip} == \
+            {k: mine[k] for k in stored if k not in skip}
+        later = {f.name: f.default for f in fields(TrainConfig) if f.name not in stored}
+        assert later and all(mine[k] == d for k, d in later.items())     # added since: at their defaults
+        assert _stems(ours.demos) == _stems(stored["demos"])
+
+
+def _stems(paths) -> list[tuple[bool, str]]:
+    """(a DAgger file?, task) per demo file: ``runs/x/demos/T.h5`` or ``.../dagger/BANK/T.h5``."""
+    return [(Path(p).parent.parent.name == "dagger", Path(p).stem) for p in paths]
 
 
 def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
@@ -72,6 +113,50 @@ def test_study_writes_an_eval_config_that_dynamem_eval_accepts(tmp_path):
     assert names["memvla"].args["checkpoint"].endswith("train/dynamem/memory/model.safetensors")
     assert names["memvla-control"].args["checkpoint"].endswith("train/dynamem/control/model.safetensors")
     assert "--memory" in names["memvla"].flags and "dynamem" in names["memvla"].flags
+
+
+def test_task_options_reach_collection_dagger_and_evaluation(tmp_path, monkeypatch):
+    """``[study.task_options.BinFill] spares = 2`` (the layout before 2026-12-23) reaches `dynamem collect`, the
+    DAgger rollouts and the eval config, each as its own parser reads it; options for a task the study does not
+    run, or that are not a table, are refused. The commands are recorded, not run."""
+    from dynamem.memvla import dagger as dagger_mod
+    from dynamem.memvla.study import Study, load_study_config
+    from dynamem.sim_eval.eval_cli import eval_config
+
+    from dynamem.cli import build_parser
+    from dynamem.config import ConfigError
+
+    f = tmp_path / "s.toml"
+    f.write_text(f'[study]\nout = "{tmp_path / "s"}"\ntasks = ["BinFill", "ReopenDrawer"]\ndagger_episodes = 2\n'
+                 '[study.task_options.BinFill]\nspares = 2\n')
+    cfg = load_study_config(f)
+    assert cfg.task_options == {"BinFill": {"spares": 2}}
+    st = Study(cfg, log=lambda *_: None)
+    ran: list[tuple] = []
+    monkeypatch.setattr(st, "_run", lambda *a: ran.append(a))
+    st.collect()
+    (bf,) = [a for a in ran if a[1] == "BinFill"]
+    ns = build_parser().parse_args(list(bf))
+    assert ns.task_arg == ["spares=2"]
+    (rd,) = [a for a in ran if a[1] == "ReopenDrawer"]
+    assert build_parser().parse_args(list(rd)).task_arg == []
+    jobs: list = []
+    monkeypatch.setattr(st, "_parallel", lambda js: jobs.extend(js))
+    monkeypatch.setattr(st, "_dagger_caches", lambda *a: None)
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda p: True)
+    st._dagger_round("dynamem", 1, tmp_path / "r0.safetensors")
+    seen = {}
+    monkeypatch.setattr(dagger_mod, "run_dagger", lambda *a, **k: seen.update(k) or {})
+    (job,) = [j for j in jobs if "BinFill" in j[0]]
+    assert dagger_mod.main(job[1][3:]) == 0 and seen["task_kwargs"] == {"spares": 2}
+    ev = eval_config(argparse.Namespace(config=st.eval_config("dynamem")))
+    assert ev.task_options == {"BinFill": {"spares": 2}}
+    for text, msg in (('[study.task_options.PickPlace]\nx = 1\n', "does not run"),
+                      ('[study]\ntask_options = {BinFill = 2}\n', "table of tables")):
+        f.write_text('[study]\ntasks = ["BinFill"]\n' + text if text.startswith("[study.") else
+                     text.replace("[study]\n", '[study]\ntasks = ["BinFill"]\n'))
+        with pytest.raises(ConfigError, match=msg):
+            load_study_config(f)
 
 
 def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
