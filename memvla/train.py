@@ -196,7 +196,9 @@ class DemoFrames:
         k = (os.getpid(), self.path)
         f = DemoFrames._open.get(k)
         if f is None or not f.id.valid:     # closing any handle of a file closes them all (h5py's strong close)
-            f = DemoFrames._open[k] = h5py.File(self.path, "r")
+            # no chunk cache: steps are read at random, so it never hits, and the default one per open dataset
+            # (8 MiB per open dataset here) grew each process of the five-task run by gigabytes over its 900 episodes
+            f = DemoFrames._open[k] = h5py.File(self.path, "r", rdcc_nbytes=0)
         self._ds, self._pid = f[self.key], os.getpid()
         return self._ds
 

@@ -96,6 +96,8 @@ def test_streamed_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
         assert np.array_equal(s.frames[2:5], h.frames[2:5])
         with pytest.raises(IndexError):
             s.frames[len(h.frames)]
+        # no chunk cache: the default one per open dataset grew a five-task run by gigabytes
+        assert s.frames._dataset().file.id.get_access_plist().get_cache()[2] == 0     # rdcc_nbytes
     kw = {"demos": (demos,), "caches": (cache,), "steps": 5, "batch_size": 6, "dim": 32, "warmup": 1,
           "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False}
     tr.train(tr.TrainConfig(out=str(tmp_path / "held"), **kw), log=lambda *_: None)
