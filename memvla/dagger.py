@@ -123,12 +123,12 @@ def main(argv=None) -> int:
                    help="a task option (JSON value), as `dynamem collect --task-arg` (e.g. spares=2 for BinFill)")
     p.add_argument("-o", "--out", required=True)
     a = p.parse_args(argv)
-    from dynamem.sim_eval.cli import _parse_task_kwargs
+    from dynamem.sim_eval.cli import parse_task_kwargs
 
     try:
         print(json.dumps(run_dagger(a.checkpoint, a.task, a.episodes, a.out, a.seed_start, a.beta, a.image_size,
                                     a.replan, a.seed, log=lambda msg: print(msg, flush=True),
-                                    max_steps=a.max_steps, task_kwargs=dict(_parse_task_kwargs(a.task_arg)))))
+                                    max_steps=a.max_steps, task_kwargs=dict(parse_task_kwargs(a.task_arg)))))
     except (ValueError, FileNotFoundError) as exc:
         print(f"dagger: {exc}", file=sys.stderr)
         return 2

@@ -17,7 +17,8 @@ from ._robosuite import import_robosuite
 CAMERA_CHOICES = ("agentview", "robot0_eye_in_hand")
 
 
-def _parse_task_kwargs(items: list[str]) -> tuple[tuple[str, Any], ...]:
+def parse_task_kwargs(items: list[str]) -> tuple[tuple[str, Any], ...]:
+    """``--task-arg KEY=VALUE`` items -> ((key, value), ...): the value parsed as JSON, else kept as a string."""
     out = []
     for it in items or []:
         if "=" not in it:
@@ -37,7 +38,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     cfg = CollectConfig(
         task=args.task, episodes=args.episodes, out=args.out, workers=args.workers, seed_start=args.seed_start,
-        image_size=args.image_size, cameras=tuple(args.cameras), task_kwargs=_parse_task_kwargs(args.task_arg),
+        image_size=args.image_size, cameras=tuple(args.cameras), task_kwargs=parse_task_kwargs(args.task_arg),
         progress=not args.no_progress,
     )
     try:
@@ -55,7 +56,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     try:
         paths = show_task(args.task, args.out, seed=args.seed, image_size=args.image_size,
-                          task_kwargs=dict(_parse_task_kwargs(args.task_arg)))
+                          task_kwargs=dict(parse_task_kwargs(args.task_arg)))
     except ValueError as exc:
         print(f"dynamem sim show: {exc}", file=sys.stderr)
         return 2
