@@ -19,7 +19,7 @@ H previous actions from the memory readout).
 
 Outputs in ``out``: ``model.safetensors`` (the checkpoint the server loads), ``train_state.safetensors``
 (optimizer, sampler RNG, step: resumable, written every ``checkpoint_every`` steps and at the end, atomically),
-``loss.jsonl`` (one JSON object per logged step), ``loss.png`` (loss curves), ``run.json`` (the config).
+``loss.jsonl`` (one JSON object per logged step, with the resident size ``rss_mib``), ``loss.png`` (loss curves), ``run.json`` (the config).
 Resuming with the same config continues bit for bit where the last checkpoint left off.
 """
 
@@ -675,6 +675,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                 "gate": torch.tanh(mcfg.gate_scale * net.memory_gate().detach()).abs().mean().item(),
                 "wall_s": time.perf_counter() - t0}
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
+            last["rss_mib"] = _rss_mib()
             rows.append(last)
             bar.set_postfix(loss=f"{last['loss']:.4f}")
         if (step + 1) % cfg.checkpoint_every == 0 or step == cfg.steps - 1:
@@ -693,6 +694,16 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                "final": last, "wall_s": round(time.perf_counter() - t0, 3)}
     log(json.dumps(summary))
     return summary
+
+
+def _rss_mib() -> float | None:
+    """This process's resident size now (MiB), for the loss log: the steady state of a long run, which a loader's
+    peak does not show (the h5py chunk-cache growth of 2026-12-24 only showed after minutes of training)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return round(int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 # the motor path: what ``freeze_trunk`` keeps at the ``init_from`` checkpoint's values

@@ -32,6 +32,7 @@ def test_train_verb_writes_checkpoint_log_and_curve(dataset, tmp_path):
     rows = [json.loads(x) for x in (out / "loss.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 1, 2, 3]
     assert all(np.isfinite(r["loss"]) and r["progress"] is not None and r["past"] is not None for r in rows)
+    assert all(r["rss_mib"] > 100 for r in rows)     # the process's resident size (torch alone is above 100 MiB)
     assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     net = load_checkpoint(out / "model.safetensors")
     assert net.cfg.prompts == tuple(s["prompts"]) and net.cfg.max_slots == 8 and net.cfg.dim == 32
