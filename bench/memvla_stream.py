@@ -6,6 +6,9 @@ frame in memory (the default), measured in the same run. Prints one JSON object.
 Each mode trains the same short run (``--steps``, batch 64, one thread, the study's network) in a fresh process:
 
 - ``peak_rss_mib``: the process's peak resident size (``ru_maxrss``), loading included: what the frames cost;
+- ``final_rss_mib``: the resident size at the last step (the loss log's ``rss_mib``), and ``rss_growth_mib`` its
+  growth over the second half of the steps: a steady state should not grow (the default h5py chunk cache grew a
+  streamed run by about 6 MB/s; give enough ``--steps`` to see minutes of training);
 - ``s_per_step``: mean wall time of a training step after the first (from the run's per-step loss log);
 - ``ratio_*``: streamed / held; ``same_weights``: the two runs' checkpoints are equal tensor for tensor (the
   batches are the same bytes whichever way the frames are read).
@@ -34,7 +37,9 @@ s = train(TrainConfig(demos=tuple(a["demos"]), caches=tuple(a["caches"]), out=a[
                       stream_frames=a["stream"]), log=lambda *_: None)
 rows = [json.loads(x) for x in open(a["out"] + "/loss.jsonl")]
 steps = (rows[-1]["wall_s"] - rows[0]["wall_s"]) / max(1, len(rows) - 1)
+half = rows[len(rows) // 2]
 print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "final_rss_mib": rows[-1]["rss_mib"], "rss_growth_mib": round(rows[-1]["rss_mib"] - half["rss_mib"], 1),
                   "s_per_step": steps, "samples": s["samples"]}))
 """
 
