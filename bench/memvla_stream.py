@@ -39,7 +39,8 @@ rows = [json.loads(x) for x in open(a["out"] + "/loss.jsonl")]
 steps = (rows[-1]["wall_s"] - rows[0]["wall_s"]) / max(1, len(rows) - 1)
 half = rows[len(rows) // 2]
 print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "final_rss_mib": rows[-1]["rss_mib"], "rss_growth_mib": round(rows[-1]["rss_mib"] - half["rss_mib"], 1),
+                  "final_rss_mib": rows[-1]["rss_mib"],
+                  "rss_growth_mib": round(rows[-1]["rss_mib"] - half["rss_mib"], 1),
                   "s_per_step": steps, "samples": s["samples"]}))
 """
 
