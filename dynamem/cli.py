@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# verbs whose work is appended as it finishes, so that the same command picks up where an interrupted one stopped
+RESUMABLE_VERBS = frozenset({"collect", "eval", "study", "train"})
+
+
 def main(argv: list[str] | None = None) -> int:
     arm_parent_death()  # a child of `dynamem eval --shards N` (or a Ray actor) goes when its parent does
     parser = build_parser()
@@ -53,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:  # a config file or flag value to fix: one line, no traceback
         print(f"dynamem {args.verb}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the verb's own cleanup (servers, shards, part files) has run; no traceback
+        hint = "; re-running the same command resumes it" if args.verb in RESUMABLE_VERBS else ""
+        print(f"dynamem {args.verb}: interrupted{hint}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 - 2 shards with an embedded scripted server + DynaMem, arms memory and zeroed, then the report (slow: about a
   minute on two loaded cores);
-- kill -9 of a shard process mid-run, then ``--resume``: no episode lost, none redone, old lines untouched.
+- kill -9 of a shard process mid-run, then ``--resume``: no episode lost, none redone, old lines untouched;
+- Ctrl-C (SIGINT to the process group): exit 130 with one line and no traceback, nothing left running.
 """
 
 from __future__ import annotations
@@ -138,6 +139,37 @@ def test_kill9_of_the_parent_stops_workers_and_servers_then_resume_completes(tmp
         assert (run / "results" / name).read_bytes().startswith(data)
     keys = [(r["task"], r["seed"]) for r in _records(run)]
     assert sorted(keys) == [("PressButtonN", s) for s in range(100, 106)] and n_before < 6
+
+
+def test_ctrl_c_stops_everything_with_one_line_then_resume_completes(tmp_path):
+    """Ctrl-C in the terminal (SIGINT to the whole process group: the eval, its workers and its embedded server):
+    exit status 130, one line that says how to go on and no traceback, nothing left running, and the same command
+    with --resume finishes the plan with every episode exactly once."""
+    run = tmp_path / "run"
+    ns = f"i{os.getpid()}"
+    args = [sys.executable, "-m", "dynamem.cli", "eval", "--serve", "scripted", "--policy", "scripted",
+            "--tasks", "PressButtonN", "--seeds", "100-104", "--horizon", "30", *SMALL, "--video", "none",
+            "--shards", "2", "--namespace", ns, "--progress", "none", "-o", str(run)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            start_new_session=True)
+    deadline = time.monotonic() + 150
+    while len(_records(run)) < 1 if (run / "results").is_dir() else True:
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1] == "dynamem eval: interrupted; re-running the same command resumes it"
+    deadline = time.monotonic() + 30
+    while survivors := procs_mentioning(str(run)) + procs_mentioning(f"--namespace {ns}"):
+        assert time.monotonic() < deadline, "outlived Ctrl-C:\n" + describe_procs(survivors)
+        time.sleep(0.2)
+    n_before = len(_records(run))
+    res = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=ENV, timeout=180, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    keys = [(r["task"], r["seed"]) for r in _records(run)]
+    assert sorted(keys) == [("PressButtonN", s) for s in range(100, 105)] and 1 <= n_before < 5
 
 
 def test_resume_widens_a_finished_run_to_more_seeds(tmp_path):
