@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -179,6 +180,20 @@ def eval_seed_list(spec: str) -> list[int]:
     return out
 
 
+def _exit_text(rc: int) -> tuple[str, str]:
+    """(how a stage's child ended, what to do) for the study's error: a child stopped by a signal or interrupted
+    has nothing of its own to fix."""
+    if rc < 0:
+        try:
+            name = signal.Signals(-rc).name
+        except ValueError:
+            name = f"signal {-rc}"
+        return f"was stopped by {name}", "re-run the study (it resumes)"
+    if rc == 130:
+        return "was interrupted (Ctrl-C)", "re-run the study (it resumes)"
+    return f"exited with {rc}", "fix it and re-run the study (it resumes)"
+
+
 class Study:
     def __init__(self, cfg: StudyConfig, log=print):
         self.cfg = cfg
@@ -197,7 +212,8 @@ class Study:
             _stop(proc)
             raise
         if rc != 0:
-            raise RuntimeError(f"`dynamem {args[0]}` exited with {rc}; fix it and re-run the study (it resumes)")
+            how, todo = _exit_text(rc)
+            raise RuntimeError(f"`dynamem {args[0]}` {how}; {todo}")
 
     def _parallel(self, jobs: list[tuple[str, list[str], Path]]) -> None:
         """Run ``(shown, argv, log)`` commands side by side, at most ``cfg.jobs`` at once (each one is a
@@ -229,9 +245,9 @@ class Study:
         if failed:
             shown, log, rc = failed[0]
             tail = log.read_text(errors="replace").strip().splitlines()[-5:]
-            raise RuntimeError(f"`{shown.split(' --')[0]}` exited with {rc} (its output: {log}"
-                               + (": " + " | ".join(tail) if tail else "") + "); fix it and re-run the study "
-                               "(it resumes)")
+            how, todo = _exit_text(rc)
+            raise RuntimeError(f"`{shown.split(' --')[0]}` {how} (its output: {log}"
+                               + (": " + " | ".join(tail) if tail else "") + f"); {todo}")
 
     def _stage(self, name: str, fn) -> None:
         if name not in self.cfg.stages:

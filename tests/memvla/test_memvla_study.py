@@ -252,6 +252,11 @@ def test_study_runs_its_jobs_side_by_side_and_names_the_log_of_a_failure(tmp_pat
     with pytest.raises(RuntimeError, match=r"exited with 3 .*bad\.log: no checkpoint at X"):
         one._parallel([("bad", bad, tmp_path / "bad.log"), ("late", [sys.executable, "-c", "pass"], late)])
     assert not late.exists() and time.time() - t0 < 30                 # the queued job never started
+    # a child stopped by a signal or by Ctrl-C has nothing of its own to fix, and the error says so
+    for code, how in (("import sys; sys.exit(130)", r"was interrupted \(Ctrl-C\)"),      # a dynamem verb after Ctrl-C
+                      ("import os, signal; os.kill(os.getpid(), signal.SIGKILL)", "was stopped by SIGKILL")):
+        with pytest.raises(RuntimeError, match=how + r" \(its output: .*\); re-run the study \(it resumes\)$"):
+            one._parallel([("sig", [sys.executable, "-c", code], tmp_path / "sig.log")])
 
 
 @pytest.mark.slow
