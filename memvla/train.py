@@ -19,7 +19,8 @@ H previous actions from the memory readout).
 
 Outputs in ``out``: ``model.safetensors`` (the checkpoint the server loads), ``train_state.safetensors``
 (optimizer, sampler RNG, step: resumable, written every ``checkpoint_every`` steps and at the end, atomically),
-``loss.jsonl`` (one JSON object per logged step, with the resident size ``rss_mib``), ``loss.png`` (loss curves), ``run.json`` (the config).
+``loss.jsonl`` (one JSON object per logged step, with the process's resident size ``rss_mib``), ``loss.png``
+(loss curves), ``run.json`` (the config).
 Resuming with the same config continues bit for bit where the last checkpoint left off.
 """
 
