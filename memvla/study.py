@@ -31,6 +31,11 @@ no bank reaches it) and serves every bank's control row, and every bank's final 
 Layout of ``out``: ``demos/TASK.h5``, ``dagger/BANK/[roundR/]TASK.{h5,log}`` (round 1 at the top),
 ``cache/BANK/[daggerR-]TASK.h5`` (round 1: ``dagger-``), ``train/BANK/{round0..,memory,control}/`` (with ``memory.log``/``control.log``: the output of a side-by-side run),
 ``eval/BANK/`` (results, logs, ``report/``), ``study.md``, ``study.json``, ``study.log`` (stage timings).
+
+``continue_from = PREV`` (``configs/study_five_r2.toml``) goes on from a finished study with further DAgger rounds:
+PREV's demos, caches and DAgger rounds 1..P are read in place (collect, relabel, cache and train have nothing to
+do), PREV's final memory arm rolls out round P+1, and every arm trained here starts from PREV's arm of the same
+name (``dynamem train --init-from``) for ``steps`` more steps. ``dagger_rounds`` counts PREV's rounds too.
 """
 
 from __future__ import annotations
@@ -107,6 +112,9 @@ class StudyConfig:
     # first bank, serves every bank's control column (memory is zeroed throughout its training, so its gate never
     # opens and no bank reaches its actions); the final arms of all banks train side by side, ``jobs`` at once
     share_across_banks: bool = False
+    # a finished study's out folder that this one goes on from with more DAgger rounds (module docstring): the
+    # settings that shape its data and network must be its own (CONTINUE_SAME; refused otherwise)
+    continue_from: str = ""
     # per-task options of the tasks (``[study.task_options.BinFill] spares = 2``: the layout before 2026-12-23),
     # given to the collection, the DAgger rollouts and the evaluation alike; a table of the TOML file only
     task_options: dict = field(default_factory=dict)
@@ -155,6 +163,10 @@ class StudyConfig:
             raise ValueError("dagger_round0 gives the policy of one bank's first DAgger round: it needs "
                              "dagger_episodes > 0 and a single bank (or share_across_banks = true, where the "
                              "first bank's rollouts serve every bank)")
+        if self.continue_from and (self.dagger_round0 or not self.dagger_episodes):
+            raise ValueError("continue_from goes on from a finished study with more DAgger rounds: it needs "
+                             "dagger_episodes > 0, and no dagger_round0 (its first new round rolls out that "
+                             "study's memory arm)")
         if not 0.0 <= self.prev_action_dropout <= 1.0:
             raise ValueError(f"prev_action_dropout must be in [0, 1], got {self.prev_action_dropout}")
         dagger_range = set(range(self.dagger_seed_start,
@@ -166,6 +178,36 @@ class StudyConfig:
     def dagger_seed(self, rnd: int) -> int:
         """The first seed of DAgger round ``rnd`` (1-based): the rounds take consecutive blocks of seeds."""
         return self.dagger_seed_start + (rnd - 1) * self.dagger_episodes
+
+
+# what a study that goes on from another (continue_from) must share with it: its data and the network it trained
+CONTINUE_SAME = ("tasks", "banks", "demos_per_task", "demo_seed_start", "image_size", "replan", "horizon",
+                 "task_options", "share_across_banks", "dagger_episodes", "dagger_seed_start", "dim", "inject",
+                 "head_scene", "head_prev_action", "prev_action", "mem_pool")
+
+
+def previous_study(cfg: StudyConfig) -> tuple[Path, StudyConfig, int]:
+    """(its out folder, its config, its DAgger rounds P) of the study ``cfg.continue_from`` names; refuses one that
+    is not a finished study, differs in a :data:`CONTINUE_SAME` setting, or has as many rounds as ``cfg`` asks."""
+    prev = Path(cfg.continue_from)
+    saved = prev / "study_config.json"
+    if not saved.is_file():
+        raise FileNotFoundError(f"continue_from = {str(prev)!r}: no study_config.json there (the out folder of a "
+                                "finished `dynamem study`)")
+    raw = json.loads(saved.read_text())
+    known = {f.name for f in fields(StudyConfig)}
+    kept = {k: (tuple(v) if isinstance(v, list) else v) for k, v in raw.items() if k in known}
+    pc = StudyConfig(**kept)
+    differ = [k for k in CONTINUE_SAME if getattr(pc, k) != getattr(cfg, k)]
+    if differ:
+        raise ValueError(f"continue_from = {str(prev)!r}: this study's " + ", ".join(
+            f"{k} = {getattr(cfg, k)!r}" for k in differ) + " differ from that study's (" + ", ".join(
+            f"{getattr(pc, k)!r}" for k in differ) + "): a continued study trains on its data and network")
+    rounds = pc.dagger_rounds
+    if cfg.dagger_rounds <= rounds:
+        raise ValueError(f"continue_from = {str(prev)!r} ran {rounds} DAgger round(s); dagger_rounds counts "
+                         f"them too: set it above {rounds}")
+    return prev, pc, rounds
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -200,6 +242,11 @@ class Study:
         self.out = Path(cfg.out)
         self.log = log
         self.timings: dict[str, float] = {}
+        # continue_from: (its out folder, its DAgger rounds); rounds 1..P and its data are read from there
+        self.prev: Path | None = None
+        self.prev_rounds = 0
+        if cfg.continue_from:
+            self.prev, _, self.prev_rounds = previous_study(cfg)
 
     # ------------------------------------------------------------------ helpers
     def _run(self, *args: str) -> None:
@@ -259,11 +306,15 @@ class Study:
             f.write(json.dumps({"stage": name, "wall_s": round(time.perf_counter() - t0, 1),
                                 "at": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
 
+    def _data_root(self, rnd: int = 0) -> Path:
+        """Where the demos (``rnd`` 0) and DAgger round ``rnd`` live: ``continue_from``'s folder for its own."""
+        return self.prev if self.prev is not None and rnd <= self.prev_rounds else self.out
+
     def demo(self, task: str) -> Path:
-        return self.out / "demos" / f"{task}.h5"
+        return self._data_root() / "demos" / f"{task}.h5"
 
     def cache(self, bank: str, task: str) -> Path:
-        return self.out / "cache" / bank / f"{task}.h5"
+        return self._data_root() / "cache" / bank / f"{task}.h5"
 
     def run_dir(self, bank: str, arm: str) -> Path:
         return self.out / "train" / bank / arm
@@ -272,10 +323,17 @@ class Study:
         """A bank's DAgger episodes of round ``rnd``: rolled out by that bank's own previous-round memory arm (with
         ``share_across_banks``: the first bank's, for every bank)."""
         src = self.cfg.banks[0] if self.cfg.share_across_banks else bank
-        return self.out / "dagger" / src / ("" if rnd == 1 else f"round{rnd}") / f"{task}.h5"
+        return self._data_root(rnd) / "dagger" / src / ("" if rnd == 1 else f"round{rnd}") / f"{task}.h5"
 
     def dagger_cache(self, bank: str, task: str, rnd: int = 1) -> Path:
-        return self.out / "cache" / bank / f"dagger{'' if rnd == 1 else rnd}-{task}.h5"
+        return self._data_root(rnd) / "cache" / bank / f"dagger{'' if rnd == 1 else rnd}-{task}.h5"
+
+    def init_weights(self, bank: str, arm: str) -> Path | None:
+        """The checkpoint an arm trained here starts from: ``continue_from``'s arm of the same name (a round's
+        policy: its memory arm); None for a study that starts from scratch."""
+        if self.prev is None:
+            return None
+        return self.prev / "train" / bank / arm / "model.safetensors"
 
     def arms(self, bank: str) -> tuple[str, ...]:
         """The arms trained (and served from their own checkpoint) for ``bank``: memory and control, or with
@@ -289,8 +347,15 @@ class Study:
         return self.out / "train" / bank / f"round{rnd}"
 
     # ------------------------------------------------------------------ stages
+    def _continued(self, what: str) -> bool:
+        if self.prev is not None:
+            self.log(f"{what}: {self.prev}'s (continue_from)")
+        return self.prev is not None
+
     def collect(self) -> None:
         c = self.cfg
+        if self._continued("demos"):
+            return
         for task in c.tasks:
             self._run("collect", task, "--episodes", str(c.demos_per_task), "--workers", str(c.collect_workers),
                       "--seed-start", str(c.demo_seed_start), "--image-size", str(c.image_size),
@@ -304,11 +369,15 @@ class Study:
     def relabel(self) -> None:
         from .relabel import is_relabelled, relabel_file
 
+        if self._continued("relabelled demos"):
+            return
         for task in self.cfg.tasks:     # a re-run leaves labelled files (and so the caches built after) alone
             if not is_relabelled(self.demo(task)):
                 self.log(f"relabel {self.demo(task)}: {json.dumps(relabel_file(self.demo(task)))}")
 
     def caches(self) -> None:
+        if self._continued("caches"):
+            return
         for bank in self.cfg.banks:
             for task in self.cfg.tasks:
                 path = self.cache(bank, task)
@@ -334,7 +403,10 @@ class Study:
             for r in range(1, rounds + 1):
                 pairs += ["--demos", str(self.dagger_demo(bank, task, r)),
                           "--cache", str(self.dagger_cache(bank, task, r))]
-        return ["train", *pairs, "--out", str(out), "--arm", arm,
+        init = self.init_weights(bank, arm)
+        if init is not None and not init.is_file():
+            raise FileNotFoundError(f"continue_from: {init} is not there (that study's {arm} arm is not trained)")
+        return ["train", *pairs, "--out", str(out), "--arm", arm, *(["--init-from", str(init)] if init else []),
                 "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
                 "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
                 "--aux-past", str(c.aux_past), "--upweight", str(c.upweight),
@@ -355,6 +427,8 @@ class Study:
         c = self.cfg
         if not c.dagger_episodes:
             self._final_arms(rounds=0)
+            return
+        if self._continued("round 0"):
             return
         for bank in (c.banks[:1] if c.share_across_banks else c.banks):
             if c.dagger_round0:
@@ -385,8 +459,8 @@ class Study:
             return
         if c.share_across_banks:        # the first bank's rounds, then every bank caches those episodes
             first = c.banks[0]
-            for rnd in range(1, c.dagger_rounds + 1):
-                if rnd > 1:
+            for rnd in range(self.prev_rounds + 1, c.dagger_rounds + 1):
+                if rnd > self.prev_rounds + 1:
                     self._train_arm(first, "memory", self.round_dir(first, rnd - 1), rounds=rnd - 1)
                 self._dagger_round(first, rnd, self.round_policy(first, rnd))
                 for bank in c.banks[1:]:
@@ -394,8 +468,8 @@ class Study:
             self._final_arms(rounds=c.dagger_rounds)
             return
         for bank in c.banks:
-            for rnd in range(1, c.dagger_rounds + 1):
-                if rnd > 1:
+            for rnd in range(self.prev_rounds + 1, c.dagger_rounds + 1):
+                if rnd > self.prev_rounds + 1:
                     self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
                 self._dagger_round(bank, rnd, self.round_policy(bank, rnd))
             self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
@@ -403,11 +477,18 @@ class Study:
 
     def round_policy(self, bank: str, rnd: int) -> Path:
         """The checkpoint DAgger round ``rnd`` rolls out: round ``rnd - 1``'s memory arm, or for round 1 the
-        ``dagger_round0`` checkpoint where one is given (refused if it is not there)."""
+        ``dagger_round0`` checkpoint where one is given, or ``continue_from``'s memory arm for the first round run
+        here (refused if it is not there)."""
         if rnd == 1 and self.cfg.dagger_round0:
             path = Path(self.cfg.dagger_round0)
             if not path.is_file():
                 raise FileNotFoundError(f"dagger_round0 = {str(path)!r}: no such checkpoint")
+            return path
+        if self.prev is not None and rnd == self.prev_rounds + 1:
+            path = self.prev / "train" / bank / "memory" / "model.safetensors"
+            if not path.is_file():
+                raise FileNotFoundError(f"continue_from: {path} is not there (that study's memory arm is not "
+                                        "trained)")
             return path
         return self.round_dir(bank, rnd - 1) / "model.safetensors"
 

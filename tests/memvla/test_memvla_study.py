@@ -447,3 +447,80 @@ def test_share_across_banks_table_gives_every_bank_the_one_control_row(tmp_path)
     assert t["banks"]["dynamem"]["memory"]["PutBackBlock"]["successes"] == 3
     md = render_study(t)
     assert "| slot | control (dynamem's) |" in md and "| dynamem | control |" in md
+
+
+def test_continue_from_goes_on_from_a_finished_study_with_one_more_dagger_round(tmp_path, monkeypatch):
+    """``continue_from = PREV`` with ``dagger_rounds = 2``: nothing is collected, cached or trained for round 0;
+    round 2 rolls out PREV's memory arm on the seeds after PREV's round 1, into this study's folder; the final arms
+    train on PREV's demos + PREV's round 1 + round 2, each starting from PREV's arm of the same name. A PREV that
+    differs in its data or network, has as many rounds, or lacks its arms is refused, naming what to fix. The
+    commands are recorded, not run."""
+    from dataclasses import asdict
+
+    from dynamem.memvla.study import Study, StudyConfig
+
+    from dynamem.cli import build_parser
+
+    prev = tmp_path / "prev"
+    base = {"tasks": ("PickPlace", "BinFill"), "dagger_episodes": 5, "jobs": 1}
+    prev_cfg = StudyConfig(out=str(prev), **base)
+    prev.mkdir()
+    (prev / "study_config.json").write_text(json.dumps(asdict(prev_cfg)))
+    cfg = StudyConfig(out=str(tmp_path / "next"), continue_from=str(prev), dagger_rounds=2, steps=300, **base)
+
+    with pytest.raises(ValueError, match="needs dagger_episodes > 0, and no dagger_round0"):
+        StudyConfig(out=str(tmp_path), continue_from=str(prev), dagger_round0="x.safetensors", dagger_episodes=5)
+    with pytest.raises(FileNotFoundError, match="no study_config.json"):
+        Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(tmp_path / "nowhere"), **base))
+    with pytest.raises(ValueError, match=r"dim = 64 differ from that study's \(128\)"):
+        Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(prev), dagger_rounds=2, dim=64, **base))
+    with pytest.raises(ValueError, match="ran 1 DAgger round.*set it above 1"):
+        Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(prev), **base))
+
+    logs: list[str] = []
+    st = Study(cfg, log=logs.append)
+    ran: list = []
+    st._run = lambda *args: ran.append(args)
+    st.collect(), st.relabel(), st.caches(), st.train()
+    assert ran == [] and sum("(continue_from)" in x for x in logs) == 4
+    assert st.demo("BinFill") == prev / "demos" / "BinFill.h5"
+    assert st.dagger_demo("dynamem", "BinFill", 1) == prev / "dagger" / "dynamem" / "BinFill.h5"
+    assert st.dagger_cache("dynamem", "BinFill", 2) == tmp_path / "next" / "cache" / "dynamem" / "dagger2-BinFill.h5"
+    with pytest.raises(FileNotFoundError, match="that study's memory arm is not trained"):
+        st.dagger()
+
+    for arm in ("memory", "control"):
+        (prev / "train" / "dynamem" / arm).mkdir(parents=True)
+        (prev / "train" / "dynamem" / arm / "model.safetensors").write_bytes(b"")
+    trained: list[list[str]] = []
+    rolled: list[list[str]] = []
+
+    def parallel(jobs):
+        for _, argv, _ in jobs:
+            if argv[2] == "dynamem.cli":
+                trained.append(argv[3:])
+                continue
+            rolled.append(argv[3:])
+            out = Path(argv[argv.index("-o") + 1])
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.touch()
+            cache = st.dagger_cache("dynamem", out.stem, 2)
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.touch()
+
+    st._parallel = parallel
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
+    st.dagger()
+
+    def opt(argv, name):
+        return [argv[i + 1] for i, a in enumerate(argv) if a == name]
+
+    assert [opt(a, "--seed-start") for a in rolled] == [["2005"], ["2005"]]
+    assert {opt(a, "--checkpoint")[0] for a in rolled} == {str(prev / "train/dynamem/memory/model.safetensors")}
+    assert all(opt(a, "-o")[0].startswith(str(tmp_path / "next" / "dagger" / "dynamem" / "round2")) for a in rolled)
+    final = {Path(a.out).name: a for a in (build_parser().parse_args(t) for t in trained)}
+    assert sorted(final) == ["control", "memory"]
+    for arm, f in final.items():
+        assert f.init_from == str(prev / "train" / "dynamem" / arm / "model.safetensors")
+        assert f.steps == 300 and len(f.demos) == 2 * 3
+        assert sum(str(prev) in d for d in f.demos) == 2 * 2       # the demos and round 1 are the previous study's
