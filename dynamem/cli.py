@@ -11,7 +11,7 @@ import importlib
 import sys
 
 from dynamem.config import ConfigError
-from dynamem.lifetime import arm_parent_death
+from dynamem.lifetime import EXIT_INTERRUPTED, arm_parent_death
 
 # (module, required): an optional verb module that fails to import (a missing extra) is skipped; the core
 # verbs work without it.
@@ -41,10 +41,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# verbs whose work is appended as it finishes, so that the same command picks up where an interrupted one stopped
-RESUMABLE_VERBS = frozenset({"collect", "eval", "study", "train"})
-
-
 def main(argv: list[str] | None = None) -> int:
     arm_parent_death()  # a child of `dynamem eval --shards N` (or a Ray actor) goes when its parent does
     parser = build_parser()
@@ -58,9 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dynamem {args.verb}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: the verb's own cleanup (servers, shards, part files) has run; no traceback
-        hint = "; re-running the same command resumes it" if args.verb in RESUMABLE_VERBS else ""
+        # a verb whose work is appended as it finishes says so in its parser (set_defaults(resumable=True))
+        hint = "; re-running the same command resumes it" if getattr(args, "resumable", False) else ""
         print(f"dynamem {args.verb}: interrupted{hint}", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -36,9 +36,12 @@ import threading
 from collections.abc import Callable, Iterable, Iterator
 from types import FrameType
 
-__all__ = ["ENV_VAR", "SignalRelay", "arm_parent_death", "die_with_parent_env", "sigterm_exits"]
+__all__ = ["ENV_VAR", "EXIT_INTERRUPTED", "SignalRelay", "arm_parent_death", "die_with_parent_env", "sigterm_exits"]
 
 ENV_VAR = "DYNAMEM_DIE_WITH_PARENT"
+# the exit status of a verb stopped by Ctrl-C (128 + SIGINT, the shell's convention): dynamem.cli returns it, and
+# `dynamem study` reads it from a stage child as "interrupted", not as a failure to fix
+EXIT_INTERRUPTED = 130
 _PR_SET_PDEATHSIG = 1
 
 

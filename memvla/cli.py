@@ -81,7 +81,7 @@ def register(sub) -> None:
                    help="read each batch's camera frames from the demo files instead of holding every frame in "
                         "memory (the same batches, bit for bit; for data that does not fit, or two arms side by "
                         "side sharing the page cache)")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=_run, resumable=True)
 
     e = sub.add_parser("export", help="re-write a memvla checkpoint (e.g. float16 parameters, half the size)",
                        description="Re-write a memvla checkpoint with its parameters in --dtype (the buffers, "

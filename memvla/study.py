@@ -50,6 +50,8 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from dynamem.lifetime import EXIT_INTERRUPTED
+
 __all__ = ["Study", "StudyConfig", "load_study_config", "render_study", "study_table"]
 
 ALL_TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
@@ -231,7 +233,7 @@ def _exit_text(rc: int) -> tuple[str, str]:
         except ValueError:
             name = f"signal {-rc}"
         return f"was stopped by {name}", "re-run the study (it resumes)"
-    if rc == 130:
+    if rc == EXIT_INTERRUPTED:
         return "was interrupted (Ctrl-C)", "re-run the study (it resumes)"
     return f"exited with {rc}", "fix it and re-run the study (it resumes)"
 
@@ -714,7 +716,7 @@ def register(sub) -> None:
             p.add_argument(flag, choices=("true", "false"), default=None, type=str.lower)
         else:
             p.add_argument(flag, default=None)
-    p.set_defaults(func=_cli)
+    p.set_defaults(func=_cli, resumable=True)
 
 
 def load_study_config(path: Path | None, args: argparse.Namespace | None = None) -> StudyConfig:

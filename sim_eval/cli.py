@@ -87,7 +87,7 @@ def register(subparsers) -> None:
     p.add_argument("--task-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="task option, e.g. n_presses=3 (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_collect)
+    p.set_defaults(func=cmd_collect, resumable=True)
 
     sim = subparsers.add_parser("sim", help="simulation tasks: show, list")
     sub = sim.add_subparsers(dest="sim_verb", required=True)

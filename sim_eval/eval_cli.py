@@ -438,7 +438,7 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--progress", choices=("bar", "jsonl", "none"), help=argparse.SUPPRESS)
     p.add_argument("--plan", help=argparse.SUPPRESS)
     p.add_argument("--max-episodes", type=int, help=argparse.SUPPRESS)
-    p.set_defaults(func=run_eval_cmd)
+    p.set_defaults(func=run_eval_cmd, resumable=True)
 
 
 # --------------------------------------------------------------------------------------------- report

@@ -339,3 +339,33 @@ def test_one_shard_without_a_server_says_so_in_one_line(tmp_path):
     assert res.returncode != 0 and "Traceback" not in res.stderr
     (line,) = [x for x in res.stderr.splitlines() if x.startswith("dynamem eval:")]
     assert f"dynamem serve scripted --listen tcp/127.0.0.1:{port}" in line and "--serve" not in line
+
+
+def test_the_verbs_that_resume_say_so_on_ctrl_c_and_the_others_do_not(monkeypatch, capsys):
+    """Ctrl-C in a verb: exit 130 and one line; the verbs whose work is appended as it finishes (collect, eval,
+    study, train mark themselves in their parser) add that the same command resumes; serve and report do not."""
+    import argparse
+
+    from dynamem import cli
+
+    def verbs(parser):
+        return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+    marked = {v for v, p in verbs(build_parser()).items() if p.get_default("resumable")}
+    assert marked == {"collect", "eval", "study", "train"}
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    real = cli.build_parser
+    for verb, argv, hint in (("train", ["train", "--demos", "d.h5", "--cache", "c.h5", "--out", "o"], True),
+                             ("report", ["report", "runs/x"], False)):
+        def build(verb=verb):
+            parser = real()
+            verbs(parser)[verb].set_defaults(func=interrupted)      # the verb's handler meets Ctrl-C
+            return parser
+
+        monkeypatch.setattr(cli, "build_parser", build)
+        assert cli.main(argv) == 130
+        line = capsys.readouterr().err.strip()
+        assert line == f"dynamem {verb}: interrupted" + ("; re-running the same command resumes it" if hint else "")
