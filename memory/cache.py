@@ -262,8 +262,24 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
         stage_steps=ep.stage_steps)
 
 
-def write_cache(path: str, caches: list[EpisodeCache], config: MemoryConfig, encoder_fp: str, source: str = ""
-                ) -> None:
+def write_cache(path: str | Path, caches: list[EpisodeCache], config: MemoryConfig, encoder_fp: str,
+                source: str = "") -> None:
+    """Write the cache file atomically (``PATH.part``, then a rename; the folder is made): a run stopped halfway
+    leaves no file that a resumed study would take for a finished cache."""
+    import os
+
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    part = out.with_name(out.name + ".part")
+    try:
+        _write_cache_h5(part, caches, config, encoder_fp, source)
+        os.replace(part, out)
+    finally:
+        part.unlink(missing_ok=True)
+
+
+def _write_cache_h5(path: Path, caches: list[EpisodeCache], config: MemoryConfig, encoder_fp: str,
+                    source: str) -> None:
     h5py = _need_h5py()
     with h5py.File(path, "w") as f:
         f.attrs["format"] = CACHE_FORMAT

@@ -79,3 +79,29 @@ def test_diff_states_equal_states_and_each_kind_of_difference():
     other_nan = {"latents": np.array([nan], np.float32).view(np.uint32) ^ np.uint32(1)}
     assert diff_states(q, {"latents": other_nan["latents"].view(np.float32)}) == ["latents: 1 element(s) differ"]
     assert diff_states(q, {"latents": q["latents"].copy()}) == []          # the same NaN bytes are equal
+
+
+def test_a_cache_write_is_atomic_and_makes_its_folder(episode_file, tmp_path, monkeypatch):
+    """``dynamem memory cache -o NEW/FOLDER/c.h5`` makes the folder; a write that fails halfway leaves neither a
+    file at the path (a resumed study would take it for a finished cache) nor its ``.part``, and a finished
+    cache at the path stays as it was."""
+    import dynamem.memory.cache as cache_mod
+
+    cfg = config(BANKS["dynamem"])
+    path = tmp_path / "new" / "folder" / "c.h5"
+    build_cache_file(episode_file, str(path), cfg)
+    good = path.read_bytes()
+    assert len(read_cache(str(path))[1]) >= 1
+
+    def fails_halfway(part, caches, *a):
+        part.write_bytes(b"half a cache")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(cache_mod, "_write_cache_h5", fails_halfway)
+    with pytest.raises(OSError, match="disk full"):
+        build_cache_file(episode_file, str(path), cfg)
+    assert path.read_bytes() == good and sorted(p.name for p in path.parent.iterdir()) == ["c.h5"]
+    other = tmp_path / "other.h5"
+    with pytest.raises(OSError, match="disk full"):
+        build_cache_file(episode_file, str(other), cfg)
+    assert not other.exists() and list(tmp_path.glob("other*")) == []
