@@ -195,31 +195,14 @@ def test_study_dagger_rounds_chain_their_policies_data_and_seeds(tmp_path, monke
     rolled: list[list[str]] = []
     st._run = lambda *args: trained.append(list(args)) if args[0] == "train" else None
     st._train_arm = lambda bank, arm, out, rounds: trained.append(st._train_args(bank, arm, out, rounds))
-    def parallel(jobs):
-        for _, argv, _ in jobs:
-            if argv[2] == "dynamem.cli":
-                trained.append(argv[3:])
-            else:   # a rollout: its episodes file appears, then it is "relabelled" and "cached" already
-                rolled.append(argv[3:])
-                out = Path(argv[argv.index("-o") + 1])
-                out.parent.mkdir(parents=True, exist_ok=True)
-                out.touch()
-                rnd = 1 if out.parent.name == "dynamem" else int(out.parent.name[5:])
-                cache = st.dagger_cache("dynamem", out.stem, rnd)
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                cache.touch()
-
-    st._parallel = parallel
+    st._parallel = _recording_jobs(st, trained, rolled)
     monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
     st.dagger()
 
-    def opt(argv, name):
-        return [argv[i + 1] for i, a in enumerate(argv) if a == name]
-
-    assert [opt(a, "--seed-start") for a in rolled] == [["2000"], ["2000"], ["2005"], ["2005"]]
-    assert {opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[:2]} == {"round0/model.safetensors"}
-    assert {opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[2:]} == {"round1/model.safetensors"}
-    assert all("/round2/" in opt(a, "-o")[0] for a in rolled[2:])
+    assert [_opt(a, "--seed-start") for a in rolled] == [["2000"], ["2000"], ["2005"], ["2005"]]
+    assert {_opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[:2]} == {"round0/model.safetensors"}
+    assert {_opt(a, "--checkpoint")[0].split("/train/dynamem/")[1] for a in rolled[2:]} == {"round1/model.safetensors"}
+    assert all("/round2/" in _opt(a, "-o")[0] for a in rolled[2:])
     round1, *final = (build_parser().parse_args(a) for a in trained)
     assert round1.out.endswith("round1") and len(round1.demos) == 2 * 2       # demos + round 1, per task
     assert sorted(f.out.rsplit("/", 1)[1] for f in final) == ["control", "memory"]
@@ -337,6 +320,30 @@ def test_sigterm_to_the_study_stops_its_children(tmp_path):
         for pid in pids:                                    # each child is gone (reaped by the study), not orphaned
             with pytest.raises(ProcessLookupError):
                 os.kill(pid, 0)
+
+
+def _recording_jobs(st, trained: list, rolled: list):
+    """A stand-in for ``Study._parallel`` that records the commands instead of running them: a training's argv
+    goes to ``trained``; a rollout's to ``rolled``, and its episodes file and that round's cache appear (empty),
+    as a finished rollout leaves them."""
+    def parallel(jobs):
+        for _, argv, _ in jobs:
+            if argv[2] == "dynamem.cli":
+                trained.append(argv[3:])
+                continue
+            rolled.append(argv[3:])
+            out = Path(argv[argv.index("-o") + 1])
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.touch()
+            rnd = 1 if out.parent.name == "dynamem" else int(out.parent.name[5:])
+            cache = st.dagger_cache("dynamem", out.stem, rnd)
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.touch()
+    return parallel
+
+
+def _opt(argv: list[str], name: str) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv) if a == name]
 
 
 def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
@@ -494,30 +501,13 @@ def test_continue_from_goes_on_from_a_finished_study_with_one_more_dagger_round(
         (prev / "train" / "dynamem" / arm / "model.safetensors").write_bytes(b"")
     trained: list[list[str]] = []
     rolled: list[list[str]] = []
-
-    def parallel(jobs):
-        for _, argv, _ in jobs:
-            if argv[2] == "dynamem.cli":
-                trained.append(argv[3:])
-                continue
-            rolled.append(argv[3:])
-            out = Path(argv[argv.index("-o") + 1])
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.touch()
-            cache = st.dagger_cache("dynamem", out.stem, 2)
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            cache.touch()
-
-    st._parallel = parallel
+    st._parallel = _recording_jobs(st, trained, rolled)
     monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
     st.dagger()
 
-    def opt(argv, name):
-        return [argv[i + 1] for i, a in enumerate(argv) if a == name]
-
-    assert [opt(a, "--seed-start") for a in rolled] == [["2005"], ["2005"]]
-    assert {opt(a, "--checkpoint")[0] for a in rolled} == {str(prev / "train/dynamem/memory/model.safetensors")}
-    assert all(opt(a, "-o")[0].startswith(str(tmp_path / "next" / "dagger" / "dynamem" / "round2")) for a in rolled)
+    assert [_opt(a, "--seed-start") for a in rolled] == [["2005"], ["2005"]]
+    assert {_opt(a, "--checkpoint")[0] for a in rolled} == {str(prev / "train/dynamem/memory/model.safetensors")}
+    assert all(_opt(a, "-o")[0].startswith(str(tmp_path / "next" / "dagger" / "dynamem" / "round2")) for a in rolled)
     final = {Path(a.out).name: a for a in (build_parser().parse_args(t) for t in trained)}
     assert sorted(final) == ["control", "memory"]
     for arm, f in final.items():
