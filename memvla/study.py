@@ -188,8 +188,8 @@ CONTINUE_SAME = ("tasks", "banks", "demos_per_task", "demo_seed_start", "image_s
                  "head_scene", "head_prev_action", "prev_action", "mem_pool")
 
 
-def previous_study(cfg: StudyConfig) -> tuple[Path, StudyConfig, int]:
-    """(its out folder, its config, its DAgger rounds P) of the study ``cfg.continue_from`` names; refuses one that
+def previous_study(cfg: StudyConfig) -> tuple[Path, int]:
+    """(its out folder, its DAgger rounds P) of the study ``cfg.continue_from`` names; refuses one that
     is not a finished study, differs in a :data:`CONTINUE_SAME` setting, or has as many rounds as ``cfg`` asks."""
     prev = Path(cfg.continue_from)
     saved = prev / "study_config.json"
@@ -209,7 +209,7 @@ def previous_study(cfg: StudyConfig) -> tuple[Path, StudyConfig, int]:
     if cfg.dagger_rounds <= rounds:
         raise ValueError(f"continue_from = {str(prev)!r} ran {rounds} DAgger round(s); dagger_rounds counts "
                          f"them too: set it above {rounds}")
-    return prev, pc, rounds
+    return prev, rounds
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -248,7 +248,7 @@ class Study:
         self.prev: Path | None = None
         self.prev_rounds = 0
         if cfg.continue_from:
-            self.prev, _, self.prev_rounds = previous_study(cfg)
+            self.prev, self.prev_rounds = previous_study(cfg)
 
     # ------------------------------------------------------------------ helpers
     def _run(self, *args: str) -> None:
@@ -333,9 +333,15 @@ class Study:
     def init_weights(self, bank: str, arm: str) -> Path | None:
         """The checkpoint an arm trained here starts from: ``continue_from``'s arm of the same name (a round's
         policy: its memory arm); None for a study that starts from scratch."""
-        if self.prev is None:
-            return None
-        return self.prev / "train" / bank / arm / "model.safetensors"
+        return None if self.prev is None else self._prev_arm(self.prev, bank, arm)
+
+    @staticmethod
+    def _prev_arm(prev: Path, bank: str, arm: str) -> Path:
+        """``continue_from``'s trained ``arm`` of ``bank``; refused if that study did not train it."""
+        path = prev / "train" / bank / arm / "model.safetensors"
+        if not path.is_file():
+            raise FileNotFoundError(f"continue_from: {path} is not there (that study's {arm} arm is not trained)")
+        return path
 
     def arms(self, bank: str) -> tuple[str, ...]:
         """The arms trained (and served from their own checkpoint) for ``bank``: memory and control, or with
@@ -406,8 +412,6 @@ class Study:
                 pairs += ["--demos", str(self.dagger_demo(bank, task, r)),
                           "--cache", str(self.dagger_cache(bank, task, r))]
         init = self.init_weights(bank, arm)
-        if init is not None and not init.is_file():
-            raise FileNotFoundError(f"continue_from: {init} is not there (that study's {arm} arm is not trained)")
         return ["train", *pairs, "--out", str(out), "--arm", arm, *(["--init-from", str(init)] if init else []),
                 "--steps", str(c.steps), "--batch-size", str(c.batch_size), "--dim", str(c.dim),
                 "--lr", str(c.lr), "--seed", str(c.seed), "--aux-progress", str(c.aux_progress),
@@ -487,11 +491,7 @@ class Study:
                 raise FileNotFoundError(f"dagger_round0 = {str(path)!r}: no such checkpoint")
             return path
         if self.prev is not None and rnd == self.prev_rounds + 1:
-            path = self.prev / "train" / bank / "memory" / "model.safetensors"
-            if not path.is_file():
-                raise FileNotFoundError(f"continue_from: {path} is not there (that study's memory arm is not "
-                                        "trained)")
-            return path
+            return self._prev_arm(self.prev, bank, "memory")
         return self.round_dir(bank, rnd - 1) / "model.safetensors"
 
     def _dagger_round(self, bank: str, rnd: int, ckpt: Path) -> None:
