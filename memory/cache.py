@@ -46,6 +46,8 @@ from typing import Any, Self
 
 import numpy as np
 
+from dynamem.atomic import atomic_path
+
 from .anchors import anchors_for_episode, is_write_step
 from .config import IMAGE_KEY, PREV_ACTION_KEY, STATE_KEY, MemoryConfig
 from .middleware import write_anchor
@@ -264,18 +266,10 @@ def build_episode_cache(ep: RecordedEpisode, config: MemoryConfig, encoder: Slid
 
 def write_cache(path: str | Path, caches: list[EpisodeCache], config: MemoryConfig, encoder_fp: str,
                 source: str = "") -> None:
-    """Write the cache file atomically (``PATH.part``, then a rename; the folder is made): a run stopped halfway
+    """Write the cache file atomically (:func:`dynamem.atomic.atomic_path`; the folder is made): a run stopped halfway
     leaves no file that a resumed study would take for a finished cache."""
-    import os
-
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    part = out.with_name(out.name + ".part")
-    try:
+    with atomic_path(path) as part:
         _write_cache_h5(part, caches, config, encoder_fp, source)
-        os.replace(part, out)
-    finally:
-        part.unlink(missing_ok=True)
 
 
 def _write_cache_h5(path: Path, caches: list[EpisodeCache], config: MemoryConfig, encoder_fp: str,

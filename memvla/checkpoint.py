@@ -11,10 +11,11 @@ naming the tensor and both shapes (or the missing and unexpected names). Writes 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
+
+from dynamem.atomic import atomic_path
 
 from .model import MemVLAConfig, MemVLANet
 
@@ -52,9 +53,8 @@ def save_checkpoint(path: str | Path, net: MemVLANet, meta: dict[str, str] | Non
                for k, v in net.state_dict().items()}
     md = {str(k): str(v) for k, v in (meta or {}).items()}
     md.update({"format": CHECKPOINT_FORMAT, "config": net.cfg.to_json(), "dtype": dtype})
-    tmp = path.with_name(path.name + ".tmp")
-    st.save_file(tensors, str(tmp), metadata=md)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        st.save_file(tensors, str(tmp), metadata=md)
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:

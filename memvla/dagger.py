@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dynamem.atomic import atomic_path
+
 __all__ = ["dagger_episode", "run_dagger"]
 
 
@@ -81,11 +83,9 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
     expert = get_task_class(task).make_expert()
     rng = np.random.default_rng(seed)
     out_p = Path(out)
-    out_p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_p.with_name(out_p.name + ".tmp")
     t0 = time.perf_counter()
     wins = steps = 0
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(out_p) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps({"env_name": task, "type": "dynamem-sim",
                                              "env_kwargs": {"image_size": image_size, "cameras": ["agentview"],
@@ -101,7 +101,6 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
             steps += ep.steps
             log(f"{task} seed {seed_start + i}: {ep.steps} steps, success {bool(ep.score.success)}")
         data.attrs["total"] = steps
-    tmp.replace(out_p)
     env.close()
     return {"out": str(out_p), "task": task, "episodes": episodes, "steps": steps, "successes": wins,
             "wall_s": round(time.perf_counter() - t0, 1)}

@@ -50,6 +50,7 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from dynamem.atomic import write_text
 from dynamem.lifetime import EXIT_INTERRUPTED
 
 __all__ = ["Study", "StudyConfig", "load_study_config", "render_study", "study_table"]
@@ -565,7 +566,7 @@ class Study:
             lines += ["", "[[serve]]", 'backbone = "memvla"', f"name = {json.dumps(name)}",
                       f"flags = {json.dumps(mem_flags)}", "[serve.args]", f"checkpoint = {json.dumps(str(ckpt))}"]
         path = d / "eval.toml"
-        path.write_text("\n".join(lines) + "\n")
+        write_text(path, "\n".join(lines) + "\n")
         return path
 
     def evaluate(self) -> None:
@@ -582,13 +583,13 @@ class Study:
             except (ValueError, OSError) as exc:
                 self.log(f"no contact sheet for {bank}: {exc}")
         table = study_table(self.out, self.cfg)
-        (self.out / "study.json").write_text(json.dumps(table, indent=1))
-        (self.out / "study.md").write_text(render_study(table))
+        write_text(self.out / "study.json", json.dumps(table, indent=1))
+        write_text(self.out / "study.md", render_study(table))
         self.log(render_study(table))
 
     def run(self) -> dict:
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "study_config.json").write_text(json.dumps(asdict(self.cfg), indent=1))
+        write_text(self.out / "study_config.json", json.dumps(asdict(self.cfg), indent=1))
         t0 = time.perf_counter()
         self._stage("collect", self.collect)
         self._stage("relabel", self.relabel)

@@ -36,6 +36,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from dynamem.atomic import atomic_path, write_text
+
 __all__ = ["DemoFrames", "TrainConfig", "TrainData", "load_training_data", "train"]
 
 
@@ -435,9 +437,8 @@ def _save_state(path: Path, opt, gen, step: int, cfg: TrainConfig) -> None:
                 scalars[f"{idx}/{k}"] = v
     md = {"step": str(step), "param_groups": json.dumps(sd["param_groups"]), "scalars": json.dumps(scalars),
           "train_config": json.dumps(cfg.resume_key(), sort_keys=True)}
-    tmp = path.with_name(path.name + ".tmp")
-    st.save_file(tensors, str(tmp), metadata=md)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        st.save_file(tensors, str(tmp), metadata=md)
 
 
 def _load_state(path: Path, opt, gen, cfg: TrainConfig) -> int:
@@ -491,10 +492,7 @@ def _finished_run(out: Path, cfg: TrainConfig) -> dict | None:
 
 
 def _write_jsonl(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in rows)
-    os.replace(tmp, path)
+    write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def plot_losses(jsonl: Path, png: Path) -> None:
@@ -515,10 +513,11 @@ def plot_losses(jsonl: Path, png: Path) -> None:
     ax.legend()
     ax.set_title(f"memvla training ({jsonl.parent.name})")
     fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, png)
+    try:
+        with atomic_path(png) as tmp:
+            fig.savefig(tmp, dpi=100)
+    finally:
+        plt.close(fig)
 
 
 def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
@@ -610,8 +609,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             rows = [r for r in (json.loads(x) for x in log_path.read_text().splitlines() if x.strip())
                     if r["step"] < start and r["step"] % cfg.log_every == 0]     # drop a shorter run's last row
         log(f"resuming {out} at step {start}")
-    (out / "run.json").write_text(json.dumps({"train": cfg.to_dict(), "model": json.loads(mcfg.to_json()),
-                                              "samples": len(data), "episodes": len(data.episodes)}, indent=1))
+    write_text(out / "run.json", json.dumps({"train": cfg.to_dict(), "model": json.loads(mcfg.to_json()),
+                                             "samples": len(data), "episodes": len(data.episodes)}, indent=1))
     meta = {"arm": cfg.arm, "train_config": json.dumps(cfg.to_dict(), sort_keys=True)}
     H = cfg.chunk_len
     net.train()

@@ -19,7 +19,7 @@ File layout (robomimic conventions, plus what the memory tasks need)::
 Crash safety (a collect killed at any moment leaves every finished demo valid):
 
 1. Workers (one process each) run episodes and write each finished demo to its own part file
-   ``<out>.parts/seed_<s>.h5`` through ``*.tmp`` + ``os.replace`` (atomic), so a part file either is whole
+   ``<out>.parts/seed_<s>.h5`` through :func:`dynamem.atomic.atomic_path` (a hidden temporary file, then a rename), so a part file either is whole
    or does not exist.
 2. The parent appends part files to the main file one at a time: copy the group, ``flush``, then set the
    ``complete`` attribute, ``flush``, and only then delete the part file. The main file is open only during
@@ -50,6 +50,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dynamem.atomic import atomic_path, is_partial
 
 from .scoring import EpisodeScore
 
@@ -147,12 +149,10 @@ def _write_demo(group, ep: ExpertEpisode) -> None:
 def write_part_file(path: Path, ep: ExpertEpisode) -> None:
     """Atomically write one demo to ``path`` (``data/demo`` inside), marked complete."""
     h5py = _need("h5py")
-    tmp = path.with_suffix(".tmp")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("data/demo")
         _write_demo(g, ep)
         g.attrs["complete"] = True
-    os.replace(tmp, path)
 
 
 @dataclass(frozen=True)
@@ -319,12 +319,14 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
 
 
 def _parts_dir(out: Path) -> Path:
-    """``OUT.parts/``: one finished episode per file until the parent appends it (stale ``*.tmp`` removed)."""
+    """``OUT.parts/``: one finished episode per file until the parent appends it (a killed worker's temporary
+    file removed)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(str(out) + ".parts")
     parts.mkdir(exist_ok=True)
-    for tmp in parts.glob("*.tmp"):
-        tmp.unlink()  # a worker died mid-write: that episode was not finished
+    for tmp in parts.iterdir():
+        if is_partial(tmp):
+            tmp.unlink()  # a worker died mid-write: that episode was not finished
     return parts
 
 

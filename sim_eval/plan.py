@@ -17,11 +17,12 @@ of everything) neither loses nor redoes an episode, even with a different N.
 from __future__ import annotations
 
 import json
-import os
 import shlex
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from dynamem.atomic import write_text
 
 from .results import read_results, read_run
 from .rollout import ArmSpec, RolloutConfig
@@ -191,9 +192,7 @@ def write_or_check_plan(run_dir: Path, plan: EvalPlan, resume: bool, shard: tupl
             raise SystemExit(f"{run_dir} already holds {done} finished episodes; pass --resume to continue the "
                              "run (nothing is redone), or use a new -o directory")
     # (re)write atomically: the connect endpoints may change between a run and its resume
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(plan.to_json(), indent=2))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(plan.to_json(), indent=2))
 
 
 def shard_file(shard: int, num_shards: int) -> str:

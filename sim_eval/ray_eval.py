@@ -34,6 +34,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from dynamem.atomic import write_bytes
+
 from .plan import EvalPlan, ServeSpec, shard_file, shard_items, work_items, write_or_check_plan
 from .results import ResultsWriter, episode_key, read_run
 from .rollout import paired_seeds, video_dir
@@ -270,10 +272,7 @@ class _Videos:
         if not data or not (self.every(seed) or (self.mode == "first" and outcome not in self._have(arm, task))):
             return None
         path = video_dir(self.run_dir, arm, task) / f"seed{seed:06d}-{outcome}.mp4"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.part.mp4")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        write_bytes(path, data)
         return str(path.relative_to(self.run_dir))
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import os
 import sys
 import time
 from collections.abc import Iterator, Mapping
@@ -37,6 +36,8 @@ from dynamem.memory.cache import (
     read_episodes,
 )
 from dynamem.memory.config import MemoryConfig
+
+from dynamem.atomic import write_text
 
 from .demos import Demo, DemoReader
 
@@ -230,14 +231,8 @@ def replay_demos(demos_path: Path, out_dir: Path, cfg: ReplayConfig, progress: b
     if banks is not None:
         summary["memory_exact"] = all(e["memory_exact"] for e in eps)
     _plot(out_dir / "action_error.png", curves, cfg.policy)
-    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2))
+    write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _plot(path: Path, curves, policy: str) -> None:

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dynamem.atomic import write_text
+
 from .results import merge_records, read_run
 
 __all__ = [
@@ -419,7 +421,7 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: 
         plots[arm] = str(rel)
     chosen = _choose_videos(records, origin, out_dir, copy=videos)
     md = render_markdown(summary, run_dirs, dups, chosen, plots)
-    (out_dir / "report.md").write_text(md)
+    write_text(out_dir / "report.md", md)
     if html:
         from .report_html import write_html
 
@@ -427,5 +429,5 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path | None = None, videos: 
     js = {k: v for k, v in summary.items()}
     js["videos"] = {f"{a}/{t}/{k}": v for (a, t, k), v in chosen.items()}
     js["duplicates_merged"] = dups
-    (out_dir / "summary.json").write_text(json.dumps(js, indent=2, default=float))
+    write_text(out_dir / "summary.json", json.dumps(js, indent=2, default=float))
     return out_dir / "report.md"

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dynamem.atomic import write_text
+
 from .results import read_results
 
 __all__ = ["VIDEO_FPS", "write_html"]
@@ -371,8 +373,4 @@ def write_html(out_dir: Path, summary: Mapping, records: Sequence[Mapping], orig
         facts=run_facts(records, run_dirs, summary), tables=markdown_tables(markdown), dups=dups,
         runs=[str(d) for d in run_dirs], fps=VIDEO_FPS,
         generated=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-    path = out_dir / "report.html"
-    tmp = path.with_name(".report.html.part")
-    tmp.write_text(page, encoding="utf-8")
-    tmp.replace(path)
-    return path
+    return write_text(out_dir / "report.html", page)

@@ -14,7 +14,6 @@ returns a JSON-able record per episode (stages, CSR/TSR, steps, wall time, serve
 from __future__ import annotations
 
 import logging
-import os
 import time
 import uuid
 from collections.abc import Mapping
@@ -24,6 +23,8 @@ from typing import Any
 
 import numpy as np
 from dynamem.protocol.observation import IMAGE_KEYS
+
+from dynamem.atomic import atomic_path
 
 __all__ = ["ARM_OPTIONS", "PAIRED_SEEDS", "VIDEO_MODES", "ArmSpec", "EpisodeRunner", "RolloutConfig",
            "paired_seeds", "write_video"]
@@ -120,10 +121,8 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> Path:
         import imageio.v2 as imageio
     except ImportError as exc:  # pragma: no cover
         raise ImportError("videos need imageio[ffmpeg]: pip install 'dynamem[sim]'") from exc
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.part.mp4")
-    imageio.mimwrite(tmp, [np.asarray(f) for f in frames], fps=fps, macro_block_size=8)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        imageio.mimwrite(tmp, [np.asarray(f) for f in frames], fps=fps, macro_block_size=8)
     return path
 
 

@@ -1,0 +1,84 @@
+"""dynamem.atomic: a file is the old version or the whole new one, including when the writer is killed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from dynamem.atomic import atomic_path, is_partial, partial_path, write_bytes, write_text
+
+
+def test_a_write_lands_whole_in_a_new_folder_and_leaves_nothing_beside_it(tmp_path):
+    path = tmp_path / "new" / "folder" / "summary.json"
+    assert write_text(path, '{"a": 1}') == path
+    assert path.read_text() == '{"a": 1}'
+    assert [p.name for p in path.parent.iterdir()] == ["summary.json"]
+    write_bytes(path, b"second")
+    assert path.read_bytes() == b"second" and len(list(path.parent.iterdir())) == 1
+
+
+def test_a_writer_that_fails_keeps_the_old_file_and_removes_its_temporary(tmp_path):
+    path = tmp_path / "model.safetensors"
+    path.write_bytes(b"old weights")
+    with pytest.raises(OSError, match="disk full"), atomic_path(path) as tmp:
+        tmp.write_bytes(b"half of the new")
+        raise OSError("disk full")
+    assert path.read_bytes() == b"old weights"
+    assert [p.name for p in tmp_path.iterdir()] == ["model.safetensors"]
+    fresh = tmp_path / "fresh.h5"
+    with pytest.raises(KeyboardInterrupt), atomic_path(fresh) as tmp:
+        tmp.write_bytes(b"x")
+        raise KeyboardInterrupt
+    assert not fresh.exists() and [p.name for p in tmp_path.iterdir()] == ["model.safetensors"]
+
+
+def test_the_temporary_name_is_hidden_per_process_and_keeps_the_suffix(tmp_path):
+    tmp = partial_path(tmp_path / "seed000003-success.mp4")
+    assert tmp.parent == tmp_path and tmp.name == f".seed000003-success.{os.getpid()}.part.mp4"
+    assert is_partial(tmp) and is_partial(partial_path(tmp_path / "Makefile"))
+    for name in ("seed_3.h5", "model.safetensors", ".hidden", "a.part", ".a.part.h5", "x.123.part.h5"):
+        assert not is_partial(tmp_path / name), name
+    with pytest.raises(FileNotFoundError), atomic_path(tmp_path / "no" / "such" / "x", make_parents=False) as t:
+        t.write_text("x")
+
+
+_KILLED_WRITER = textwrap.dedent("""
+    import sys, time
+    from dynamem.atomic import atomic_path
+    with atomic_path(sys.argv[1]) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(b"half of the new demo")
+            f.flush()
+            print(tmp, flush=True)
+            time.sleep(60)
+""")
+
+
+def test_a_writer_killed_halfway_leaves_the_old_file_and_collect_sweeps_its_temporary(tmp_path):
+    """SIGKILL runs no cleanup: the target stays the old file, the hidden temporary stays behind, and the next
+    ``dynamem collect`` on that output removes it before it looks for finished demos."""
+    from dynamem.sim_eval.collect import _parts_dir
+
+    out = tmp_path / "demos.h5"
+    parts = tmp_path / "demos.h5.parts"
+    parts.mkdir()
+    target = parts / "seed_7.h5"
+    target.write_bytes(b"a finished demo")
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline().strip()
+        assert line and is_partial(line), line
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        proc.kill()
+        proc.stdout.close()
+    assert target.read_bytes() == b"a finished demo"
+    assert sorted(p.name for p in parts.iterdir()) == sorted(["seed_7.h5", os.path.basename(line)])
+    assert _parts_dir(out) == parts
+    assert [p.name for p in parts.iterdir()] == ["seed_7.h5"]
