@@ -39,6 +39,9 @@ def register(sub) -> None:
     p.add_argument("--upweight", type=float, default=1.0, help="sampling weight of steps marked by --upweight-key")
     p.add_argument("--upweight-key", default="memory_critical",
                    help="per-demo (T,) bool dataset marking memory-critical steps")
+    p.add_argument("--balance-tasks", action="store_true",
+                   help="draw every task (the demo files' env) with the same total weight, instead of in "
+                        "proportion to its steps")
     p.add_argument("--aux-progress", type=float, default=0.0, help="weight of the progress-bin loss")
     p.add_argument("--aux-past", type=float, default=0.0, help="weight of the past-action (PTP) loss")
     p.add_argument("--progress-bins", type=int, default=10)
@@ -145,7 +148,8 @@ def train_config(args):
                       aux_stage=args.aux_stage, init_from=args.init_from,
                       freeze_trunk=args.freeze_trunk,
                       checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
-                      progress=not args.no_progress, stream_frames=args.stream_frames)
+                      progress=not args.no_progress, stream_frames=args.stream_frames,
+                      balance_tasks=args.balance_tasks)
 
 
 def _run(args) -> int:

@@ -101,6 +101,7 @@ class StudyConfig:
     aux_stage: float = 0.0
     threads: int = 1
     stream_frames: bool = False   # training reads frames from the demo files as it goes (dynamem train --stream-frames)
+    balance_tasks: bool = False   # every task drawn with the same total weight (dynamem train --balance-tasks)
     video: str = "first"
     horizon: int = 0          # 0: each task's own horizon; N: every episode stops after N steps (smoke runs)
     dagger_episodes: int = 0  # per task; 0: no DAgger round
@@ -426,7 +427,8 @@ class Study:
                 *(["--prev-action-dropout", str(c.prev_action_dropout)] if c.prev_action_dropout else []),
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress",
-                *(["--stream-frames"] if c.stream_frames else [])]
+                *(["--stream-frames"] if c.stream_frames else []),
+                *(["--balance-tasks"] if c.balance_tasks else [])]
 
     def train(self) -> None:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the

@@ -16,6 +16,9 @@ Options that make memory necessary in the loss: ``history_dropout`` (probability
 demo marks in a (T,) bool dataset of that name, e.g. where a memoryless expert would act differently),
 ``aux_progress`` (progress-bin cross-entropy from the memory readout), ``aux_past`` (Past-Token Prediction: the
 H previous actions from the memory readout).
+``balance_tasks``: rescale the sampling weights so that every task (the demo files' env name) carries the same
+total weight (:func:`task_balanced_weights`); by default a task is drawn in proportion to its steps, and a short
+task among long ones (PickPlace's ~110 steps beside BinFill's ~400) gets few batches.
 
 Outputs in ``out``: ``model.safetensors`` (the checkpoint the server loads), ``train_state.safetensors``
 (optimizer, sampler RNG, step: resumable, written every ``checkpoint_every`` steps and at the end, atomically),
@@ -38,7 +41,8 @@ import numpy as np
 
 from dynamem.atomic import atomic_path, write_text
 
-__all__ = ["DemoFrames", "TrainConfig", "TrainData", "load_training_data", "train"]
+__all__ = ["DemoFrames", "TrainConfig", "TrainData", "load_training_data", "task_balanced_weights", "task_shares",
+           "train"]
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ class TrainConfig:
     threads: int = 0
     progress: bool = True
     stream_frames: bool = False        # read each batch's frames from the demo files instead of holding them all
+    balance_tasks: bool = False        # sample every task (demo file's env) with the same total weight
 
     def __post_init__(self):
         if self.arm not in ("memory", "control"):
@@ -139,7 +144,7 @@ class TrainConfig:
 
 # TrainConfig fields added after training runs had stored their resume key: at these defaults they are left out
 # of the key, so that those runs still resume (and a finished one is still recognised)
-LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False}
+LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False, "balance_tasks": False}
 
 
 @dataclass
@@ -155,6 +160,7 @@ class Episode:
     weight: np.ndarray        # (T,) float32
     reads: object             # dynamem.memory.reads.EpisodeReads
     variant: str = ""         # the demo's stage-name list (JSON): its hidden variable, e.g. which drawer
+    task: str = ""            # the demo file's env name (e.g. "PickPlace"): the group of balance_tasks
     prev_actions: np.ndarray | None = None           # (T, A) float32 observation/prev_action
     scene_raw: dict = field(default_factory=dict)   # privileged/<key> -> (T, ...) as recorded
     scene: np.ndarray | None = None                  # (T, Dc) float32 (dynamem.memvla.scene.scene_matrix)
@@ -270,7 +276,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 raw_scene = {k: np.asarray(v) for k, v in demo.obs.items() if k.startswith(SCENE_PREFIX)} \
                     if scene else {}
                 episodes.append(Episode(
-                    name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction,
+                    name=f"{Path(dpath).name}:{demo.name}", prompt=demo.instruction, task=reader.env_name,
                     frames=DemoFrames(dpath, f"data/{demo.name}/obs/observation/image", len(demo)) if stream_frames
                     else np.asarray(demo.obs["observation/image"]), states=states,
                     actions=np.asarray(demo.actions, np.float32), stage_before=labels.stages_done,
@@ -491,6 +497,27 @@ def _finished_run(out: Path, cfg: TrainConfig) -> dict | None:
             "wall_s": 0.0}
 
 
+def task_shares(data: TrainData, weights: np.ndarray) -> dict[str, float]:
+    """Each task's share of the sampling mass, ``weights`` being per row of ``data.index``."""
+    tasks = np.array([data.episodes[i].task for i in data.index[:, 0]]) if len(data) else np.array([], str)
+    total = float(weights.sum())
+    return {str(k): float(weights[tasks == k].sum()) / total for k in sorted(set(tasks.tolist()))} if total else {}
+
+
+def task_balanced_weights(data: TrainData, weights: np.ndarray) -> np.ndarray:
+    """``weights`` (per row of ``data.index``) rescaled task by task so that every task's total is the same; within
+    a task the relative weights (e.g. ``upweight``'s) are kept."""
+    tasks = np.array([data.episodes[i].task for i in data.index[:, 0]])
+    if (tasks == "").any():
+        raise ValueError("balance_tasks needs every demo file to name its env (data.attrs['env_args'])")
+    out = np.asarray(weights, np.float64).copy()
+    names = sorted(set(tasks.tolist()))
+    for k in names:
+        sel = tasks == k
+        out[sel] *= 1.0 / (len(names) * out[sel].sum())
+    return out
+
+
 def _write_jsonl(path: Path, rows: list[dict]) -> None:
     write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
 
@@ -596,7 +623,15 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     trainable = [q for q in net.parameters() if q.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    weights = torch.from_numpy(np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64))
+    weights = np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64)
+    by_steps = task_shares(data, weights)
+    if cfg.balance_tasks:
+        weights = task_balanced_weights(data, weights)
+    shares = task_shares(data, weights)
+    log("task shares of the batches: " + ", ".join(f"{k} {v:.1%}" + (f" (by steps {by_steps[k]:.1%})"
+                                                                    if cfg.balance_tasks else "")
+                                                  for k, v in shares.items()))
+    weights = torch.from_numpy(weights)
     model_path, state_path, log_path = out / "model.safetensors", out / "train_state.safetensors", out / "loss.jsonl"
     start = 0
     rows: list[dict] = []
@@ -610,7 +645,9 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                     if r["step"] < start and r["step"] % cfg.log_every == 0]     # drop a shorter run's last row
         log(f"resuming {out} at step {start}")
     write_text(out / "run.json", json.dumps({"train": cfg.to_dict(), "model": json.loads(mcfg.to_json()),
-                                             "samples": len(data), "episodes": len(data.episodes)}, indent=1))
+                                             "samples": len(data), "episodes": len(data.episodes),
+                                             "task_shares": {k: round(v, 4) for k, v in shares.items()}},
+                                            indent=1))
     meta = {"arm": cfg.arm, "train_config": json.dumps(cfg.to_dict(), sort_keys=True)}
     H = cfg.chunk_len
     net.train()

@@ -159,8 +159,9 @@ def test_task_options_reach_collection_dagger_and_evaluation(tmp_path, monkeypat
             load_study_config(f)
 
 
-def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
-    """``prev_action = false`` reaches the training command the study runs, as ``dynamem train`` parses it."""
+def test_study_passes_its_training_switches_to_dynamem_train(tmp_path):
+    """``prev_action``, ``prev_action_dropout``, ``head_prev_action`` and ``balance_tasks`` reach the training
+    command the study runs, as ``dynamem train`` parses it."""
     from dynamem.memvla.study import Study, StudyConfig
 
     from dynamem.cli import build_parser
@@ -178,6 +179,10 @@ def test_study_passes_its_prev_action_switch_to_dynamem_train(tmp_path):
         st = Study(StudyConfig(head_scene=True, head_prev_action=on, **kw), log=lambda *_: None)
         ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
         assert ns.head_scene and ns.head_prev_action is on
+    for on in (True, False):
+        st = Study(StudyConfig(balance_tasks=on, **kw), log=lambda *_: None)
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
+        assert ns.balance_tasks is on
 
 
 def test_study_dagger_rounds_chain_their_policies_data_and_seeds(tmp_path, monkeypatch):

@@ -464,3 +464,50 @@ def test_the_other_banks_train_and_serve_what_they_trained_on(tmp_path, bank):
     wrong = np.zeros((4, 64), np.float32) if bank != "slot" else np.zeros((4, 16, 8, 8), np.float32)
     with pytest.raises(ValueError, match=r"memory/latents must be \(S, "):
         prepare_batch([{**obs[0], "memory/latents": wrong, "memory/mask": np.ones(4, bool)}], net.cfg)
+
+
+def test_balance_tasks_draws_every_task_with_the_same_weight(dataset, tmp_path, monkeypatch):
+    """``--balance-tasks``: a task with half the steps of another is drawn as often; without it, in proportion to
+    its steps. Relative weights inside a task (``upweight``'s) are kept; run.json records the shares."""
+    import shutil
+
+    import h5py
+    from dynamem.memvla import train as tr
+
+    demos, cache, _, _ = dataset
+    other = tmp_path / "other.h5"
+    shutil.copy(demos, other)
+    with h5py.File(other, "r+") as f:
+        args = json.loads(f["data"].attrs["env_args"])
+        f["data"].attrs["env_args"] = json.dumps({**args, "env_name": "Other"})
+    files = [demos, demos, str(other)]          # Synthetic holds twice Other's steps
+    data = tr.load_training_data(files, [cache] * 3)
+    assert [e.task for e in data.episodes] == ["Synthetic"] * 4 + ["Other"] * 2
+    ones = np.ones(len(data))
+    assert tr.task_shares(data, ones) == pytest.approx({"Other": 1 / 3, "Synthetic": 2 / 3})
+    w = np.where(data.index[:, 1] < 20, 5.0, 1.0)
+    bal = tr.task_balanced_weights(data, w)
+    assert tr.task_shares(data, bal) == pytest.approx({"Other": 0.5, "Synthetic": 0.5})
+    other_rows = data.index[:, 0] >= 4
+    assert bal[other_rows] / bal[other_rows].max() == pytest.approx(w[other_rows] / w[other_rows].max())
+
+    drawn = []
+    orig = tr.sample_inputs
+
+    def spy(ep, t, zeroed):
+        drawn.append(ep.task)
+        return orig(ep, t, zeroed)
+
+    monkeypatch.setattr(tr, "sample_inputs", spy)
+    share = {}
+    for balance in (False, True):
+        drawn.clear()
+        out = tmp_path / f"b{int(balance)}"
+        tr.train(tr.TrainConfig(demos=tuple(files), caches=(cache,) * 3, out=str(out), steps=4, batch_size=64,
+                                dim=32, balance_tasks=balance, progress=False), data, log=lambda *_: None)
+        share[balance] = drawn.count("Other") / len(drawn)
+        recorded = json.loads((out / "run.json").read_text())["task_shares"]
+        assert recorded == pytest.approx({"Other": 0.5 if balance else 1 / 3,
+                                          "Synthetic": 0.5 if balance else 2 / 3}, abs=1e-4)
+    assert share[False] < 0.42 < share[True]    # 256 draws each: ~0.33 against ~0.5
+    assert "balance_tasks" not in tr.TrainConfig(demos=("d",), caches=("c",), out="o").resume_key()
