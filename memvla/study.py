@@ -47,7 +47,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from dynamem.atomic import write_text
@@ -199,15 +199,20 @@ def previous_study(cfg: StudyConfig) -> tuple[Path, int]:
         raise FileNotFoundError(f"continue_from = {str(prev)!r}: no study_config.json there (the out folder of a "
                                 "finished `dynamem study`)")
     raw = json.loads(saved.read_text())
-    known = {f.name for f in fields(StudyConfig)}
-    kept = {k: (tuple(v) if isinstance(v, list) else v) for k, v in raw.items() if k in known}
-    pc = StudyConfig(**kept)
-    differ = [k for k in CONTINUE_SAME if getattr(pc, k) != getattr(cfg, k)]
+
+    def theirs(key: str):
+        """That study's saved setting (today's default where it was saved before the setting existed). The saved
+        config is read as it is, not re-validated: a rule added since need not hold for a study that ran."""
+        f = next(f for f in fields(StudyConfig) if f.name == key)
+        v = raw[key] if key in raw else (f.default_factory() if f.default is MISSING else f.default)
+        return tuple(v) if isinstance(v, list) else v
+
+    differ = [k for k in CONTINUE_SAME if theirs(k) != getattr(cfg, k)]
     if differ:
         raise ValueError(f"continue_from = {str(prev)!r}: this study's " + ", ".join(
             f"{k} = {getattr(cfg, k)!r}" for k in differ) + " differ from that study's (" + ", ".join(
-            f"{getattr(pc, k)!r}" for k in differ) + "): a continued study trains on its data and network")
-    rounds = pc.dagger_rounds
+            f"{theirs(k)!r}" for k in differ) + "): a continued study trains on its data and network")
+    rounds = int(theirs("dagger_rounds"))
     if cfg.dagger_rounds <= rounds:
         raise ValueError(f"continue_from = {str(prev)!r} ran {rounds} DAgger round(s); dagger_rounds counts "
                          f"them too: set it above {rounds}")

@@ -488,6 +488,19 @@ def test_continue_from_goes_on_from_a_finished_study_with_one_more_dagger_round(
         Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(prev), dagger_rounds=2, dim=64, **base))
     with pytest.raises(ValueError, match="ran 1 DAgger round.*set it above 1"):
         Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(prev), **base))
+    # the saved config is compared, not re-validated: one that today's rules refuse (aux_progress with the belief
+    # injection) and that predates a setting (no "mem_pool": today's default) still continues
+    old = tmp_path / "old"
+    old.mkdir()
+    saved = {**asdict(prev_cfg), "inject": "belief", "aux_task": 1.0, "aux_stage": 1.0, "aux_progress": 0.5}
+    del saved["mem_pool"]
+    with pytest.raises(ValueError, match="aux_progress and aux_past"):
+        StudyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+    (old / "study_config.json").write_text(json.dumps(saved))
+    kw = {**base, "inject": "belief", "aux_task": 1.0, "aux_stage": 1.0, "aux_progress": 0.0}
+    assert Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(old), dagger_rounds=2, **kw)).prev_rounds == 1
+    with pytest.raises(ValueError, match=r"mem_pool = 8 differ from that study's \(4\)"):
+        Study(StudyConfig(out=str(tmp_path / "n"), continue_from=str(old), dagger_rounds=2, mem_pool=8, **kw))
 
     logs: list[str] = []
     st = Study(cfg, log=logs.append)
