@@ -19,8 +19,8 @@ File layout (robomimic conventions, plus what the memory tasks need)::
 Crash safety (a collect killed at any moment leaves every finished demo valid):
 
 1. Workers (one process each) run episodes and write each finished demo to its own part file
-   ``<out>.parts/seed_<s>.h5`` through :func:`dynamem.atomic.atomic_path` (a hidden temporary file, then a rename), so a part file either is whole
-   or does not exist.
+   ``<out>.parts/seed_<s>.h5`` through :func:`dynamem.atomic.atomic_path` (a hidden temporary file, then a
+   rename), so a part file either is whole or does not exist.
 2. The parent appends part files to the main file one at a time: copy the group, ``flush``, then set the
    ``complete`` attribute, ``flush``, and only then delete the part file. The main file is open only during
    an append.
