@@ -497,9 +497,15 @@ def _finished_run(out: Path, cfg: TrainConfig) -> dict | None:
             "wall_s": 0.0}
 
 
+def _row_tasks(data: TrainData) -> np.ndarray:
+    """The task of each row of ``data.index`` (its episode's demo-file env name)."""
+    names = np.array([e.task for e in data.episodes], dtype=str)
+    return names[data.index[:, 0]] if len(data) else np.array([], str)
+
+
 def task_shares(data: TrainData, weights: np.ndarray) -> dict[str, float]:
     """Each task's share of the sampling mass, ``weights`` being per row of ``data.index``."""
-    tasks = np.array([data.episodes[i].task for i in data.index[:, 0]]) if len(data) else np.array([], str)
+    tasks = _row_tasks(data)
     total = float(weights.sum())
     return {str(k): float(weights[tasks == k].sum()) / total for k in sorted(set(tasks.tolist()))} if total else {}
 
@@ -507,7 +513,7 @@ def task_shares(data: TrainData, weights: np.ndarray) -> dict[str, float]:
 def task_balanced_weights(data: TrainData, weights: np.ndarray) -> np.ndarray:
     """``weights`` (per row of ``data.index``) rescaled task by task so that every task's total is the same; within
     a task the relative weights (e.g. ``upweight``'s) are kept."""
-    tasks = np.array([data.episodes[i].task for i in data.index[:, 0]])
+    tasks = _row_tasks(data)
     if (tasks == "").any():
         raise ValueError("balance_tasks needs every demo file to name its env (data.attrs['env_args'])")
     out = np.asarray(weights, np.float64).copy()
@@ -624,10 +630,10 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = np.array([data.episodes[i].weight[t] for i, t in data.index], np.float64)
-    by_steps = task_shares(data, weights)
+    shares = by_steps = task_shares(data, weights)
     if cfg.balance_tasks:
         weights = task_balanced_weights(data, weights)
-    shares = task_shares(data, weights)
+        shares = task_shares(data, weights)
     log("task shares of the batches: " + ", ".join(f"{k} {v:.1%}" + (f" (by steps {by_steps[k]:.1%})"
                                                                     if cfg.balance_tasks else "")
                                                   for k, v in shares.items()))
