@@ -11,8 +11,12 @@ do not share a temporary file), and it keeps the target's suffix, because some w
 (imageio's MP4, matplotlib's PNG). :func:`is_partial` recognises such a name, so a folder scan can skip or sweep
 up what a killed writer left behind.
 
-This is about a process that stops, which is what happens here (Ctrl-C, a scheduler's SIGTERM, an out-of-memory
-kill). It does not fsync: a power cut right after the rename may still lose the new contents on some filesystems.
+A process that stops (Ctrl-C, a scheduler's SIGTERM, an out-of-memory kill) is covered by the rename alone. A
+machine that stops (a power cut, a kernel panic, a node reclaimed by the cluster) is covered too: the temporary
+file's data is flushed to the disk (``os.fsync``) before the rename, and the folder's entry after it, so the new
+name never points at a file whose blocks were not yet written (ext4 and XFS may otherwise keep the rename and lose
+the data, leaving an empty file under the real name). The flushes cost a few milliseconds a file; the writes
+here are checkpoints, caches, demo files and summaries, not per-step traffic.
 """
 
 from __future__ import annotations
@@ -50,9 +54,21 @@ def atomic_path(path: str | os.PathLike[str], *, make_parents: bool = True) -> I
     tmp = partial_path(target)
     try:
         yield tmp
+        _fsync(tmp)
         os.replace(tmp, target)
+        _fsync(target.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _fsync(path: Path) -> None:
+    """Flush ``path`` (a file the writer has closed, or a folder) to the disk. A file opened read-only is enough:
+    fsync flushes the inode's dirty pages whoever wrote them."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_text(path: str | os.PathLike[str], text: str, *, make_parents: bool = True) -> Path:

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -82,3 +83,34 @@ def test_a_writer_killed_halfway_leaves_the_old_file_and_collect_sweeps_its_temp
     assert sorted(p.name for p in parts.iterdir()) == sorted(["seed_7.h5", os.path.basename(line)])
     assert _parts_dir(out) == parts
     assert [p.name for p in parts.iterdir()] == ["seed_7.h5"]
+
+
+def test_the_data_reaches_the_disk_before_the_rename_and_the_folder_entry_after_it(tmp_path, monkeypatch):
+    """A power cut must not leave the real name on a file whose blocks were never written: the temporary file is
+    fsynced (with its full contents) before ``os.replace``, the folder after it; a failing writer renames nothing
+    and flushes no folder entry. The spies record what the real calls see and then make them."""
+    from dynamem import atomic
+
+    events: list[tuple[str, str, bytes | None]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        where = os.readlink(f"/proc/self/fd/{fd}")
+        events.append(("fsync", where, Path(where).read_bytes() if os.path.isfile(where) else None))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", str(src), None))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    path = tmp_path / "run.json"
+    write_text(path, '{"steps": 4000}')
+    tmp = str(partial_path(path))
+    assert events == [("fsync", tmp, b'{"steps": 4000}'), ("replace", tmp, None), ("fsync", str(tmp_path), None)]
+    events.clear()
+    with pytest.raises(OSError, match="disk full"), atomic_path(path) as t:
+        t.write_bytes(b"half")
+        raise OSError("disk full")
+    assert events == [] and path.read_text() == '{"steps": 4000}'
