@@ -79,6 +79,10 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--action-head", choices=("regression", "flow"), default="regression",
+                   help="regression: one pass, L1 (every committed checkpoint); flow: flow matching (pi0-style), "
+                        "integrated from zero in --flow-steps Euler steps (docs/memvla.md)")
+    p.add_argument("--flow-steps", type=int, default=10, help="Euler steps of the flow head at inference")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--stream-frames", action="store_true",
                    help="read each batch's camera frames from the demo files instead of holding every frame in "
@@ -149,7 +153,8 @@ def train_config(args):
                       freeze_trunk=args.freeze_trunk,
                       checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
                       progress=not args.no_progress, stream_frames=args.stream_frames,
-                      balance_tasks=args.balance_tasks)
+                      balance_tasks=args.balance_tasks, action_head=args.action_head,
+                      flow_steps=args.flow_steps)
 
 
 def _run(args) -> int:

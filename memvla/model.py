@@ -29,9 +29,16 @@ The memory path is exactly inert until trained: ``gate`` starts at zero, so ``ta
 from both attentions with -inf scores, and a bank with no valid slot (empty, or zeroed by the middleware) skips
 the memory path through ``torch.where``: an all-masked bank gives the memory-free output exactly, with no NaN.
 
-Output: chunked regression (L1 on normalised actions, one forward pass) rather than flow matching: one pass is
-the cheapest on a 2-core CPU, it is deterministic without a noise seed (served == in-process bit for bit by
-construction), and the scripted-expert demonstrations are unimodal given the history that memory supplies.
+Output (``action_head``): ``"regression"`` (the default and every committed checkpoint): one forward pass,
+``MLP(h')`` -> (H, 7), trained with L1 on normalised actions. ``"flow"``: flow matching in the style of pi0, on the
+same features ``h'``. A velocity MLP ``v(x, t | h')`` reads the noisy chunk ``x`` and the time ``t``; training
+draws ``x_t = (1 - t) e + t a`` (``e`` Gaussian, ``a`` the normalised expert chunk, ``t`` drawn toward the noisy
+end as pi0 does: ``t = 0.999 (1 - U^(2/3))``, that is Beta(1.5, 1) on ``1 - t / 0.999``) and regresses
+``v`` onto ``a - e`` (MSE). Inference integrates ``dx/dt = v`` from ``t = 0`` to 1 in ``flow_steps`` Euler
+steps, starting from the noise's mean (zero: temperature 0). Every row starts from the same point, so the served
+chunk is a deterministic function of the observation and the bank, independent of the batch it is computed in,
+and served == in-process bit for bit holds for both heads. The model card measures one against the other
+(docs/memvla.md, "Flow matching against chunked regression").
 
 Auxiliary heads on the readout ``r`` (the memory path only, so they train the memory encoder even while the gate
 is near zero): ``progress`` (task-progress bins, stage-completion ratio, cross-entropy) and ``past`` (the H
@@ -49,9 +56,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["INJECTIONS", "MemVLAConfig", "MemVLANet", "prepare_batch"]
+__all__ = ["ACTION_HEADS", "INJECTIONS", "MemVLAConfig", "MemVLANet", "prepare_batch"]
 
 INJECTIONS = ("trunk", "decision", "belief")
+ACTION_HEADS = ("regression", "flow")
+FLOW_T_MAX = 0.999       # pi0's s: the latest time drawn in training
 
 IMAGE_KEY = "observation/image"
 STATE_KEY = "observation/state"
@@ -72,7 +81,8 @@ class MemVLAConfig:
     this side inside the network (0 = as given); ``mem_pool``: each memory latent is average-pooled to
     ``mem_pool`` x ``mem_pool`` before its MLP encoder; ``trunk_blocks``: residual MLP blocks of the trunk; ``prev_action``: also read ``observation/prev_action`` (the
     previously executed action, part of every observation: it tells a rising arm from a descending one at the
-    same pose, which the state alone cannot).
+    same pose, which the state alone cannot). ``action_head``: ``"regression"`` or ``"flow"`` (flow matching,
+    integrated in ``flow_steps`` Euler steps; the module docstring gives both).
 
     ``inject``: where the memory enters. ``"trunk"``: the readout is added to the trunk features ``h`` (gated).
     ``"decision"``: the memory never touches ``h``; a learned query (plus the prompt embedding) reads the memory
@@ -116,8 +126,14 @@ class MemVLAConfig:
     gate_scale: float = 1.0
     head_prev_action: bool = False
     entry_ndim: int = 3
+    action_head: str = "regression"
+    flow_steps: int = 10
 
     def __post_init__(self):
+        if self.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
         if self.entry_ndim not in (1, 3):
             raise ValueError(f"entry_ndim must be 3 (latents (C, h, w)) or 1 (vectors (D,), the slot memory's "
                              f"reads), got {self.entry_ndim}")
@@ -228,8 +244,11 @@ class MemVLANet(nn.Module):
         self.read_out = nn.Linear(d, d)
         self.gate = nn.Parameter(torch.zeros(d))
         # heads
-        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(),
-                                  nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
+        if cfg.action_head == "flow":
+            self.head: nn.Module = _FlowHead(d, cfg.chunk_len * cfg.action_dim)
+        else:
+            self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(),
+                                      nn.Linear(2 * d, cfg.chunk_len * cfg.action_dim))
         self.progress_head = nn.Linear(d, cfg.progress_bins)
         self.past_head = nn.Linear(d, cfg.chunk_len * cfg.action_dim)
         if cfg.inject in ("decision", "belief"):    # the memory heads (created in this order: same init as before)
@@ -392,13 +411,15 @@ class MemVLANet(nn.Module):
                     return torch.where(any_valid[:, None], x + delta, x)
                 out["task_logits"], out["stage_logits"], out["memory_valid"] = task_logits, stage_logits, any_valid
             h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action, extra)
-            a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+            out["features"] = h
+            a = self.actions_from(h)
             out["actions_norm"] = a
             out["actions"] = a * self.action_std + self.action_mean
             return out
         h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         if cfg.inject == "decision":
-            a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+            out["features"] = h
+            a = self.actions_from(h)
             if latents is not None or pooled is not None:
                 task_logits, stage_logits, any_valid = self.decision(prompt, latents, mask, times, pooled)
                 z = torch.cat([torch.softmax(task_logits, -1), torch.softmax(stage_logits, -1)], -1).detach()
@@ -416,10 +437,38 @@ class MemVLANet(nn.Module):
             out["progress_logits"] = self.progress_head(r)
             out["past"] = self.past_head(r).view(-1, cfg.chunk_len, cfg.action_dim)
             out["memory_valid"] = any_valid
-        a = self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+        out["features"] = h
+        a = self.actions_from(h)
         out["actions_norm"] = a
         out["actions"] = a * self.action_std + self.action_mean
         return out
+
+    def actions_from(self, h: torch.Tensor) -> torch.Tensor:
+        """The normalised action chunk (B, H, A) from the trunk features ``h`` (B, d): one pass of the regression
+        head, or the flow head's Euler integration from zero (no gradient: the flow head trains through
+        :meth:`flow_loss`)."""
+        cfg = self.cfg
+        if cfg.action_head == "regression":
+            return self.head(h).view(-1, cfg.chunk_len, cfg.action_dim)
+        with torch.no_grad():
+            x = h.new_zeros(h.shape[0], cfg.chunk_len * cfg.action_dim)
+            dt = 1.0 / cfg.flow_steps
+            for k in range(cfg.flow_steps):
+                x = x + dt * self.head(h, x, h.new_full((h.shape[0],), k * dt))
+        return x.view(-1, cfg.chunk_len, cfg.action_dim)
+
+    def flow_loss(self, h: torch.Tensor, target: torch.Tensor, gen: torch.Generator | None = None) -> torch.Tensor:
+        """Flow matching's training loss for the normalised expert chunks ``target`` (B, H, A) given the features
+        ``h`` (B, d): MSE between the velocity at ``x_t = (1 - t) e + t a`` and ``a - e``; ``e`` and ``t`` are drawn
+        from ``gen`` (``t`` toward the noisy end, as pi0 does)."""
+        if self.cfg.action_head != "flow":
+            raise ValueError("flow_loss needs action_head='flow'")
+        a = target.reshape(target.shape[0], -1)
+        e = torch.randn(a.shape, generator=gen)
+        u = torch.rand(a.shape[0], generator=gen) ** (1.0 / 1.5)    # Beta(1.5, 1) by its inverse CDF
+        t = FLOW_T_MAX * (1.0 - u)
+        x_t = (1.0 - t[:, None]) * e + t[:, None] * a
+        return F.mse_loss(self.head(h, x_t, t), a - e)
 
     def reset_memory_gate(self) -> None:
         """Make the memory path inert again (the untrained state): gate = 0."""
@@ -431,6 +480,23 @@ class MemVLANet(nn.Module):
     def memory_gate(self) -> torch.Tensor:
         """The gate the memory enters through (``gate`` or, for ``inject='decision'``, ``res_gate``)."""
         return self.res_gate if self.cfg.inject == "decision" else self.gate
+
+
+class _FlowHead(nn.Module):
+    """The flow head's velocity ``v(x, t | h)``: the noisy chunk and the time (8 sine/cosine pairs) embedded and added
+    to the trunk features, then the regression head's MLP with one more hidden layer."""
+
+    def __init__(self, d: int, out: int):
+        super().__init__()
+        self.x_in = nn.Linear(out, d)
+        self.t_in = nn.Linear(16, d)
+        self.net = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, 2 * d),
+                                 nn.GELU(), nn.Linear(2 * d, out))
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(8, dtype=torch.float32), persistent=False)
+
+    def forward(self, h: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        ang = t[:, None] * self.freqs
+        return self.net(h + self.x_in(x) + self.t_in(torch.cat([ang.sin(), ang.cos()], -1)))
 
 
 def _time_features(times: torch.Tensor) -> torch.Tensor:

@@ -102,6 +102,7 @@ class StudyConfig:
     threads: int = 1
     stream_frames: bool = False   # training reads frames from the demo files as it goes (dynamem train --stream-frames)
     balance_tasks: bool = False   # every task drawn with the same total weight (dynamem train --balance-tasks)
+    action_head: str = "regression"  # or "flow" (dynamem train --action-head): flow matching, pi0-style
     video: str = "first"
     horizon: int = 0          # 0: each task's own horizon; N: every episode stops after N steps (smoke runs)
     dagger_episodes: int = 0  # per task; 0: no DAgger round
@@ -173,6 +174,10 @@ class StudyConfig:
                              "study's memory arm)")
         if not 0.0 <= self.prev_action_dropout <= 1.0:
             raise ValueError(f"prev_action_dropout must be in [0, 1], got {self.prev_action_dropout}")
+        from .model import ACTION_HEADS
+
+        if self.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
         dagger_range = set(range(self.dagger_seed_start,
                                  self.dagger_seed_start + self.dagger_rounds * self.dagger_episodes))
         if self.dagger_episodes and (ev | demo_range) & dagger_range:
@@ -187,7 +192,7 @@ class StudyConfig:
 # what a study that goes on from another (continue_from) must share with it: its data and the network it trained
 CONTINUE_SAME = ("tasks", "banks", "demos_per_task", "demo_seed_start", "image_size", "replan", "horizon",
                  "task_options", "share_across_banks", "dagger_episodes", "dagger_seed_start", "dim", "inject",
-                 "head_scene", "head_prev_action", "prev_action", "mem_pool")
+                 "head_scene", "head_prev_action", "prev_action", "mem_pool", "action_head")
 
 
 def previous_study(cfg: StudyConfig) -> tuple[Path, int]:
@@ -433,7 +438,8 @@ class Study:
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress",
                 *(["--stream-frames"] if c.stream_frames else []),
-                *(["--balance-tasks"] if c.balance_tasks else [])]
+                *(["--balance-tasks"] if c.balance_tasks else []),
+                *(["--action-head", c.action_head] if c.action_head != "regression" else [])]
 
     def train(self) -> None:
         """Without DAgger: the final memory and control arms. With DAgger: round 0's memory arm (the policy the

@@ -87,6 +87,8 @@ class TrainConfig:
     progress: bool = True
     stream_frames: bool = False        # read each batch's frames from the demo files instead of holding them all
     balance_tasks: bool = False        # sample every task (demo file's env) with the same total weight
+    action_head: str = "regression"    # or "flow": flow matching, integrated in flow_steps Euler steps
+    flow_steps: int = 10
 
     def __post_init__(self):
         if self.arm not in ("memory", "control"):
@@ -122,6 +124,12 @@ class TrainConfig:
         if self.inject == "decision" and self.arm == "control":
             raise ValueError("inject='decision' only changes how memory enters; train the control arm with the "
                              "default inject='trunk' (its memory is zeroed throughout)")
+        from .model import ACTION_HEADS
+
+        if self.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
             raise ValueError("steps, batch_size, checkpoint_every and log_every must be >= 1")
 
@@ -144,7 +152,8 @@ class TrainConfig:
 
 # TrainConfig fields added after training runs had stored their resume key: at these defaults they are left out
 # of the key, so that those runs still resume (and a finished one is still recognised)
-LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False, "balance_tasks": False}
+LATER_FIELDS = {"prev_action_dropout": 0.0, "head_prev_action": False, "balance_tasks": False,
+                "action_head": "regression", "flow_steps": 10}
 
 
 @dataclass
@@ -590,7 +599,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                         progress_bins=cfg.progress_bins,
                         scene_keys=tuple(data.scene_keys) if cfg.scene else (), image_size=cfg.image_size,
                         mem_pool=cfg.mem_pool, trunk_blocks=cfg.trunk_blocks, prev_action=cfg.prev_action,
-                        **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale,
+                        action_head=cfg.action_head, flow_steps=cfg.flow_steps, **dec, **({"head_scene": cfg.head_scene, "gate_scale": cfg.gate_scale,
                                      "head_prev_action": cfg.head_prev_action}
                                   if cfg.inject == "belief" else {}))
     torch.manual_seed(cfg.seed)
@@ -690,7 +699,12 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         a_mean, a_std = net.action_mean, net.action_std
         fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std
         l_act = (o["actions_norm"] - fut_n).abs().mean()      # up-weighting acts through the sampler
-        loss = l_act
+        l_flow = None
+        if mcfg.action_head == "flow":     # the integrated chunk's L1 is logged (no gradient); the velocity trains
+            l_flow = net.flow_loss(o["features"], fut_n, gen)
+            loss = l_flow
+        else:
+            loss = l_act
         valid = o["memory_valid"]
         l_prog = l_past = l_task = l_stage = None
         if cfg.aux_task > 0 and "task_logits" in o and bool(valid.any()):
@@ -713,6 +727,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         last = {"step": step, "loss": loss.item(), "action": l_act.item(),
                 "progress": None if l_prog is None else l_prog.item(),
                 "past": None if l_past is None else l_past.item(), "lr": opt.param_groups[0]["lr"],
+                **({} if l_flow is None else {"flow": l_flow.item()}),
                 "task": None if l_task is None else l_task.item(),
                 "stage": None if l_stage is None else l_stage.item(),
                 "gate": torch.tanh(mcfg.gate_scale * net.memory_gate().detach()).abs().mean().item(),
@@ -761,7 +776,7 @@ def _init_from(net, path: str) -> None:
     src = load_checkpoint(path)
     a, b = src.cfg, net.cfg
     for name in ("prompts", "scene_keys", "state_dim", "action_dim", "chunk_len", "dim", "image_size",
-                 "prev_action", "trunk_blocks"):
+                 "prev_action", "trunk_blocks", "action_head"):
         if getattr(a, name) != getattr(b, name):
             raise ValueError(f"--init-from {path}: its {name} is {getattr(a, name)!r}, this run's is "
                              f"{getattr(b, name)!r}; initialise from a checkpoint trained on the same data and sizes")

@@ -4,7 +4,8 @@
 
 ``spec.memory = "latents"``: the DynaMem middleware attaches ``memory/latents`` + ``memory/mask`` + ``memory/times``
 (control steps) and the network encodes them itself. ``act_batch`` runs one forward pass for the batch.
-Deterministic: chunked regression has no sampling, weights are fixed, and ``threads`` pins torch's CPU threads
+Deterministic: neither action head samples (chunked regression is one pass; the flow head integrates from zero,
+not from fresh noise), weights are fixed, and ``threads`` pins torch's CPU threads
 (reductions split by thread count, so a server and an in-process model agree bit for bit at equal threads and
 equal batch composition). Without ``--memory`` the server refuses acts with a message that says to add it.
 Arguments: ``checkpoint`` (required), ``device`` (cpu), ``threads`` (1; 0 = torch's default),

@@ -19,21 +19,32 @@ from serverprocs import make_client, start_server
 STEPS = 80          # past the episode's first anchors: the bank holds several entries by then
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def _trained(tmp_path_factory, *flags):
     """A checkpoint from a short real training run, its memory gate opened (tanh(gate) ~ 0.46) so that the memory
     path visibly changes the actions, as it does in a trained model."""
     from dynamem.memvla.checkpoint import load_checkpoint, save_checkpoint
 
     tmp = tmp_path_factory.mktemp("mvserve")
     demos, cache, cfg_path, cfg = make_dataset(tmp, "dynamem")
-    train_cli(demos, cache, tmp / "run", "--steps", "3", "--batch-size", "4", "--dim", "32", "--warmup", "1")
+    train_cli(demos, cache, tmp / "run", "--steps", "3", "--batch-size", "4", "--dim", "32", "--warmup", "1",
+              *flags)
     net = load_checkpoint(tmp / "run" / "model.safetensors")
     with torch.no_grad():
         net.gate.fill_(0.5)
     path = tmp / "open.safetensors"
     save_checkpoint(path, net)
     return {"demos": demos, "cache": cache, "cfg_path": cfg_path, "cfg": cfg, "ckpt": str(path)}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    return _trained(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def trained_flow(tmp_path_factory):
+    """The same with the flow-matching action head (``--action-head flow``): its chunk is an Euler integration."""
+    return _trained(tmp_path_factory, "--action-head", "flow", "--flow-steps", "4")
 
 
 def _policy(ckpt, **kw):
@@ -57,6 +68,20 @@ def _in_process(trained, zero_at=()):
 
 
 def test_served_equals_in_process_and_training_path(trained):
+    _served_equals_in_process_and_training_path(trained)
+
+
+def test_the_flow_head_served_equals_in_process_and_training_path(trained_flow):
+    """Flow matching keeps the bit-for-bit property: every chunk integrates from the same start (zero), so the
+    served chunk is a function of the observation and the bank alone."""
+    from dynamem.memvla.checkpoint import load_checkpoint
+
+    net = load_checkpoint(trained_flow["ckpt"])
+    assert (net.cfg.action_head, net.cfg.flow_steps) == ("flow", 4)
+    _served_equals_in_process_and_training_path(trained_flow)
+
+
+def _served_equals_in_process_and_training_path(trained):
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.reads import episode_reads
     from dynamem.memvla.model import prepare_batch

@@ -160,7 +160,7 @@ def test_task_options_reach_collection_dagger_and_evaluation(tmp_path, monkeypat
 
 
 def test_study_passes_its_training_switches_to_dynamem_train(tmp_path):
-    """``prev_action``, ``prev_action_dropout``, ``head_prev_action`` and ``balance_tasks`` reach the training
+    """``prev_action``, ``prev_action_dropout``, ``head_prev_action``, ``balance_tasks`` and ``action_head`` reach the training
     command the study runs, as ``dynamem train`` parses it."""
     from dynamem.memvla.study import Study, StudyConfig
 
@@ -183,6 +183,12 @@ def test_study_passes_its_training_switches_to_dynamem_train(tmp_path):
         st = Study(StudyConfig(balance_tasks=on, **kw), log=lambda *_: None)
         ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
         assert ns.balance_tasks is on
+    for head in ("regression", "flow"):
+        st = Study(StudyConfig(action_head=head, **kw), log=lambda *_: None)
+        ns = build_parser().parse_args(st._train_args("dynamem", "memory", tmp_path / "m", rounds=1))
+        assert ns.action_head == head
+    with pytest.raises(ValueError, match="action_head must be one of"):
+        StudyConfig(action_head="diffusion", **kw)
 
 
 def test_study_dagger_rounds_chain_their_policies_data_and_seeds(tmp_path, monkeypatch):

@@ -287,6 +287,32 @@ def test_prev_action_dropout_zeroes_whole_rows_and_reaches_the_network(dataset, 
     assert float(torch.cat(seen).sum()) > 0
 
 
+def test_train_verb_trains_the_flow_head_and_resumes_it_bit_for_bit(dataset, tmp_path):
+    """``--action-head flow``: the loss log carries the velocity loss (what trains) beside the integrated chunk's
+    L1, the checkpoint records the head, a run stopped at step 2 and resumed ends on the uninterrupted run's
+    weights, and a regression checkpoint is refused as --init-from (its head's tensors are not the flow head's)."""
+    from dynamem.memvla.checkpoint import load_checkpoint
+
+    demos, cache, _, _ = dataset
+    flags = ("--batch-size", "4", "--dim", "32", "--log-every", "1", "--checkpoint-every", "2", "--warmup", "1",
+             "--action-head", "flow", "--flow-steps", "3")
+    train_cli(demos, cache, tmp_path / "full", "--steps", "4", *flags)
+    rows = [json.loads(x) for x in (tmp_path / "full" / "loss.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 1, 2, 3]
+    assert all(np.isfinite(r["flow"]) and r["loss"] == r["flow"] and r["action"] > 0 for r in rows)
+    full = load_checkpoint(tmp_path / "full" / "model.safetensors")
+    assert (full.cfg.action_head, full.cfg.flow_steps) == ("flow", 3)
+    train_cli(demos, cache, tmp_path / "cut", "--steps", "2", *flags)
+    train_cli(demos, cache, tmp_path / "cut", "--steps", "4", *flags)
+    cut = load_checkpoint(tmp_path / "cut" / "model.safetensors")
+    assert all(torch.equal(a, b) for a, b in zip(full.state_dict().values(), cut.state_dict().values(),
+                                                 strict=True))
+    train_cli(demos, cache, tmp_path / "reg", "--steps", "1", "--batch-size", "4", "--dim", "32")
+    with pytest.raises(AssertionError, match="its action_head is .regression."):
+        train_cli(demos, cache, tmp_path / "bad", "--steps", "1", *flags,
+                  "--init-from", str(tmp_path / "reg" / "model.safetensors"))
+
+
 def test_a_run_stored_before_a_later_field_still_resumes():
     """Fields added to TrainConfig after runs were stored stay out of the resume key at their defaults."""
     from dynamem.memvla.train import LATER_FIELDS, TrainConfig
