@@ -134,6 +134,10 @@ class MemVLAConfig:
             raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
+        if self.action_head == "flow" and self.inject == "decision":
+            raise ValueError("action_head='flow' trains the velocity on the trunk features alone, so inject='decision' "
+                             "(an action residual added after the head) would never be trained; use inject='belief' "
+                             "or 'trunk'")
         if self.entry_ndim not in (1, 3):
             raise ValueError(f"entry_ndim must be 3 (latents (C, h, w)) or 1 (vectors (D,), the slot memory's "
                              f"reads), got {self.entry_ndim}")

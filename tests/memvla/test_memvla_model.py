@@ -101,3 +101,5 @@ def test_the_flow_head_integrates_its_velocity_from_zero_in_flow_steps_euler_ste
         MemVLAConfig(prompts=("p",), action_head="diffusion")
     with pytest.raises(ValueError, match="flow_steps must be >= 1"):
         MemVLAConfig(prompts=("p",), action_head="flow", flow_steps=0)
+    with pytest.raises(ValueError, match="inject='decision'"):
+        MemVLAConfig(prompts=("p",), action_head="flow", inject="decision", task_classes=1, stage_classes=1)
