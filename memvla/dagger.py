@@ -73,7 +73,7 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
     from dynamem.memory.config import MemoryConfig
     from dynamem.memory.middleware import DynaMem
     from dynamem.server.adapters.memvla import MemVLAPolicy
-    from dynamem.sim_eval.collect import _write_demo
+    from dynamem.sim_eval.collect import _write_demo, expert_info
     from dynamem.sim_eval.tasks import get_task_class, make_task
 
     torch.set_num_threads(1)
@@ -92,6 +92,7 @@ def run_dagger(checkpoint: str, task: str, episodes: int, out: str, seed_start: 
                                                             **task_kwargs}})
         data.attrs["task"] = task
         data.attrs["dagger"] = json.dumps({"checkpoint": str(checkpoint), "beta": beta, "replan": replan})
+        data.attrs["expert"] = json.dumps(expert_info(task))      # the labeller
         for i in range(episodes):
             ep = dagger_episode(env, expert, policy, seed_start + i, beta, rng, replan, max_steps)
             g = data.create_group(f"demo_{i}")

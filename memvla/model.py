@@ -393,12 +393,14 @@ class MemVLANet(nn.Module):
 
     def forward(self, image, state, prompt, latents=None, mask=None, times=None, scene=None,
                 pooled=None, image_prepped=None, prev_action=None,
-                belief=None, belief_use=None) -> dict[str, torch.Tensor]:
+                belief=None, belief_use=None, integrate: bool = True) -> dict[str, torch.Tensor]:
         """-> {"actions" (B, H, A) de-normalised, "actions_norm", and with memory "progress_logits", "past"}.
 
         ``latents=None`` and ``pooled=None``: the model with its memory path removed. ``inject='belief'`` only
         (training): ``belief`` (B, T + S) is fed to the trunk instead of the heads' decision in the rows where
-        ``belief_use`` (B,) bool is True (all rows when ``belief_use`` is None)."""
+        ``belief_use`` (B,) bool is True (all rows when ``belief_use`` is None). ``integrate=False`` (training, flow
+        head only): leave out "actions" and "actions_norm", whose Euler integration only feeds a logged L1; the
+        flow loss reads "features"."""
         cfg = self.cfg
         out: dict[str, torch.Tensor] = {}
         if cfg.inject == "belief":
@@ -416,9 +418,10 @@ class MemVLANet(nn.Module):
                 out["task_logits"], out["stage_logits"], out["memory_valid"] = task_logits, stage_logits, any_valid
             h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action, extra)
             out["features"] = h
-            a = self.actions_from(h)
-            out["actions_norm"] = a
-            out["actions"] = a * self.action_std + self.action_mean
+            if integrate or cfg.action_head != "flow":
+                a = self.actions_from(h)
+                out["actions_norm"] = a
+                out["actions"] = a * self.action_std + self.action_mean
             return out
         h = self.trunk_features(image, state, prompt, scene, image_prepped, prev_action)
         if cfg.inject == "decision":
@@ -442,9 +445,10 @@ class MemVLANet(nn.Module):
             out["past"] = self.past_head(r).view(-1, cfg.chunk_len, cfg.action_dim)
             out["memory_valid"] = any_valid
         out["features"] = h
-        a = self.actions_from(h)
-        out["actions_norm"] = a
-        out["actions"] = a * self.action_std + self.action_mean
+        if integrate or cfg.action_head != "flow":
+            a = self.actions_from(h)
+            out["actions_norm"] = a
+            out["actions"] = a * self.action_std + self.action_mean
         return out
 
     def actions_from(self, h: torch.Tensor) -> torch.Tensor:

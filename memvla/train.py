@@ -695,15 +695,19 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
             kw["belief"] = torch.cat([F.one_hot(torch.tensor(var), mcfg.task_classes),
                                       F.one_hot(torch.tensor(stg), mcfg.stage_classes)], -1).float()
             kw["belief_use"] = torch.rand(cfg.batch_size, generator=gen) < cfg.belief_teacher
-        o = net(**kw)
+        logging = step % cfg.log_every == 0 or step == cfg.steps - 1
+        # The flow head integrates its chunk (no gradient, no draw from gen) only on the steps whose L1 is logged:
+        # the weights are the same either way.
+        o = net(**kw, integrate=logging or mcfg.action_head != "flow")
         a_mean, a_std = net.action_mean, net.action_std
         fut_n = (torch.from_numpy(np.stack(fut)) - a_mean) / a_std
-        l_act = (o["actions_norm"] - fut_n).abs().mean()      # up-weighting acts through the sampler
+        l_act = (o["actions_norm"] - fut_n).abs().mean() if "actions_norm" in o else None  # up-weighting: the sampler
         l_flow = None
         if mcfg.action_head == "flow":     # the integrated chunk's L1 is logged (no gradient); the velocity trains
             l_flow = net.flow_loss(o["features"], fut_n, gen)
             loss = l_flow
         else:
+            assert l_act is not None
             loss = l_act
         valid = o["memory_valid"]
         l_prog = l_past = l_task = l_stage = None
@@ -724,7 +728,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trainable, 1.0)
         opt.step()
-        last = {"step": step, "loss": loss.item(), "action": l_act.item(),
+        last = {"step": step, "loss": loss.item(), "action": None if l_act is None else l_act.item(),
                 "progress": None if l_prog is None else l_prog.item(),
                 "past": None if l_past is None else l_past.item(), "lr": opt.param_groups[0]["lr"],
                 **({} if l_flow is None else {"flow": l_flow.item()}),
@@ -732,7 +736,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                 "stage": None if l_stage is None else l_stage.item(),
                 "gate": torch.tanh(mcfg.gate_scale * net.memory_gate().detach()).abs().mean().item(),
                 "wall_s": time.perf_counter() - t0}
-        if step % cfg.log_every == 0 or step == cfg.steps - 1:
+        if logging:
             last["rss_mib"] = _rss_mib()
             rows.append(last)
             bar.set_postfix(loss=f"{last['loss']:.4f}")

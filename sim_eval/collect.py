@@ -197,6 +197,16 @@ def _worker(cfg: CollectConfig, parts_dir: str, jobs, results) -> None:
     env.close()
 
 
+def expert_info(task: str) -> dict[str, Any]:
+    """What a demo file records about the expert that wrote it (``data.attrs["expert"]``, JSON): its class and the
+    yaw it adds to every grasp (``WaypointExpert.yaw_offset``; 0 for experts without one). Demos written before
+    2026-12-24 have no record; PickPlace's and PutBackBlock's were then written with offset 0."""
+    from .tasks import get_task_class
+
+    ex = get_task_class(task).make_expert()
+    return {"class": type(ex).__name__, "yaw_offset": round(float(getattr(ex, "yaw_offset", 0.0)), 6)}
+
+
 class DemoFile:
     """The parent's handle on the main file: open briefly per append, never left half-written."""
 
@@ -210,15 +220,23 @@ class DemoFile:
         with h5py.File(self.path, "a") as f:
             data = f.require_group("data")
             env_args = {"env_name": cfg.task, "type": "dynamem.sim_eval", "env_kwargs": cfg.env_kwargs()}
+            expert = expert_info(cfg.task)
             if "env_args" in data.attrs:
                 old = json.loads(data.attrs["env_args"])
                 if old["env_name"] != cfg.task or old["env_kwargs"] != env_args["env_kwargs"]:
                     raise ValueError(f"{self.path} holds {old['env_name']} demos with env_kwargs "
                                      f"{old['env_kwargs']}; resume with the same task and options, or "
                                      f"write to another file")
+                was = json.loads(data.attrs.get("expert", "null"))
+                if was != expert and len(data):
+                    what = was or "not recorded: written before experts were recorded"
+                    raise ValueError(f"{self.path} holds demos of another expert ({what}; this one is {expert}); "
+                                     f"appending would mix them: write to another file")
+                data.attrs["expert"] = json.dumps(expert)
             else:
                 data.attrs["env_args"] = json.dumps(env_args)
                 data.attrs["task"] = cfg.task
+                data.attrs["expert"] = json.dumps(expert)
                 data.attrs["failed_seeds"] = np.zeros(0, dtype=np.int64)
             self._take_state(data, drop_incomplete(f))
             self._set_total(f)
@@ -238,6 +256,9 @@ class DemoFile:
                 return False
             if int(data.attrs.get("total", -1)) != sum(int(g.attrs["num_samples"]) for g in groups):
                 return False
+            if json.loads(data.attrs.get("expert", "null")) != expert_info(self.cfg.task) and \
+                    len(groups) < self.cfg.episodes:
+                return False    # more demos wanted from another expert: the append path refuses to mix them
             self._take_state(data, [])
         return True
 

@@ -30,6 +30,7 @@ import numpy as np
 __all__ = [
     "CLOSE",
     "DOWN_ROTATION",
+    "HOME_YAW",
     "OPEN",
     "ButtonPressSkill",
     "PickPlaceSkill",
@@ -45,6 +46,10 @@ CLOSE = 1.0
 
 # Gripper pointing straight down, fingers closing along world y (the Panda's home orientation).
 DOWN_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+# WaypointExpert yaw of the Panda's home wrist. From home, joint 7 sits about 2.1 rad below its upper limit (2.90),
+# so a yaw below about -27 deg cannot be reached; a cube (symmetric under quarter turns) grasped a quarter turn
+# from the folded yaw keeps the wrist within 45 deg of home on every layout.
+HOME_YAW = np.pi / 2
 
 
 def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
@@ -112,6 +117,9 @@ class WaypointExpert(ScriptedExpert):
     # postures (joint 5/6 limits) from which OSC cannot recover; cap the rotation command.
     max_rot = 0.4
     max_pos = 1.0
+    # Added to every yaw this expert asks for. Experts that grasp or push with a quarter-turn-symmetric choice set
+    # it to HOME_YAW so the wrist stays near the Panda's home yaw, away from joint 7's limits (see HOME_YAW).
+    yaw_offset = 0.0
 
     @staticmethod
     def eef(obs: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -126,7 +134,7 @@ class WaypointExpert(ScriptedExpert):
         lim = self.max_pos if max_pos is None else max_pos
         a = np.zeros(7, dtype=np.float32)
         a[:3] = np.clip(err * self.pos_gain, -lim, lim)
-        c, s = np.cos(yaw), np.sin(yaw)
+        c, s = np.cos(yaw + self.yaw_offset), np.sin(yaw + self.yaw_offset)
         target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN_ROTATION
         a[3:6] = np.clip(rotation_error(rot, target_rot) * self.rot_gain, -self.max_rot, self.max_rot)
         a[6] = grip
@@ -135,7 +143,7 @@ class WaypointExpert(ScriptedExpert):
     def yaw_error(self, obs: Mapping[str, Any], yaw: float) -> float:
         """Angle (rad) between the gripper's orientation and "down, rotated by ``yaw``"."""
         _, rot, _ = self.eef(obs)
-        c, s = np.cos(yaw), np.sin(yaw)
+        c, s = np.cos(yaw + self.yaw_offset), np.sin(yaw + self.yaw_offset)
         target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN_ROTATION
         return float(np.linalg.norm(rotation_error(rot, target_rot)))
 

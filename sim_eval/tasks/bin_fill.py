@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..experts import CLOSE, OPEN, ButtonPressSkill, PickPlaceSkill, WaypointExpert
+from ..experts import CLOSE, HOME_YAW, OPEN, ButtonPressSkill, PickPlaceSkill, WaypointExpert
 from . import objects
 from .base import TABLE_TOP, MemoryTask, register_task
 from .pick_place import yaw_of, yaw_quat
@@ -54,7 +54,6 @@ GRID_X = (-0.20, -0.10, 0.0, 0.10)
 GRID_Y = (-0.10, 0.0, 0.10)
 GRID_JITTER = 0.012
 PARK_ORIGIN = np.array([2.0, 2.0, CUBE_HALF])  # on the floor, far outside every camera
-HOME_YAW = np.pi / 2  # WaypointExpert yaw of the Panda's home wrist
 
 
 def _bin_object(name: str):
@@ -282,14 +281,9 @@ class BinFillExpert(WaypointExpert):
         self.cube_xy: np.ndarray | None = None
         self.rng: np.random.Generator | None = None
 
-    def move(self, obs, target, grip, yaw=0.0, max_pos=None):
-        # Cubes are symmetric under quarter turns, so grasp a quarter turn from the shared skill's choice: the
-        # wrist then stays near the Panda's home yaw and joint 7 away from its limit on the +y side.
-        return super().move(obs, target, grip, yaw + HOME_YAW, max_pos)
-
-    def yaw_error(self, obs, yaw):
-        # Same quarter-turn offset as ``move``, so skills that wait for the wrist to turn see the real error.
-        return super().yaw_error(obs, yaw + HOME_YAW)
+    # Cubes are symmetric under quarter turns, so grasp a quarter turn from the shared skill's choice: the
+    # wrist then stays near the Panda's home yaw and joint 7 away from its limit on the +y side.
+    yaw_offset = HOME_YAW
 
     @staticmethod
     def _reds(obs) -> np.ndarray:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..experts import PickPlaceSkill, WaypointExpert
+from ..experts import HOME_YAW, PickPlaceSkill, WaypointExpert
 from . import objects
 from .base import TABLE_TOP, MemoryTask, register_task
 
@@ -94,7 +94,12 @@ class PickPlaceExpert(WaypointExpert):
     """Reads ``privileged/block_pos``, ``privileged/block_yaw``, ``privileged/target_pos``.
 
     Nothing to remember, so ``memoryless`` changes nothing (that is the point of the control task).
+    The grasp is a quarter turn from the shared skill's folded yaw (``HOME_YAW``): from the folded yaw alone the
+    wrist hit joint 7's limit on 7 of seeds 0-49 (block yaw below about -27 deg) and waited out the hover; with
+    the offset no episode comes near it and an episode takes 92 steps on average instead of 122 (docs/sim_eval.md).
     """
+
+    yaw_offset = HOME_YAW
 
     def reset(self):
         self.skill = PickPlaceSkill()

@@ -16,7 +16,7 @@ import zlib
 
 import numpy as np
 
-from ..experts import ButtonPressSkill, PickPlaceSkill, WaypointExpert
+from ..experts import HOME_YAW, ButtonPressSkill, PickPlaceSkill, WaypointExpert
 from . import objects
 from .base import TABLE_TOP, MemoryTask, register_task
 from .pick_place import BLOCK_HALF, resting_on, yaw_of, yaw_quat
@@ -135,8 +135,12 @@ class PutBackBlockExpert(WaypointExpert):
     """Remembers the mat the block started on (nearest mat at its first observation).
 
     Memoryless: at the put-back it no longer knows and picks a mat uniformly at random (from a generator
-    seeded by the first observation, so runs are reproducible).
+    seeded by the first observation, so runs are reproducible). Grasps and the press keep the wrist a quarter turn
+    from the shared skills' yaw (``HOME_YAW``, as PickPlace's expert): without it joint 7 hit its limit on 9 of
+    seeds 0-49 and an episode took 255 steps on average, with it none and 229 (docs/sim_eval.md).
     """
+
+    yaw_offset = HOME_YAW
 
     def reset(self):
         self.home: int | None = None

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..experts import CLOSE, OPEN, ButtonPressSkill, WaypointExpert
+from ..experts import CLOSE, HOME_YAW, OPEN, ButtonPressSkill, WaypointExpert
 from . import objects
 from .base import TABLE_TOP, MemoryTask, register_task
 from .cabinet import CABINET, drawer_cabinet
@@ -32,7 +32,6 @@ OPEN_ABOVE = 0.08  # m: the re-open stage
 OTHER_OPEN_FAIL = 0.03  # m: another drawer out by more than this = fail
 CABINET_X = 0.12  # nominal x of the cabinet centre (its front is then ~1 cm in front of the table centre)
 BUTTON_SIDE_GAP = 0.34  # |y| of the button from the cabinet centre line
-HOME_YAW = np.pi / 2  # WaypointExpert yaw of the Panda's home wrist: fingers close along world y
 
 
 @register_task("ReopenDrawer")
@@ -202,15 +201,10 @@ class ReopenDrawerExpert(WaypointExpert):
         self.skill: Any = None
         self.rng: np.random.Generator | None = None
 
-    def move(self, obs, target, grip, yaw=0.0, max_pos=None):
-        # Every motion keeps the Panda's home wrist yaw (fingers closing along y), which the bar grasp needs;
-        # the shared skills' yaw 0 would turn joint 7 a quarter turn towards its limit, and it hits that
-        # limit over a button on the +y side of the table.
-        return super().move(obs, target, grip, yaw + HOME_YAW, max_pos)
-
-    def yaw_error(self, obs, yaw):
-        # Same quarter-turn offset as ``move``, so skills that wait for the wrist to turn see the real error.
-        return super().yaw_error(obs, yaw + HOME_YAW)
+    # Every motion keeps the Panda's home wrist yaw (fingers closing along y), which the bar grasp needs;
+    # the shared skills' yaw 0 would turn joint 7 a quarter turn towards its limit, and it hits that
+    # limit over a button on the +y side of the table.
+    yaw_offset = HOME_YAW
 
     def act(self, obs):
         if self.phase == "start":

@@ -307,6 +307,14 @@ def test_train_verb_trains_the_flow_head_and_resumes_it_bit_for_bit(dataset, tmp
     cut = load_checkpoint(tmp_path / "cut" / "model.safetensors")
     assert all(torch.equal(a, b) for a, b in zip(full.state_dict().values(), cut.state_dict().values(),
                                                  strict=True))
+    # The chunk is integrated only on logged steps, and the weights do not depend on which steps those are.
+    sparse = [f if f != "1" or flags[i - 1] != "--log-every" else "3" for i, f in enumerate(flags)]
+    train_cli(demos, cache, tmp_path / "sparse", "--steps", "4", *sparse)
+    rows = [json.loads(x) for x in (tmp_path / "sparse" / "loss.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 3] and all(r["action"] > 0 for r in rows)
+    sp = load_checkpoint(tmp_path / "sparse" / "model.safetensors")
+    assert all(torch.equal(a, b) for a, b in zip(full.state_dict().values(), sp.state_dict().values(),
+                                                 strict=True))
     train_cli(demos, cache, tmp_path / "reg", "--steps", "1", "--batch-size", "4", "--dim", "32")
     with pytest.raises(AssertionError, match="its action_head is .regression."):
         train_cli(demos, cache, tmp_path / "bad", "--steps", "1", *flags,

@@ -75,6 +75,14 @@ def test_round_trip_and_resume(tmp_path):
     with pytest.raises(ValueError, match="same task and options"):
         collect(CollectConfig(task="PickPlace", episodes=4, out=str(out), image_size=64, cameras=CAMS,
                               progress=False))
+    # the file records the expert that wrote it; appending to demos of another expert (or of an unrecorded one,
+    # written before experts were recorded) is refused instead of mixing them
+    with h5py.File(out, "r") as f:
+        assert json.loads(f["data"].attrs["expert"]) == {"class": "PickPlaceExpert", "yaw_offset": 1.570796}
+    with h5py.File(out, "a") as f:
+        del f["data"].attrs["expert"]
+    with pytest.raises(ValueError, match="another expert .not recorded"):
+        collect(_cfg(out, 4))
 
 
 def _synthetic_episode(seed, T=40, img=32):
