@@ -25,12 +25,13 @@ KEY = "memory_critical"
 
 
 def memory_critical(task: str, obs: dict[str, np.ndarray], actions: np.ndarray, prompt: str,
-                    tol: float = 1e-3) -> np.ndarray:
-    """One demo's observations ``{key: (T, ...)}`` and recorded actions (T, A) -> (T,) bool."""
-    from dynamem.sim_eval.tasks import get_task_class
+                    tol: float = 1e-3, expert_record: str | bytes | None = None) -> np.ndarray:
+    """One demo's observations ``{key: (T, ...)}`` and recorded actions (T, A) -> (T,) bool. ``expert_record``: the
+    file's ``data.attrs["expert"]`` (None: written before experts were recorded), so the memoryless expert is the
+    one that wrote the demo (an expert that grasps at another wrist yaw would differ on every step)."""
+    from dynamem.sim_eval.collect import recorded_expert
 
-    cls = get_task_class(task)
-    memoryless = cls.make_expert(memoryless=True)
+    memoryless = recorded_expert(task, expert_record, memoryless=True)
     memoryless.reset()
     T = len(actions)
     keys = [k for k in obs if k.startswith("privileged/") or k in ("observation/state", "observation/prev_action")]
@@ -71,6 +72,7 @@ def relabel_file(path: str | Path, tol: float = 1e-3) -> dict:
     with h5py.File(path, "r") as f:
         task = f["data"].attrs.get("task") or json.loads(f["data"].attrs["env_args"])["env_name"]
         task = task.decode() if isinstance(task, bytes) else str(task)
+        record = f["data"].attrs.get("expert")
     with DemoFile(path) as demos:
         names = list(demos.names)
     steps = marked = 0
@@ -80,7 +82,7 @@ def relabel_file(path: str | Path, tol: float = 1e-3) -> dict:
             obs = _read_obs(g["obs"], h5py)
             prompt = g.attrs["instruction"]
             prompt = prompt.decode() if isinstance(prompt, bytes) else str(prompt)
-            crit = memory_critical(task, obs, np.asarray(g["actions"][()], np.float32), prompt, tol)
+            crit = memory_critical(task, obs, np.asarray(g["actions"][()], np.float32), prompt, tol, record)
             if KEY in g:
                 del g[KEY]
             g.create_dataset(KEY, data=crit)

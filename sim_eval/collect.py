@@ -207,6 +207,29 @@ def expert_info(task: str) -> dict[str, Any]:
     return {"class": type(ex).__name__, "yaw_offset": round(float(getattr(ex, "yaw_offset", 0.0)), 6)}
 
 
+# The yaw offsets of the experts that wrote demo files without an "expert" record (before 45d11f2, 2026-12-24).
+UNRECORDED_YAW_OFFSET = {"PickPlace": 0.0, "PutBackBlock": 0.0}
+
+
+def recorded_expert(task: str, record: str | bytes | None, memoryless: bool = False):
+    """The task's expert as it was when it wrote a file: ``record`` is the file's ``data.attrs["expert"]`` (JSON),
+    or None for a file written before experts were recorded. A pass that compares an expert's actions with the
+    recorded ones (the relabel) has to use this one, not today's."""
+    from .tasks import get_task_class
+
+    ex = get_task_class(task).make_expert(memoryless=memoryless)
+    if record is None:
+        if task in UNRECORDED_YAW_OFFSET:
+            ex.yaw_offset = UNRECORDED_YAW_OFFSET[task]
+        return ex
+    info = json.loads(record)
+    if info.get("class") != type(ex).__name__:
+        raise ValueError(f"the file was written by {info.get('class')}, not {type(ex).__name__}: another task?")
+    if hasattr(ex, "yaw_offset"):
+        ex.yaw_offset = float(info.get("yaw_offset", 0.0))
+    return ex
+
+
 class DemoFile:
     """The parent's handle on the main file: open briefly per append, never left half-written."""
 

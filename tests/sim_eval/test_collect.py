@@ -239,3 +239,26 @@ def test_sigkill_during_appends_never_corrupts_the_file(tmp_path):
                 assert d.actions.shape == (60, 7) and d.obs["observation/image"].shape == (60, 32, 32, 3)
         assert len(seeds) == len(set(seeds)) == df.count
     assert df.count > 6
+
+
+def test_the_relabel_compares_with_the_expert_that_wrote_the_file(tmp_path):
+    """PickPlace marks no memory-critical step: its memoryless expert is its expert. Judged against another
+    expert's record (yaw offset 0, the grasp of the experts before 45d11f2; or no record, which means that expert
+    for PickPlace), the same demo differs on its wrist at nearly every step: the relabel must use the recorded one."""
+    from dynamem.memvla.relabel import relabel_file
+    from dynamem.sim_eval.collect import recorded_expert
+
+    out = tmp_path / "demos.h5"
+    collect(_cfg(out, 1))
+    assert relabel_file(out)["marked"] == 0
+    with h5py.File(out, "a") as f:
+        f["data"].attrs["expert"] = json.dumps({"class": "PickPlaceExpert", "yaw_offset": 0.0})
+    r = relabel_file(out)
+    assert r["marked"] > r["steps"] // 2, r
+    with h5py.File(out, "a") as f:
+        del f["data"].attrs["expert"]
+    assert relabel_file(out)["marked"] == r["marked"]
+    assert recorded_expert("PutBackBlock", None).yaw_offset == 0.0
+    assert recorded_expert("BinFill", None).yaw_offset == pytest.approx(np.pi / 2)
+    with pytest.raises(ValueError, match="written by PickPlaceExpert"):
+        recorded_expert("BinFill", json.dumps({"class": "PickPlaceExpert", "yaw_offset": 0.0}))
