@@ -3,6 +3,8 @@
 # control arms (memory zeroed throughout training) on the same 120 PickPlace expert demos, one per action head,
 # trained side by side, then evaluated in one `dynamem eval` on seeds 0-49 (eval.toml beside this script).
 #   bash docs/figures/memvla_flow/run.sh            # from the repository root; writes runs/flow-vs-regression
+# Since 45d11f2 (2026-12-24) PickPlace and PutBackBlock demos come from the HOME_YAW experts; the card's figures for
+# this config were measured on the earlier experts' demos, which cfc773c collects (docs/memvla.md, "Which expert").
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 mkdir -p runs/flow-vs-regression/train && cd runs/flow-vs-regression
