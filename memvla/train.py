@@ -241,6 +241,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     import h5py
     from dynamem.memory.cache import config_from_cache, read_cache
     from dynamem.memory.reads import episode_reads, step_labels
+    from dynamem.sim_eval.collect import expert_of_file
     from dynamem.sim_eval.demos import DemoReader
 
     from .scene import SCENE_PREFIX, scene_layout, scene_matrix
@@ -248,7 +249,15 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     episodes: list[Episode] = []
     slots, multi = None, None
     marked = 0
+    experts: dict[str, tuple[str, dict]] = {}      # task -> (first file, its expert): one expert per task
     for dpath, cpath in zip(demo_paths, cache_paths):
+        with h5py.File(dpath, "r") as raw:
+            task = json.loads(raw["data"].attrs["env_args"])["env_name"]
+            ex = expert_of_file(task, raw["data"].attrs.get("expert"))
+        first, seen = experts.setdefault(task, (str(dpath), ex))
+        if seen != ex:
+            raise ValueError(f"{dpath} was labelled by {ex}, but {first} by {seen}: one task's demos and DAgger "
+                             f"rounds must come from one expert (collect or roll out again with one)")
         attrs, caches = read_cache(str(cpath))
         mem_cfg = config_from_cache(attrs)
         by_name = {c.name: c for c in caches}

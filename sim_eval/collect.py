@@ -211,6 +211,17 @@ def expert_info(task: str) -> dict[str, Any]:
 UNRECORDED_YAW_OFFSET = {"PickPlace": 0.0, "PutBackBlock": 0.0}
 
 
+def expert_of_file(task: str, record: str | bytes | None) -> dict[str, Any]:
+    """``expert_info`` of the expert that wrote a file, from its ``data.attrs["expert"]`` (None: unrecorded)."""
+    if record is not None:
+        return dict(json.loads(record))
+    try:
+        ex = recorded_expert(task, None)
+    except (ValueError, ImportError):     # not a registered task (a synthetic file), or no sim installed
+        return {"class": None, "yaw_offset": None}
+    return {"class": type(ex).__name__, "yaw_offset": round(float(getattr(ex, "yaw_offset", 0.0)), 6)}
+
+
 def recorded_expert(task: str, record: str | bytes | None, memoryless: bool = False):
     """The task's expert as it was when it wrote a file: ``record`` is the file's ``data.attrs["expert"]`` (JSON),
     or None for a file written before experts were recorded. A pass that compares an expert's actions with the

@@ -545,3 +545,21 @@ def test_balance_tasks_draws_every_task_with_the_same_weight(dataset, tmp_path, 
                                           "Synthetic": 0.5 if balance else 2 / 3}, abs=1e-4)
     assert share[False] < 0.42 < share[True]    # 256 draws each: ~0.33 against ~0.5
     assert "balance_tasks" not in tr.TrainConfig(demos=("d",), caches=("c",), out="o").resume_key()
+
+
+def test_training_refuses_one_tasks_demos_from_two_experts(dataset, tmp_path):
+    """A DAgger round labelled by today's expert beside demos of the expert before 45d11f2 (or any two experts of
+    one task) would train on two label distributions: ``load_training_data`` refuses, naming both files."""
+    import shutil
+
+    import h5py
+    from dynamem.memvla.train import load_training_data
+
+    demos, cache, _, _ = dataset
+    other = tmp_path / "other.h5"
+    shutil.copy(demos, other)
+    assert len(load_training_data([demos, str(other)], [cache, cache]).episodes) == 4   # same (unrecorded) expert
+    with h5py.File(other, "a") as f:
+        f["data"].attrs["expert"] = json.dumps({"class": "SyntheticExpert", "yaw_offset": 1.570796})
+    with pytest.raises(ValueError, match="one task's demos and DAgger rounds must come from one expert"):
+        load_training_data([demos, str(other)], [cache, cache])
