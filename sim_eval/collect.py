@@ -261,9 +261,10 @@ class DemoFile:
                     raise ValueError(f"{self.path} holds {old['env_name']} demos with env_kwargs "
                                      f"{old['env_kwargs']}; resume with the same task and options, or "
                                      f"write to another file")
-                was = json.loads(data.attrs.get("expert", "null"))
+                record = data.attrs.get("expert")
+                was = expert_of_file(cfg.task, record)
                 if was != expert and len(data):
-                    what = was or "not recorded: written before experts were recorded"
+                    what = was if record is not None else f"not recorded: written before 45d11f2, so {was}"
                     raise ValueError(f"{self.path} holds demos of another expert ({what}; this one is {expert}); "
                                      f"appending would mix them: write to another file")
                 data.attrs["expert"] = json.dumps(expert)
@@ -290,7 +291,7 @@ class DemoFile:
                 return False
             if int(data.attrs.get("total", -1)) != sum(int(g.attrs["num_samples"]) for g in groups):
                 return False
-            if json.loads(data.attrs.get("expert", "null")) != expert_info(self.cfg.task) and \
+            if expert_of_file(self.cfg.task, data.attrs.get("expert")) != expert_info(self.cfg.task) and \
                     len(groups) < self.cfg.episodes:
                 return False    # more demos wanted from another expert: the append path refuses to mix them
             self._take_state(data, [])

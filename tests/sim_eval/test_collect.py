@@ -81,8 +81,13 @@ def test_round_trip_and_resume(tmp_path):
         assert json.loads(f["data"].attrs["expert"]) == {"class": "PickPlaceExpert", "yaw_offset": 1.570796}
     with h5py.File(out, "a") as f:
         del f["data"].attrs["expert"]
-    with pytest.raises(ValueError, match="another expert .not recorded"):
+    with pytest.raises(ValueError, match="another expert .not recorded: written before 45d11f2"):
         collect(_cfg(out, 4))
+    # an unrecorded file of a task whose expert did not change (BinFill always grasped at HOME_YAW) is the same expert
+    from dynamem.sim_eval.collect import expert_info, expert_of_file
+
+    assert expert_of_file("BinFill", None) == expert_info("BinFill")
+    assert expert_of_file("PickPlace", None) != expert_info("PickPlace")
 
 
 def _synthetic_episode(seed, T=40, img=32):
