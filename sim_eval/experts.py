@@ -47,8 +47,9 @@ CLOSE = 1.0
 # Gripper pointing straight down, fingers closing along world y (the Panda's home orientation).
 DOWN_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 # WaypointExpert yaw of the Panda's home wrist. From home, joint 7 sits about 2.1 rad below its upper limit (2.90),
-# so a yaw below about -27 deg cannot be reached; a cube (symmetric under quarter turns) grasped a quarter turn
-# from the folded yaw keeps the wrist within 45 deg of home on every layout.
+# so joint 7 alone cannot reach a yaw much below -27 deg, and the other joints make up the rest only on some layouts.
+# A cube (symmetric under quarter turns) grasped a quarter turn from the folded yaw keeps the wrist within 45 deg of
+# home on every layout.
 HOME_YAW = np.pi / 2
 
 
