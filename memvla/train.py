@@ -251,13 +251,6 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
     marked = 0
     experts: dict[str, tuple[str, dict]] = {}      # task -> (first file, its expert): one expert per task
     for dpath, cpath in zip(demo_paths, cache_paths):
-        with h5py.File(dpath, "r") as raw:
-            task = json.loads(raw["data"].attrs["env_args"])["env_name"]
-            ex = expert_of_file(task, raw["data"].attrs.get("expert"))
-        first, seen = experts.setdefault(task, (str(dpath), ex))
-        if seen != ex:
-            raise ValueError(f"{dpath} was labelled by {ex}, but {first} by {seen}: one task's demos and DAgger "
-                             f"rounds must come from one expert (collect or roll out again with one)")
         attrs, caches = read_cache(str(cpath))
         mem_cfg = config_from_cache(attrs)
         by_name = {c.name: c for c in caches}
@@ -265,6 +258,11 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                 h5py.File(dpath, "r") as raw:
             if not len(reader):
                 raise ValueError(f"{dpath} has no complete demos")
+            ex = expert_of_file(reader.env_name, raw["data"].attrs.get("expert"))
+            first, seen = experts.setdefault(reader.env_name, (str(dpath), ex))
+            if seen != ex:
+                raise ValueError(f"{dpath} was labelled by {ex}, but {first} by {seen}: one task's demos and "
+                                 f"DAgger rounds must come from one expert (collect or roll out again with one)")
             hidden = _hidden_variant_fn(reader.env_name)
             for demo in reader:
                 cache = by_name.get(demo.name)

@@ -203,7 +203,10 @@ def expert_info(task: str) -> dict[str, Any]:
     2026-12-24 have no record; PickPlace's and PutBackBlock's were then written with offset 0."""
     from .tasks import get_task_class
 
-    ex = get_task_class(task).make_expert()
+    return _describe(get_task_class(task).make_expert())
+
+
+def _describe(ex) -> dict[str, Any]:
     return {"class": type(ex).__name__, "yaw_offset": round(float(getattr(ex, "yaw_offset", 0.0)), 6)}
 
 
@@ -216,10 +219,9 @@ def expert_of_file(task: str, record: str | bytes | None) -> dict[str, Any]:
     if record is not None:
         return dict(json.loads(record))
     try:
-        ex = recorded_expert(task, None)
+        return _describe(recorded_expert(task, None))
     except (ValueError, ImportError):     # not a registered task (a synthetic file), or no sim installed
         return {"class": None, "yaw_offset": None}
-    return {"class": type(ex).__name__, "yaw_offset": round(float(getattr(ex, "yaw_offset", 0.0)), 6)}
 
 
 def recorded_expert(task: str, record: str | bytes | None, memoryless: bool = False):

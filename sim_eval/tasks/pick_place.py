@@ -95,7 +95,7 @@ class PickPlaceExpert(WaypointExpert):
 
     Nothing to remember, so ``memoryless`` changes nothing (that is the point of the control task).
     The grasp is a quarter turn from the shared skill's folded yaw (``HOME_YAW``): from the folded yaw alone the
-    wrist hit joint 7's limit on 7 of seeds 0-49 (block yaw below about -27 deg) and waited out the hover; with
+    wrist hit joint 7's limit on 7 of seeds 0-49 (blocks turned clockwise by 27 deg or more) and waited out the hover; with
     the offset no episode comes near it and an episode takes 92 steps on average instead of 122 (docs/sim_eval.md).
     """
 
