@@ -41,6 +41,7 @@ name (``dynamem train --init-from``) for ``steps`` more steps. ``dagger_rounds``
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shlex
 import signal
@@ -256,6 +257,7 @@ class Study:
         self.out = Path(cfg.out)
         self.log = log
         self.timings: dict[str, float] = {}
+        self._moved = 0.0       # seconds booked to another stage by :meth:`_booked`
         # continue_from: (its out folder, its DAgger rounds); rounds 1..P and its data are read from there
         self.prev: Path | None = None
         self.prev_rounds = 0
@@ -313,11 +315,27 @@ class Study:
     def _stage(self, name: str, fn) -> None:
         if name not in self.cfg.stages:
             return
-        t0 = time.perf_counter()
+        t0, moved = time.perf_counter(), self._moved
         fn()
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        # the time of work booked to another stage while this one ran (:meth:`_booked`) is not this stage's
+        self._record(name, time.perf_counter() - t0 - (self._moved - moved))
+
+    @contextlib.contextmanager
+    def _booked(self, name: str):
+        """Work done inside the current stage whose time is booked to stage ``name``: the DAgger stage trains the
+        final arms (and the later rounds' policies), and that time is training, not rollouts."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            wall = time.perf_counter() - t0
+            self._moved += wall
+            self._record(name, wall)
+
+    def _record(self, name: str, wall_s: float) -> None:
+        self.timings[name] = self.timings.get(name, 0.0) + wall_s
         with open(self.out / "study.log", "a") as f:
-            f.write(json.dumps({"stage": name, "wall_s": round(time.perf_counter() - t0, 1),
+            f.write(json.dumps({"stage": name, "wall_s": round(wall_s, 1),
                                 "at": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
 
     def _data_root(self, rnd: int = 0) -> Path:
@@ -481,19 +499,23 @@ class Study:
             first = c.banks[0]
             for rnd in range(self.prev_rounds + 1, c.dagger_rounds + 1):
                 if rnd > self.prev_rounds + 1:
-                    self._train_arm(first, "memory", self.round_dir(first, rnd - 1), rounds=rnd - 1)
+                    with self._booked("train"):
+                        self._train_arm(first, "memory", self.round_dir(first, rnd - 1), rounds=rnd - 1)
                 self._dagger_round(first, rnd, self.round_policy(first, rnd))
                 for bank in c.banks[1:]:
                     self._dagger_caches(bank, rnd)
-            self._final_arms(rounds=c.dagger_rounds)
+            with self._booked("train"):
+                self._final_arms(rounds=c.dagger_rounds)
             return
         for bank in c.banks:
             for rnd in range(self.prev_rounds + 1, c.dagger_rounds + 1):
                 if rnd > self.prev_rounds + 1:
-                    self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
+                    with self._booked("train"):
+                        self._train_arm(bank, "memory", self.round_dir(bank, rnd - 1), rounds=rnd - 1)
                 self._dagger_round(bank, rnd, self.round_policy(bank, rnd))
-            self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
-                            for arm in self.arms(bank)])
+            with self._booked("train"):
+                self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
+                                for arm in self.arms(bank)])
 
     def round_policy(self, bank: str, rnd: int) -> Path:
         """The checkpoint DAgger round ``rnd`` rolls out: round ``rnd - 1``'s memory arm, or for round 1 the
@@ -512,6 +534,7 @@ class Study:
         from .relabel import is_relabelled, relabel_file
 
         c = self.cfg
+        self._check_dagger_expert(bank, rnd)
         jobs = []
         # one process per task, cfg.jobs at once (a rollout is single-threaded); the longest first (a task's
         # demo file size stands for its episode length), so that the last one to finish is a short one
@@ -534,6 +557,26 @@ class Study:
             if not is_relabelled(path):
                 self.log(f"relabel {path}: {json.dumps(relabel_file(path))}")
         self._dagger_caches(bank, rnd)
+
+    def _check_dagger_expert(self, bank: str, rnd: int) -> None:
+        """Refuse a DAgger round before any rollout when today's expert, which labels its states, is not the one
+        that wrote the task's demos (or the round's episodes already there): training refuses one task's data from
+        two experts (``load_training_data``), and would otherwise find out only after the rollouts."""
+        import h5py
+        from dynamem.sim_eval.collect import expert_info, expert_of_file
+
+        for task in self.cfg.tasks:
+            today = expert_info(task)
+            for path in (self.demo(task), self.dagger_demo(bank, task, rnd)):
+                if not path.is_file():
+                    continue
+                with h5py.File(path, "r") as f:
+                    wrote = expert_of_file(task, f["data"].attrs.get("expert") if "data" in f else None)
+                if wrote != today:
+                    raise ValueError(
+                        f"{path} was written by the {task} expert {wrote}, but today's expert {today} would label "
+                        f"DAgger round {rnd}: one task's demos and DAgger rounds must come from one expert. Collect "
+                        f"the demos again in a new study folder, or run this study at the commit that wrote them")
 
     def _dagger_caches(self, bank: str, rnd: int) -> None:
         """``dynamem memory cache`` of round ``rnd``'s DAgger episodes with ``bank`` (rebuilt when older)."""

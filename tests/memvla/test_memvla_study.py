@@ -333,6 +333,77 @@ def test_sigterm_to_the_study_stops_its_children(tmp_path):
                 os.kill(pid, 0)
 
 
+def test_a_dagger_round_is_refused_before_its_rollouts_when_another_expert_wrote_the_demos(tmp_path, monkeypatch):
+    """DAgger labels with today's expert: demos written by another one (PickPlace's before 45d11f2, offset 0) are
+    refused before anything is rolled out, naming the file; demos of today's expert roll out. The commands are
+    recorded, not run."""
+    import h5py
+    from dynamem.memvla.study import Study, StudyConfig
+    from dynamem.sim_eval.collect import expert_info
+
+    ckpt = tmp_path / "r0.safetensors"
+    ckpt.write_bytes(b"")
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
+                      dagger_round0=str(ckpt))
+    st = Study(cfg, log=lambda *_: None)
+    trained: list = []
+    rolled: list = []
+    st._parallel = _recording_jobs(st, trained, rolled)
+    st._run = lambda *args: None
+    demo = st.demo("PickPlace")
+    demo.parent.mkdir(parents=True)
+    old = {"class": "PickPlaceExpert", "yaw_offset": 0.0}
+    assert expert_info("PickPlace") != old
+    for record in (old, None):          # recorded, and unrecorded (= the expert of its time)
+        with h5py.File(demo, "w") as f:
+            g = f.create_group("data")
+            if record is not None:
+                g.attrs["expert"] = json.dumps(record)
+        with pytest.raises(ValueError, match=f"{demo} was written by the PickPlace expert .* DAgger round 1"):
+            st.dagger()
+        assert rolled == [] and trained == []
+    with h5py.File(demo, "a") as f:
+        f["data"].attrs["expert"] = json.dumps(expert_info("PickPlace"))
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
+    st._dagger_round("dynamem", 1, ckpt)
+    assert len(rolled) == 1
+
+
+def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_path, monkeypatch):
+    """The DAgger stage trains the final arms after its rollouts: ``study.log`` and the summary book that time to
+    ``train``, and the ``dagger`` line holds the rollouts alone."""
+    import time
+
+    from dynamem.memvla.study import Study, StudyConfig
+
+    ckpt = tmp_path / "r0.safetensors"
+    ckpt.write_bytes(b"")
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
+                      dagger_round0=str(ckpt))
+    st = Study(cfg, log=lambda *_: None)
+    trained: list = []
+    rolled: list = []
+    record = _recording_jobs(st, trained, rolled)
+
+    def parallel(jobs):
+        record(jobs)
+        if jobs and jobs[0][1][2] == "dynamem.cli":
+            time.sleep(0.5)             # the final arms' training
+
+    st._parallel = parallel
+    st._run = lambda *args: None
+    monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
+    st.out.mkdir(parents=True)
+    st._stage("train", st.train)
+    st._stage("dagger", st.dagger)
+    lines = [json.loads(x) for x in (st.out / "study.log").read_text().splitlines()]
+    booked = {x["stage"]: x["wall_s"] for x in lines if x["stage"] in ("dagger",)}
+    train = sum(x["wall_s"] for x in lines if x["stage"] == "train")
+    assert len(rolled) == 1 and len(trained) == 2
+    assert train >= 0.5 and booked["dagger"] < 0.5
+    assert st.timings["train"] >= 0.5 and st.timings["dagger"] < 0.5
+
+
 def _recording_jobs(st, trained: list, rolled: list):
     """A stand-in for ``Study._parallel`` that records the commands instead of running them: a training's argv
     goes to ``trained``; a rollout's to ``rolled``, and its episodes file and that round's cache appear (empty),
