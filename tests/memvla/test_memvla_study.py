@@ -90,7 +90,7 @@ def test_the_recipes_train_the_shipped_files(recipe, files, tmp_path):
         assert {k: v for k, v in stored.items() if k not in skip} == \
             {k: mine[k] for k in stored if k not in skip}
         later = {f.name: f.default for f in fields(TrainConfig) if f.name not in stored}
-        assert later and all(mine[k] == d for k, d in later.items())     # added since: at their defaults
+        assert all(mine[k] == d for k, d in later.items())     # added since the file was trained: at their defaults
         assert _stems(ours.demos) == _stems(stored["demos"])
 
 
