@@ -338,18 +338,10 @@ def test_a_dagger_round_is_refused_before_its_rollouts_when_another_expert_wrote
     refused before anything is rolled out, naming the file; demos of today's expert roll out. The commands are
     recorded, not run."""
     import h5py
-    from dynamem.memvla.study import Study, StudyConfig
     from dynamem.sim_eval.collect import expert_info
 
-    ckpt = tmp_path / "r0.safetensors"
-    ckpt.write_bytes(b"")
-    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
-                      dagger_round0=str(ckpt))
-    st = Study(cfg, log=lambda *_: None)
-    trained: list = []
-    rolled: list = []
+    st, ckpt, trained, rolled = _pickplace_round0_study(tmp_path)
     st._parallel = _recording_jobs(st, trained, rolled)
-    st._run = lambda *args: None
     demo = st.demo("PickPlace")
     demo.parent.mkdir(parents=True)
     old = {"class": "PickPlaceExpert", "yaw_offset": 0.0}
@@ -374,15 +366,7 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
     ``train``, and the ``dagger`` line holds the rollouts alone."""
     import time
 
-    from dynamem.memvla.study import Study, StudyConfig
-
-    ckpt = tmp_path / "r0.safetensors"
-    ckpt.write_bytes(b"")
-    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
-                      dagger_round0=str(ckpt))
-    st = Study(cfg, log=lambda *_: None)
-    trained: list = []
-    rolled: list = []
+    st, _, trained, rolled = _pickplace_round0_study(tmp_path)
     record = _recording_jobs(st, trained, rolled)
 
     def parallel(jobs):
@@ -391,7 +375,6 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
             time.sleep(0.5)             # the final arms' training
 
     st._parallel = parallel
-    st._run = lambda *args: None
     monkeypatch.setattr("dynamem.memvla.relabel.is_relabelled", lambda path: True)
     st.out.mkdir(parents=True)
     st._stage("train", st.train)
@@ -402,6 +385,20 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
     assert len(rolled) == 1 and len(trained) == 2
     assert train >= 0.5 and booked["dagger"] < 0.5
     assert st.timings["train"] >= 0.5 and st.timings["dagger"] < 0.5
+
+
+def _pickplace_round0_study(tmp_path):
+    """A PickPlace study with one DAgger round rolled out by a given (empty) round-0 file, its commands not run:
+    (study, that file, the trainings' and the rollouts' argv lists to record into)."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    ckpt = tmp_path / "r0.safetensors"
+    ckpt.write_bytes(b"")
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
+                      dagger_round0=str(ckpt))
+    st = Study(cfg, log=lambda *_: None)
+    st._run = lambda *args: None
+    return st, ckpt, [], []
 
 
 def _recording_jobs(st, trained: list, rolled: list):
