@@ -366,6 +366,9 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
     ``train``, and the ``dagger`` line holds the rollouts alone."""
     import time
 
+    from dynamem.sim_eval.collect import expert_info
+
+    expert_info("PickPlace")    # the DAgger stage's expert check imports the sim: not inside the timed stage
     st, _, trained, rolled = _pickplace_round0_study(tmp_path)
     record = _recording_jobs(st, trained, rolled)
 
