@@ -48,9 +48,10 @@ def probe(checkpoint: str, task: str, seed: int, out: Path, replan: int = 5) -> 
     env = make_task(task, image_size=128, cameras=("agentview",), privileged=True)
     policy = DynaMem(MemVLAPolicy(checkpoint), MemoryConfig())
     expert = get_task_class(task).make_expert()
-    if "privileged/block_pos" not in env.reset(seed=seed)[0]:
-        raise SystemExit(f"{task} has no block to probe (privileged/block_pos): PickPlace or PutBackBlock")
     obs, _ = env.reset(seed=seed)
+    if "privileged/block_pos" not in obs:
+        env.close()
+        raise SystemExit(f"{task} has no block to probe (privileged/block_pos): PickPlace or PutBackBlock")
     expert.reset()
     ctx = EpisodeContext(f"probe-{seed}")
     policy.setup_episode(ctx)
