@@ -111,7 +111,8 @@ class StudyConfig:
     dagger_seed_start: int = 2000
     dagger_rounds: int = 1    # rounds of dagger_episodes each; round r >= 2 rolls out round r-1's memory arm
     # an existing memory checkpoint that DAgger round 1 rolls out instead of a round 0 trained here (a finished
-    # study's train/BANK/memory/model.safetensors: the demos-alone memory arm, which is what round 0 is); one bank
+    # study's train/BANK/memory/model.safetensors: the demos-alone memory arm, which is what round 0 is); one bank.
+    # Several, comma-separated, are served as one memvla server serves them (each task by the first that knows it)
     dagger_round0: str = ""
     # several banks, one comparison (the model card's bank rows): every bank trains on the same DAgger episodes,
     # rolled out once by the first bank's policy and cached with each bank, and one control arm, trained with the
@@ -517,20 +518,24 @@ class Study:
                 self._parallel([self._train_job(bank, arm, self.run_dir(bank, arm), rounds=c.dagger_rounds)
                                 for arm in self.arms(bank)])
 
-    def round_policy(self, bank: str, rnd: int) -> Path:
+    def round_policy(self, bank: str, rnd: int) -> Path | str:
         """The checkpoint DAgger round ``rnd`` rolls out: round ``rnd - 1``'s memory arm, or for round 1 the
         ``dagger_round0`` checkpoint where one is given, or ``continue_from``'s memory arm for the first round run
-        here (refused if it is not there)."""
+        here (refused if it is not there). ``dagger_round0`` may list several checkpoints, comma-separated: the
+        rollouts serve them as one ``memvla`` server does, each task by the first file whose prompts hold it (the
+        main job's per-task models); every file must be there."""
         if rnd == 1 and self.cfg.dagger_round0:
-            path = Path(self.cfg.dagger_round0)
-            if not path.is_file():
-                raise FileNotFoundError(f"dagger_round0 = {str(path)!r}: no such checkpoint")
-            return path
+            parts = [p.strip() for p in self.cfg.dagger_round0.split(",") if p.strip()]
+            for part in parts:
+                if not Path(part).is_file():
+                    raise FileNotFoundError(f"dagger_round0 = {self.cfg.dagger_round0!r}: no such checkpoint "
+                                            f"{part!r}")
+            return Path(parts[0]) if len(parts) == 1 else ",".join(parts)
         if self.prev is not None and rnd == self.prev_rounds + 1:
             return self._prev_arm(self.prev, bank, "memory")
         return self.round_dir(bank, rnd - 1) / "model.safetensors"
 
-    def _dagger_round(self, bank: str, rnd: int, ckpt: Path) -> None:
+    def _dagger_round(self, bank: str, rnd: int, ckpt: Path | str) -> None:
         from .relabel import is_relabelled, relabel_file
 
         c = self.cfg

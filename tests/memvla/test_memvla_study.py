@@ -454,6 +454,14 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
     ckpt.write_bytes(b"")
     assert st.round_policy("dynamem", 1) == ckpt
     assert st.round_policy("dynamem", 2) == st.round_dir("dynamem", 1) / "model.safetensors"
+    # several files, routed by prompt as one memvla server routes them: all must be there, and round 1 gets them all
+    other = tmp_path / "other.safetensors"
+    listed = Study(StudyConfig(out=str(tmp_path / "s2"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
+                               dagger_round0=f"{ckpt}, {other}"), log=logs.append)
+    with pytest.raises(FileNotFoundError, match="no such checkpoint .*other.safetensors"):
+        listed.round_policy("dynamem", 1)
+    other.write_bytes(b"")
+    assert listed.round_policy("dynamem", 1) == f"{ckpt},{other}"
 
 
 def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monkeypatch):
