@@ -1,6 +1,7 @@
 """Roll a memvla checkpoint out in process and log what its grasp does, step by step.
 
     MUJOCO_GL=egl .venv/bin/python scripts/probe_grasp.py CHECKPOINT [--task PickPlace] [--seeds 33] [--out DIR]
+                                                          [--max-steps N]
 
 For each seed it runs the checkpoint under DynaMem (the server's middleware, in process; chunks replayed with
 replan 5 as ``ActionChunkBroker`` does) and writes ``DIR/seedN.jsonl``: per step the end-effector position, the
@@ -36,7 +37,8 @@ def gripper_yaw(expert, obs) -> float:
     return float(np.arctan2(rz[1, 0], rz[0, 0]))
 
 
-def probe(checkpoint: str, task: str, seed: int, out: Path, replan: int = 5) -> dict:
+def probe(checkpoint: str, task: str, seed: int, out: Path, replan: int = 5, max_steps: int = 0) -> dict:
+    """One seed's rollout (``max_steps`` > 0 stops it early; 0 runs to the task's horizon) -> its summary."""
     import torch
     from dynamem.memory.config import MemoryConfig
     from dynamem.memory.middleware import DynaMem
@@ -59,7 +61,7 @@ def probe(checkpoint: str, task: str, seed: int, out: Path, replan: int = 5) -> 
     closest, closed, q7_max = np.inf, False, 0.0
     rows = []
     try:
-        for t in range(env.horizon):
+        for t in range(min(env.horizon, max_steps) if max_steps > 0 else env.horizon):
             label = np.clip(np.asarray(expert.act(obs), np.float32), -1, 1)
             ctx.step = t
             served = policy.act(obs, ctx).actions     # every step reaches DynaMem, as the client streams it
@@ -103,11 +105,14 @@ def main() -> None:
     ap.add_argument("--seeds", default="33", help="comma-separated seeds (default 33)")
     ap.add_argument("--replan", type=int, default=5)
     ap.add_argument("--out", default="runs/probe", help="where seedN.jsonl goes (default runs/probe)")
+    ap.add_argument("--max-steps", type=int, default=0, help="stop each rollout after N steps (0: the horizon)")
     a = ap.parse_args()
+    if a.max_steps < 0:
+        raise SystemExit(f"--max-steps must be >= 0, got {a.max_steps}")
     if not Path(a.checkpoint).is_file():
         raise SystemExit(f"{a.checkpoint}: no such checkpoint")
     for s in (int(x) for x in a.seeds.split(",")):
-        print(json.dumps(probe(a.checkpoint, a.task, s, Path(a.out), a.replan)), flush=True)
+        print(json.dumps(probe(a.checkpoint, a.task, s, Path(a.out), a.replan, a.max_steps)), flush=True)
 
 
 if __name__ == "__main__":
