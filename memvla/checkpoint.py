@@ -57,6 +57,21 @@ def save_checkpoint(path: str | Path, net: MemVLANet, meta: dict[str, str] | Non
         st.save_file(tensors, str(tmp), metadata=md)
 
 
+def checkpoint_paths(spec: str) -> list[str]:
+    """``"a.safetensors, b.safetensors"`` -> ``["a.safetensors", "b.safetensors"]``: the comma-separated checkpoint
+    list that one ``memvla`` server serves (each prompt by the first file that knows it), blanks dropped."""
+    return [p.strip() for p in str(spec).split(",") if p.strip()]
+
+
+def checkpoint_prompts(path: str | Path) -> tuple[str, ...]:
+    """The prompt vocabulary stored in a checkpoint's metadata (no weights read)."""
+    md = read_metadata(path)
+    try:
+        return tuple(MemVLAConfig.from_json(md["config"]).prompts)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad or missing network config in the metadata ({exc})") from None
+
+
 def read_metadata(path: str | Path) -> dict[str, str]:
     from safetensors import safe_open
 

@@ -525,15 +525,37 @@ class Study:
         rollouts serve them as one ``memvla`` server does, each task by the first file whose prompts hold it (the
         main job's per-task models); every file must be there."""
         if rnd == 1 and self.cfg.dagger_round0:
-            parts = [p.strip() for p in self.cfg.dagger_round0.split(",") if p.strip()]
-            for part in parts:
-                if not Path(part).is_file():
-                    raise FileNotFoundError(f"dagger_round0 = {self.cfg.dagger_round0!r}: no such checkpoint "
-                                            f"{part!r}")
+            parts = self.check_round0()
             return Path(parts[0]) if len(parts) == 1 else ",".join(parts)
         if self.prev is not None and rnd == self.prev_rounds + 1:
             return self._prev_arm(self.prev, bank, "memory")
         return self.round_dir(bank, rnd - 1) / "model.safetensors"
+
+    def check_round0(self) -> list[str]:
+        """``dagger_round0``'s files, checked before anything runs: each must exist, and together they must know
+        every prompt the study's tasks can give (a rollout of an unknown prompt would be refused by the server
+        only once the DAgger stage starts, after the collection)."""
+        from dynamem.sim_eval.tasks import get_task_class
+
+        from .checkpoint import checkpoint_paths, checkpoint_prompts
+
+        spec = self.cfg.dagger_round0
+        parts = checkpoint_paths(spec)
+        if not parts:
+            raise ValueError(f"dagger_round0 = {spec!r} names no checkpoint")
+        known: set[str] = set()
+        for part in parts:
+            if not Path(part).is_file():
+                raise FileNotFoundError(f"dagger_round0 = {spec!r}: no such checkpoint {part!r}")
+            known.update(checkpoint_prompts(part))
+        for task in self.cfg.tasks:
+            missing = [p for p in get_task_class(task).instructions(**self.cfg.task_options.get(task, {}))
+                       if p not in known]
+            if missing:
+                raise ValueError(f"dagger_round0 = {spec!r} cannot roll out {task}: no listed checkpoint knows "
+                                 f"the prompt(s) {missing}; list one trained on {task}, or train round 0 here "
+                                 f"(dagger_round0 = \"\")")
+        return parts
 
     def _dagger_round(self, bank: str, rnd: int, ckpt: Path | str) -> None:
         from .relabel import is_relabelled, relabel_file
@@ -652,6 +674,8 @@ class Study:
         self.out.mkdir(parents=True, exist_ok=True)
         write_text(self.out / "study_config.json", json.dumps(asdict(self.cfg), indent=1))
         t0 = time.perf_counter()
+        if self.cfg.dagger_round0 and self.cfg.dagger_episodes:
+            self.check_round0()
         self._stage("collect", self.collect)
         self._stage("relabel", self.relabel)
         self._stage("cache", self.caches)

@@ -31,14 +31,14 @@ class MemVLAPolicy(BasePolicy):
     def __init__(self, checkpoint: str, device: str = "cpu", threads: int = 1, memory: bool = True):
         import torch
         from dynamem.memory.encoders import pin_torch_threads
-        from dynamem.memvla.checkpoint import load_checkpoint
+        from dynamem.memvla.checkpoint import checkpoint_paths, load_checkpoint
 
         self.threads = int(threads)
         self._pin = pin_torch_threads
         pin_torch_threads(self.threads)
         self._torch = torch
         self.checkpoint = str(checkpoint)
-        paths = [c.strip() for c in self.checkpoint.split(",") if c.strip()]
+        paths = checkpoint_paths(self.checkpoint)
         if not paths:
             raise ValueError("backbone 'memvla' needs --arg checkpoint=PATH[,PATH...]")
         self.nets = [load_checkpoint(c, device) for c in paths]

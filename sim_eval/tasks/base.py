@@ -282,6 +282,12 @@ class MemoryTask(ManipulationEnv):
     def instruction(self) -> str:
         raise NotImplementedError
 
+    @classmethod
+    def instructions(cls, **options: Any) -> tuple[str, ...]:
+        """Every instruction an episode of this task can give under these task options (without building the
+        env): what a prompt-conditioned model must know to serve the task."""
+        raise NotImplementedError
+
     def stage_names(self) -> tuple[str, ...]:
         raise NotImplementedError
 

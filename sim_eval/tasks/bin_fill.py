@@ -202,7 +202,15 @@ class BinFillTask(MemoryTask):
         return int(self.layout["n"])
 
     def instruction(self) -> str:
-        return f"put {WORDS[self.n]} red cubes in the bin, then press the yellow button"
+        return self._instruction(self.n)
+
+    @staticmethod
+    def _instruction(n: int) -> str:
+        return f"put {WORDS[n]} red cubes in the bin, then press the yellow button"
+
+    @classmethod
+    def instructions(cls, n_cubes: int | None = None, **options):
+        return tuple(cls._instruction(n) for n in ([n_cubes] if n_cubes is not None else sorted(WORDS)))
 
     def stage_names(self):
         names = []

@@ -66,6 +66,10 @@ class PickPlaceTask(MemoryTask):
     def instruction(self) -> str:
         return "pick up the orange block and place it on the blue square"
 
+    @classmethod
+    def instructions(cls, **options):
+        return ("pick up the orange block and place it on the blue square",)
+
     def stage_names(self):
         return ("lift block", "block on target, released")
 

@@ -82,7 +82,15 @@ class PressButtonNTask(MemoryTask):
         return int(self.layout["n"])
 
     def instruction(self) -> str:
-        return f"press the red button {WORDS[self.n]}, then press the green button"
+        return self._instruction(self.n)
+
+    @staticmethod
+    def _instruction(n: int) -> str:
+        return f"press the red button {WORDS[n]}, then press the green button"
+
+    @classmethod
+    def instructions(cls, n_presses: int | None = None, **options):
+        return tuple(cls._instruction(n) for n in ([n_presses] if n_presses is not None else sorted(WORDS)))
 
     def stage_names(self):
         return tuple(f"press {k}" for k in range(1, self.n + 1)) + ("confirm with count == N",)

@@ -78,8 +78,12 @@ class PutBackBlockTask(MemoryTask):
             self.presses_on_centre += 1
 
     def instruction(self) -> str:
-        return ("move the block to the white pad, press the red button once, then put the block back on the "
-                "mat it came from")
+        return self.instructions()[0]
+
+    @classmethod
+    def instructions(cls, **options):
+        return (("move the block to the white pad, press the red button once, then put the block back on the "
+                 "mat it came from"),)
 
     def stage_names(self):
         return ("lift block off its mat", "block on centre, released", "one press while block on centre",

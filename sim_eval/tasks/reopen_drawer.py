@@ -100,7 +100,11 @@ class ReopenDrawerTask(MemoryTask):
         return int(self.layout["open_drawer"])
 
     def instruction(self) -> str:
-        return "close the open drawer, press the red button, then open that same drawer again"
+        return self.instructions()[0]
+
+    @classmethod
+    def instructions(cls, **options):
+        return ("close the open drawer, press the red button, then open that same drawer again",)
 
     def stage_names(self):
         return (f"close drawer {self.target}", "press the button", f"open drawer {self.target} again")

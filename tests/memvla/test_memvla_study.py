@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,8 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("torch")
+
+SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "memvla"   # the shipped memvla files
 
 
 def test_study_config_refuses_what_would_make_the_study_wrong(tmp_path):
@@ -391,12 +394,13 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
 
 
 def _pickplace_round0_study(tmp_path):
-    """A PickPlace study with one DAgger round rolled out by a given (empty) round-0 file, its commands not run:
-    (study, that file, the trainings' and the rollouts' argv lists to record into)."""
+    """A PickPlace study with one DAgger round rolled out by a given round-0 file (a copy of the shipped PickPlace
+    model: the study reads its prompts), its commands not run: (study, that file, the trainings' and the rollouts'
+    argv lists to record into)."""
     from dynamem.memvla.study import Study, StudyConfig
 
     ckpt = tmp_path / "r0.safetensors"
-    ckpt.write_bytes(b"")
+    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
     cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
                       dagger_round0=str(ckpt))
     st = Study(cfg, log=lambda *_: None)
@@ -451,17 +455,27 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
     with pytest.raises(FileNotFoundError, match="dagger_round0 .*no such checkpoint"):
         st.dagger()
     ckpt.parent.mkdir(parents=True)
-    ckpt.write_bytes(b"")
+    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
     assert st.round_policy("dynamem", 1) == ckpt
     assert st.round_policy("dynamem", 2) == st.round_dir("dynamem", 1) / "model.safetensors"
     # several files, routed by prompt as one memvla server routes them: all must be there, and round 1 gets them all
     other = tmp_path / "other.safetensors"
-    listed = Study(StudyConfig(out=str(tmp_path / "s2"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
-                               dagger_round0=f"{ckpt}, {other}"), log=logs.append)
+    listed = Study(StudyConfig(out=str(tmp_path / "s2"), tasks=("PickPlace", "PressButtonN"), dagger_episodes=2,
+                               jobs=1, dagger_round0=f"{ckpt}, {other}"), log=logs.append)
     with pytest.raises(FileNotFoundError, match="no such checkpoint .*other.safetensors"):
         listed.round_policy("dynamem", 1)
-    other.write_bytes(b"")
+    shutil.copy(SHIPPED / "pressbutton_binfill.memory.safetensors", other)
     assert listed.round_policy("dynamem", 1) == f"{ckpt},{other}"
+    # a task whose prompts no listed file knows is refused before the study collects anything
+    uncovered = Study(StudyConfig(out=str(tmp_path / "s3"), tasks=("PickPlace", "ReopenDrawer"), dagger_episodes=2,
+                                  jobs=1, dagger_round0=f"{ckpt},{other}"), log=logs.append)
+    uncovered.collect = lambda: pytest.fail("collected before checking dagger_round0")
+    with pytest.raises(ValueError, match="cannot roll out ReopenDrawer: no listed checkpoint knows .*drawer"):
+        uncovered.run()
+    # one fixed count is enough when only that count's prompt is known
+    bf = Study(StudyConfig(out=str(tmp_path / "s4"), tasks=("BinFill",), dagger_episodes=2, jobs=1,
+                           dagger_round0=str(other), task_options={"BinFill": {"n_cubes": 3}}), log=logs.append)
+    assert bf.check_round0() == [str(other)]
 
 
 def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monkeypatch):
@@ -473,8 +487,8 @@ def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monk
 
     from dynamem.cli import build_parser
 
-    ckpt = tmp_path / "r0.safetensors"
-    ckpt.write_bytes(b"")
+    ckpt = tmp_path / "r0.safetensors"       # a PutBackBlock model: the study reads its prompts
+    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
     banks = ("dynamem", "multibank", "slot")
     with pytest.raises(ValueError, match="share_across_banks"):       # without sharing: one bank only
         StudyConfig(out=str(tmp_path), dagger_episodes=2, banks=banks, dagger_round0=str(ckpt))

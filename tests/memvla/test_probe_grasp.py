@@ -36,12 +36,14 @@ def test_probe_grasp_logs_every_step_of_a_rollout(tmp_path):
         for row in rows:
             assert len(row["eef"]) == len(row["block"]) == 3 and len(row["action"]) == len(row["expert"]) == 7
             assert all(-1 <= v <= 1 for v in row["action"] + row["expert"])
-            assert abs(row["q7"]) <= 2.8973 + 1e-3 and -180 <= row["gripper_yaw_deg"] <= 180
+            assert abs(row["q7"]) <= 2.8973 + 1e-3
         assert s["max_abs_q7"] == max(abs(row["q7"]) for row in rows)
         assert s["gripper_closed"] == any(row["action"][6] > 0 for row in rows)
-    # the two seeds start from different blocks
-    first = [json.loads(Path(s["log"]).read_text().splitlines()[0])["block"] for s in summaries]
-    assert first[0] != first[1]
+    first = [json.loads(Path(s["log"]).read_text().splitlines()[0]) for s in summaries]
+    # the two seeds start from different blocks, with the arm at the same home pose (robosuite's initial-joint
+    # noise is about a degree): the gripper's yaw about the vertical agrees, read off the gripper's frame
+    assert first[0]["block"] != first[1]["block"]
+    assert abs(first[0]["gripper_yaw_deg"] - first[1]["gripper_yaw_deg"]) < 10
 
 
 def test_probe_grasp_refuses_a_task_without_a_block(tmp_path):

@@ -171,3 +171,20 @@ def test_missing_sim_message_names_the_extra_only_when_a_sim_package_is_missing(
     assert "libgthread-2.0.so.0" in msg and "pip install" not in msg
     other = ModuleNotFoundError("No module named 'cv2'", name="cv2")
     assert "cv2" in missing_sim_message(other, "x") and "pip install 'dynamem[sim]'" not in missing_sim_message(other, "x")
+
+
+def test_instructions_list_every_prompt_an_episode_gives(pixel_env):
+    """``instructions()`` (no env built) holds the prompt of every episode; a fixed count option narrows it to one."""
+    env = pixel_env
+    listed = env.task_cls.instructions(**env.options)
+    assert len(set(listed)) == len(listed) >= 1
+    seen = set()
+    for seed in range(12):
+        obs, _ = env.reset(seed=seed)
+        assert obs["prompt"] in listed, (seed, obs["prompt"])
+        seen.add(obs["prompt"])
+    # the counted tasks draw N from the seed: 12 seeds show more than one of their prompts
+    assert len(seen) > 1 if len(listed) > 1 else seen == set(listed)
+    fixed = {"PressButtonN": {"n_presses": 3}, "BinFill": {"n_cubes": 2}}.get(env.task_cls.task_name)
+    if fixed:
+        assert len(env.task_cls.instructions(**fixed)) == 1 and env.task_cls.instructions(**fixed)[0] in listed
