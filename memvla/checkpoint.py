@@ -63,13 +63,32 @@ def checkpoint_paths(spec: str) -> list[str]:
     return [p.strip() for p in str(spec).split(",") if p.strip()]
 
 
-def checkpoint_prompts(path: str | Path) -> tuple[str, ...]:
-    """The prompt vocabulary stored in a checkpoint's metadata (no weights read)."""
+def read_config(path: str | Path) -> MemVLAConfig:
+    """The network config stored in a memvla checkpoint's metadata (no weights read). Raises
+    :class:`CheckpointError` for a file that is not a memvla checkpoint or whose config does not parse."""
     md = read_metadata(path)
+    if md.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a memvla checkpoint (metadata format {md.get('format')!r}, "
+                              f"expected {CHECKPOINT_FORMAT!r})")
     try:
-        return tuple(MemVLAConfig.from_json(md["config"]).prompts)
+        return MemVLAConfig.from_json(md["config"])
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad or missing network config in the metadata ({exc})") from None
+
+
+# what the wire carries: checkpoints served by one memvla server must agree on these
+WIRE_FIELDS = ("state_dim", "action_dim", "chunk_len", "prev_action")
+
+
+def check_same_wire(named: list[tuple[str, MemVLAConfig]]) -> None:
+    """Refuse checkpoints that one server cannot serve together: they must agree on :data:`WIRE_FIELDS`."""
+    first, cfg = named[0]
+    for path, other in named[1:]:
+        for field in WIRE_FIELDS:
+            if getattr(other, field) != getattr(cfg, field):
+                raise ValueError(f"memvla checkpoints {first} and {path} disagree on {field} "
+                                 f"({getattr(cfg, field)!r} vs {getattr(other, field)!r}); one server "
+                                 f"can only serve checkpoints with the same observation and action layout")
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -91,15 +110,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> MemVLANet:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"memvla checkpoint {path} does not exist (train one with `dynamem train`)")
-    md = read_metadata(path)
-    if md.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a memvla checkpoint (metadata format {md.get('format')!r}, "
-                              f"expected {CHECKPOINT_FORMAT!r})")
-    try:
-        cfg = MemVLAConfig.from_json(md["config"])
-    except (KeyError, ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path}: bad or missing network config in the metadata ({exc})") from None
-    net = MemVLANet(cfg)
+    net = MemVLANet(read_config(path))
     tensors = st.load_file(str(path))
     want = net.state_dict()
     missing = sorted(set(want) - set(tensors))

@@ -525,29 +525,39 @@ class Study:
         rollouts serve them as one ``memvla`` server does, each task by the first file whose prompts hold it (the
         main job's per-task models); every file must be there."""
         if rnd == 1 and self.cfg.dagger_round0:
-            parts = self.check_round0()
+            from .checkpoint import checkpoint_paths
+
+            # checked only while a rollout is still to run (a resumed study need not keep the file)
+            parts = self.check_round0() if self.round0_pending() else checkpoint_paths(self.cfg.dagger_round0)
             return Path(parts[0]) if len(parts) == 1 else ",".join(parts)
         if self.prev is not None and rnd == self.prev_rounds + 1:
             return self._prev_arm(self.prev, bank, "memory")
         return self.round_dir(bank, rnd - 1) / "model.safetensors"
 
+    def round0_pending(self) -> bool:
+        """Whether the DAgger stage will run and some task's round-1 rollout (by ``dagger_round0``) is not there."""
+        return (bool(self.cfg.dagger_round0) and "dagger" in self.cfg.stages
+                and any(not self.dagger_demo(self.cfg.banks[0], t, 1).exists() for t in self.cfg.tasks))
+
     def check_round0(self) -> list[str]:
-        """``dagger_round0``'s files, checked before anything runs: each must exist, and together they must know
-        every prompt the study's tasks can give (a rollout of an unknown prompt would be refused by the server
-        only once the DAgger stage starts, after the collection)."""
+        """``dagger_round0``'s files, checked before anything runs: each must exist, one server must be able to
+        serve them together, and together they must know every prompt the study's tasks can give (a rollout of an
+        unknown prompt would be refused by the server only once the DAgger stage starts, after the collection)."""
         from dynamem.sim_eval.tasks import get_task_class
 
-        from .checkpoint import checkpoint_paths, checkpoint_prompts
+        from .checkpoint import check_same_wire, checkpoint_paths, read_config
 
         spec = self.cfg.dagger_round0
         parts = checkpoint_paths(spec)
         if not parts:
             raise ValueError(f"dagger_round0 = {spec!r} names no checkpoint")
-        known: set[str] = set()
         for part in parts:
             if not Path(part).is_file():
-                raise FileNotFoundError(f"dagger_round0 = {spec!r}: no such checkpoint {part!r}")
-            known.update(checkpoint_prompts(part))
+                raise FileNotFoundError(f"dagger_round0 = {spec!r}: no such checkpoint {part!r} (give the path "
+                                        f"of a memvla checkpoint, or dagger_round0 = \"\" to train round 0 here)")
+        cfgs = [(part, read_config(part)) for part in parts]
+        check_same_wire(cfgs)
+        known = {p for _, cfg in cfgs for p in cfg.prompts}
         for task in self.cfg.tasks:
             missing = [p for p in get_task_class(task).instructions(**self.cfg.task_options.get(task, {}))
                        if p not in known]
@@ -674,7 +684,7 @@ class Study:
         self.out.mkdir(parents=True, exist_ok=True)
         write_text(self.out / "study_config.json", json.dumps(asdict(self.cfg), indent=1))
         t0 = time.perf_counter()
-        if self.cfg.dagger_round0 and self.cfg.dagger_episodes:
+        if self.round0_pending():
             self.check_round0()
         self._stage("collect", self.collect)
         self._stage("relabel", self.relabel)

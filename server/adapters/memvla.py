@@ -31,7 +31,7 @@ class MemVLAPolicy(BasePolicy):
     def __init__(self, checkpoint: str, device: str = "cpu", threads: int = 1, memory: bool = True):
         import torch
         from dynamem.memory.encoders import pin_torch_threads
-        from dynamem.memvla.checkpoint import checkpoint_paths, load_checkpoint
+        from dynamem.memvla.checkpoint import check_same_wire, checkpoint_paths, load_checkpoint
 
         self.threads = int(threads)
         self._pin = pin_torch_threads
@@ -47,12 +47,7 @@ class MemVLAPolicy(BasePolicy):
         self.device = device
         self.use_memory = bool(memory)
         cfg = self.net.cfg
-        for path, net in zip(paths[1:], self.nets[1:]):
-            for field in ("state_dim", "action_dim", "chunk_len", "prev_action"):
-                if getattr(net.cfg, field) != getattr(cfg, field):
-                    raise ValueError(f"memvla checkpoints {paths[0]} and {path} disagree on {field} "
-                                     f"({getattr(cfg, field)!r} vs {getattr(net.cfg, field)!r}); one server "
-                                     f"can only serve checkpoints with the same observation and action layout")
+        check_same_wire([(p, n.cfg) for p, n in zip(paths, self.nets)])
         # prompt -> index of the first checkpoint that knows it
         self._route: dict[str, int] = {}
         for i, net in enumerate(self.nets):

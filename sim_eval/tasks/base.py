@@ -286,7 +286,7 @@ class MemoryTask(ManipulationEnv):
     def instructions(cls, **options: Any) -> tuple[str, ...]:
         """Every instruction an episode of this task can give under these task options (without building the
         env): what a prompt-conditioned model must know to serve the task."""
-        raise NotImplementedError
+        raise NotImplementedError(f"task {cls.task_name or cls.__name__} does not list its instructions()")
 
     def stage_names(self) -> tuple[str, ...]:
         raise NotImplementedError

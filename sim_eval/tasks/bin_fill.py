@@ -40,6 +40,8 @@ from .base import TABLE_TOP, MemoryTask, register_task
 from .pick_place import yaw_of, yaw_quat
 
 WORDS = {2: "two", 3: "three", 4: "four"}
+COUNTS = range(min(WORDS), max(WORDS) + 1)   # N drawn uniformly from these (each has its prompt in WORDS)
+assert set(COUNTS) == set(WORDS)
 CUBE_HALF = 0.02
 MAX_SPARES = 5  # the default spare counts: s in 1..5
 MAX_RED = 4 + MAX_SPARES  # the most red cubes (N = 4, s = 5): with 2 others, 11 of the 12 grid cells
@@ -69,13 +71,17 @@ def _bin_object(name: str):
     return StaticBin(name, bin_size=BIN_SIZE, wall_thickness=BIN_WALL, transparent_walls=False)
 
 
+def _check_n(n_cubes: int | None) -> None:
+    if n_cubes is not None and n_cubes not in WORDS:
+        raise ValueError(f"n_cubes must be one of {sorted(WORDS)} or None (drawn from the seed), got {n_cubes!r}")
+
+
 @register_task("BinFill")
 class BinFillTask(MemoryTask):
     default_horizon = 700
 
     def __init__(self, config=None, n_cubes: int | None = None, spares: int = MAX_SPARES, **options: Any):
-        if n_cubes is not None and n_cubes not in WORDS:
-            raise ValueError(f"n_cubes must be one of {sorted(WORDS)} or None (drawn from the seed), got {n_cubes!r}")
+        _check_n(n_cubes)
         if isinstance(spares, bool) or not isinstance(spares, int) or not 1 <= spares <= MAX_SPARES:
             raise ValueError(f"spares must be an int in 1..{MAX_SPARES} (spare red cubes drawn from 1..spares), "
                              f"got {spares!r}")
@@ -122,7 +128,7 @@ class BinFillTask(MemoryTask):
         """One episode's layout from ``rng`` (no simulator): N asked (``n_cubes``, else drawn from 2-4), N + s red
         cubes (s uniform in 1..``spares``, independent of N), the distractors, bin and button.
         ``draw_layout(layout_rng(seed))`` is the layout ``TaskEnv.reset(seed=seed)`` builds."""
-        n = int(rng.integers(2, 5)) if n_cubes is None else int(n_cubes)
+        n = int(rng.integers(COUNTS.start, COUNTS.stop)) if n_cubes is None else int(n_cubes)
         n_red = n + int(rng.integers(1, spares + 1))
         n_other = int(rng.integers(1, MAX_OTHER + 1))
         side = float(rng.choice([-1.0, 1.0]))
@@ -210,7 +216,8 @@ class BinFillTask(MemoryTask):
 
     @classmethod
     def instructions(cls, n_cubes: int | None = None, **options):
-        return tuple(cls._instruction(n) for n in ([n_cubes] if n_cubes is not None else sorted(WORDS)))
+        _check_n(n_cubes)
+        return tuple(cls._instruction(n) for n in ([n_cubes] if n_cubes is not None else COUNTS))
 
     def stage_names(self):
         names = []

@@ -64,7 +64,7 @@ class PickPlaceTask(MemoryTask):
         objects.place_static(self.sim, self.target, [tx, ty, TABLE_TOP])
 
     def instruction(self) -> str:
-        return "pick up the orange block and place it on the blue square"
+        return self.instructions()[0]
 
     @classmethod
     def instructions(cls, **options):

@@ -23,6 +23,13 @@ from . import objects
 from .base import TABLE_TOP, MemoryTask, register_task
 
 WORDS = {1: "once", 2: "twice", 3: "three times", 4: "four times"}
+COUNTS = range(min(WORDS), max(WORDS) + 1)   # N drawn uniformly from these (each has its prompt in WORDS)
+assert set(COUNTS) == set(WORDS)
+
+
+def _check_n(n_presses: int | None) -> None:
+    if n_presses is not None and n_presses not in WORDS:
+        raise ValueError(f"n_presses must be one of {sorted(WORDS)} or None (drawn from the seed), got {n_presses!r}")
 
 
 @register_task("PressButtonN")
@@ -30,9 +37,7 @@ class PressButtonNTask(MemoryTask):
     default_horizon = 400
 
     def __init__(self, config=None, n_presses: int | None = None, **options: Any):
-        if n_presses is not None and n_presses not in WORDS:
-            raise ValueError(f"n_presses must be one of {sorted(WORDS)} or None (drawn from the seed), got "
-                             f"{n_presses!r}")
+        _check_n(n_presses)
         self.n_presses_option = n_presses
         self.counter = objects.PressCounter()
         self.confirm_counter = objects.PressCounter()
@@ -51,7 +56,7 @@ class PressButtonNTask(MemoryTask):
         self.confirm_qadr = m.get_joint_qpos_addr(self.confirm.joints[0])
 
     def _sample_layout(self, rng):
-        n = int(rng.integers(1, 5))
+        n = int(rng.integers(COUNTS.start, COUNTS.stop))
         if self.n_presses_option is not None:
             n = int(self.n_presses_option)
         while True:
@@ -90,7 +95,8 @@ class PressButtonNTask(MemoryTask):
 
     @classmethod
     def instructions(cls, n_presses: int | None = None, **options):
-        return tuple(cls._instruction(n) for n in ([n_presses] if n_presses is not None else sorted(WORDS)))
+        _check_n(n_presses)
+        return tuple(cls._instruction(n) for n in ([n_presses] if n_presses is not None else COUNTS))
 
     def stage_names(self):
         return tuple(f"press {k}" for k in range(1, self.n + 1)) + ("confirm with count == N",)

@@ -472,6 +472,26 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
     uncovered.collect = lambda: pytest.fail("collected before checking dagger_round0")
     with pytest.raises(ValueError, match="cannot roll out ReopenDrawer: no listed checkpoint knows .*drawer"):
         uncovered.run()
+    # files one server cannot serve together (another state size) are refused by the check, as by the server
+    from dynamem.memvla.checkpoint import load_checkpoint, save_checkpoint
+    from dynamem.memvla.model import MemVLAConfig, MemVLANet
+    from dynamem.server.adapters.memvla import MemVLAPolicy
+
+    pbn = load_checkpoint(other).cfg
+    odd = tmp_path / "odd.safetensors"
+    save_checkpoint(odd, MemVLANet(MemVLAConfig(**(vars(pbn) | {"state_dim": pbn.state_dim + 1}))))
+    mixed = Study(StudyConfig(out=str(tmp_path / "s5"), tasks=("PickPlace", "PressButtonN"), dagger_episodes=2,
+                              jobs=1, dagger_round0=f"{ckpt},{odd}"), log=logs.append)
+    with pytest.raises(ValueError, match="disagree on state_dim"):
+        mixed.check_round0()
+    with pytest.raises(ValueError, match="disagree on state_dim"):
+        MemVLAPolicy(f"{ckpt},{odd}")
+    # once every round-1 rollout is there (a resumed study), the files are no longer needed
+    for task in ("PickPlace", "PressButtonN"):
+        mixed.dagger_demo("dynamem", task, 1).parent.mkdir(parents=True, exist_ok=True)
+        mixed.dagger_demo("dynamem", task, 1).write_bytes(b"")
+    odd.unlink()
+    assert not mixed.round0_pending() and mixed.round_policy("dynamem", 1) == f"{ckpt},{odd}"
     # one fixed count is enough when only that count's prompt is known
     bf = Study(StudyConfig(out=str(tmp_path / "s4"), tasks=("BinFill",), dagger_episodes=2, jobs=1,
                            dagger_round0=str(other), task_options={"BinFill": {"n_cubes": 3}}), log=logs.append)

@@ -185,6 +185,15 @@ def test_instructions_list_every_prompt_an_episode_gives(pixel_env):
         seen.add(obs["prompt"])
     # the counted tasks draw N from the seed: 12 seeds show more than one of their prompts
     assert len(seen) > 1 if len(listed) > 1 else seen == set(listed)
-    fixed = {"PressButtonN": {"n_presses": 3}, "BinFill": {"n_cubes": 2}}.get(env.task_cls.task_name)
-    if fixed:
-        assert len(env.task_cls.instructions(**fixed)) == 1 and env.task_cls.instructions(**fixed)[0] in listed
+    counted = {"PressButtonN": "n_presses", "BinFill": "n_cubes"}.get(env.task_cls.task_name)
+    if counted:
+        from importlib import import_module
+
+        mod = import_module(env.task_cls.__module__)
+        parse_count = mod.parse_count
+        assert sorted(parse_count(p) for p in listed) == list(mod.COUNTS)     # one prompt per N the layout draws
+        for n in mod.COUNTS:
+            (only,) = env.task_cls.instructions(**{counted: n})
+            assert parse_count(only) == n and only in listed
+        with pytest.raises(ValueError, match=f"{counted} must be one of"):
+            env.task_cls.instructions(**{counted: 9})
