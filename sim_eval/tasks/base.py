@@ -30,6 +30,8 @@ How to write a task
    - ``_on_substep()`` — optional, runs every physics substep (500 Hz) during ``step``; buttons count
      presses here (``objects.PressCounter``) so a short press is never missed.
    - ``instruction() -> str`` — the language instruction of this episode (``obs["prompt"]``).
+   - ``instructions(**options) -> tuple[str, ...]`` (classmethod) — every instruction an episode can give under
+     those task options, without building the env (a study checks a given policy's prompt vocabulary with it).
    - ``stage_names() -> tuple[str, ...]`` — ordered stages of this episode (may depend on the layout,
      e.g. PressButtonN has N + 1 stages).
    - ``stage_flags() -> np.ndarray (K,) bool`` — every stage predicate evaluated on the *current* state
