@@ -88,6 +88,11 @@ def register(sub) -> None:
                    help="read each batch's camera frames from the demo files instead of holding every frame in "
                         "memory (the same batches, bit for bit; for data that does not fit, or two arms side by "
                         "side sharing the page cache)")
+    p.add_argument("--frames-cache", default="", metavar="DIR",
+                   help="prep every camera frame once into a memory-mapped file per demo file in DIR, which every "
+                        "training process on the machine shares (48 KiB a step at 64 px, on disk and in the page "
+                        "cache); the same batches bit for bit, without --stream-frames' reads and prep per batch "
+                        "(docs/memvla.md, \"Determinism and limits\")")
     p.set_defaults(func=_run, resumable=True)
 
     e = sub.add_parser("export", help="re-write a memvla checkpoint (e.g. float16 parameters, half the size)",
@@ -152,7 +157,7 @@ def train_config(args):
                       aux_stage=args.aux_stage, init_from=args.init_from,
                       freeze_trunk=args.freeze_trunk,
                       checkpoint_every=args.checkpoint_every, log_every=args.log_every, threads=args.threads,
-                      progress=not args.no_progress, stream_frames=args.stream_frames,
+                      progress=not args.no_progress, stream_frames=args.stream_frames, frames_cache=args.frames_cache,
                       balance_tasks=args.balance_tasks, action_head=args.action_head,
                       flow_steps=args.flow_steps)
 

@@ -102,6 +102,7 @@ class StudyConfig:
     aux_stage: float = 0.0
     threads: int = 1
     stream_frames: bool = False   # training reads frames from the demo files as it goes (dynamem train --stream-frames)
+    frames_cache: bool = False    # the arms share prepped frames mapped from OUT/frames (dynamem train --frames-cache)
     balance_tasks: bool = False   # every task drawn with the same total weight (dynamem train --balance-tasks)
     action_head: str = "regression"  # or "flow" (dynamem train --action-head): flow matching, pi0-style
     video: str = "first"
@@ -457,6 +458,7 @@ class Study:
                 "--gate-scale", str(c.gate_scale), "--mem-pool", str(c.mem_pool),
                 "--aux-stage", str(c.aux_stage), "--threads", str(c.threads), "--no-progress",
                 *(["--stream-frames"] if c.stream_frames else []),
+                *(["--frames-cache", str(self.out / "frames")] if c.frames_cache else []),
                 *(["--balance-tasks"] if c.balance_tasks else []),
                 *(["--action-head", c.action_head] if c.action_head != "regression" else [])]
 

@@ -86,6 +86,8 @@ class TrainConfig:
     threads: int = 0
     progress: bool = True
     stream_frames: bool = False        # read each batch's frames from the demo files instead of holding them all
+    frames_cache: str = ""             # a folder: the prepped frames memory-mapped from one file per demo file,
+    #                                    shared by every process (dynamem.memvla.frames); overrides stream_frames
     balance_tasks: bool = False        # sample every task (demo file's env) with the same total weight
     action_head: str = "regression"    # or "flow": flow matching, integrated in flow_steps Euler steps
     flow_steps: int = 10
@@ -140,9 +142,9 @@ class TrainConfig:
 
     def resume_key(self) -> dict:
         """What must match for a resume (everything but the run length, logging, display and where the frames are
-        read from: streamed or held, the batches are the same bytes)."""
+        read from: streamed, mapped or held, the batches are the same bytes)."""
         d = self.to_dict()
-        for k in ("steps", "progress", "log_every", "checkpoint_every", "threads", "stream_frames"):
+        for k in ("steps", "progress", "log_every", "checkpoint_every", "threads", "stream_frames", "frames_cache"):
             d.pop(k)
         for k, default in LATER_FIELDS.items():   # added after runs were stored: left out at their default
             if d[k] == default:
@@ -175,6 +177,7 @@ class Episode:
     scene: np.ndarray | None = None                  # (T, Dc) float32 (dynamem.memvla.scene.scene_matrix)
     pooled: object = None                            # (P, F) torch: each distinct bank entry pooled once
     prepped: object = None                           # (T, 3, h, w) torch: each frame through prep_image once
+    source: tuple = ()                               # (demo file, demo name) the episode was read from
 
 
 @dataclass
@@ -299,7 +302,7 @@ def load_training_data(demo_paths, cache_paths, upweight_key: str = "memory_crit
                     n_stages=labels.n_stages, weight=w, reads=reads, scene_raw=raw_scene,
                     variant=json.dumps([demo.instruction, list(demo.stage_names),
                                         hidden({k: v[0] for k, v in demo.obs.items() if k.startswith("privileged/")})]),
-                    prev_actions=_prev_actions(demo.obs, demo.actions)))
+                    prev_actions=_prev_actions(demo.obs, demo.actions), source=(str(dpath), demo.name)))
     if upweight != 1.0 and not marked:
         raise ValueError(f"--upweight {upweight} needs demos with a (T,) bool dataset {upweight_key!r}; none of "
                          f"{list(demo_paths)} has one")
@@ -393,7 +396,7 @@ def sample_inputs(ep: Episode, t: int, zeroed: bool) -> dict:
 
     r = ep.reads
     v = int(r.version[t])
-    o = {"observation/image": None if ep.frames is None else ep.frames[t],
+    o = {"observation/image": None if ep.frames is None or ep.prepped is not None else ep.frames[t],
          "image_prepped": None if ep.prepped is None else ep.prepped[t],
          "observation/state": ep.states[t], "prompt": ep.prompt, "scene": None if ep.scene is None else ep.scene[t],
          "observation/prev_action": ep.prev_actions[t]}
@@ -592,7 +595,7 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     owned = data is None      # the run loaded the data itself: nothing else reads its frames once they are prepped
     if data is None:
         data = load_training_data(cfg.demos, cfg.caches, cfg.upweight_key, cfg.upweight, cfg.scene,
-                                  stream_frames=cfg.stream_frames)
+                                  stream_frames=cfg.stream_frames or bool(cfg.frames_cache))
     ep0 = data.episodes[0]
     variants = sorted({e.variant for e in data.episodes})
     variant_id = {v: i for i, v in enumerate(variants)}
@@ -613,6 +616,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
     net = MemVLANet(mcfg)
     all_states = np.concatenate([e.states for e in data.episodes])
     all_actions = np.concatenate([e.actions for e in data.episodes])
+    if cfg.frames_cache:
+        _map_frames(data, net, cfg.frames_cache, owned, log)
     with torch.no_grad():
         net.state_mean.copy_(torch.from_numpy(all_states.mean(0)))
         net.state_std.copy_(torch.from_numpy(np.maximum(all_states.std(0), 1e-3)))
@@ -625,8 +630,8 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         for e in data.episodes:   # each distinct bank entry pooled once (fixed op; see sample_inputs)
             if e.pooled is None or e.pooled.shape[1] != mcfg.entry_features:
                 e.pooled = net.pool_entries(torch.from_numpy(np.asarray(e.reads.pool, np.float32)))
-            if isinstance(e.frames, DemoFrames):     # streamed: each batch's frames are prepped as they are read
-                continue
+            if e.prepped is not None or isinstance(e.frames, DemoFrames):    # mapped, or streamed: each batch's
+                continue                                                       # frames are prepped as they are read
             e.prepped = torch.cat([net.prep_image(torch.from_numpy(e.frames[i:i + 256]))
                                    for i in range(0, len(e.frames), 256)])
             if owned:         # the loop reads only the prepped frames: holding both doubled the image memory
@@ -763,6 +768,28 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
                "final": last, "wall_s": round(time.perf_counter() - t0, 3)}
     log(json.dumps(summary))
     return summary
+
+
+def _map_frames(data: TrainData, net, cache_dir: str, owned: bool, log) -> None:
+    """Give every episode its prepped frames from the shared mapped file of its demo file (built once, by the
+    first process to get there: :func:`dynamem.memvla.frames.map_prepped`)."""
+    import torch
+
+    from .frames import map_prepped
+
+    by_file: dict[str, list[Episode]] = {}
+    for e in data.episodes:
+        if not e.source:
+            raise ValueError(f"{e.name}: the episode does not say which demo file it came from; load it with "
+                             "load_training_data")
+        by_file.setdefault(e.source[0], []).append(e)
+    for path, eps in by_file.items():
+        views = map_prepped(path, [(e.source[1], len(e.actions)) for e in eps], net.prep_image, net.cfg.image_size,
+                            cache_dir, log=log)
+        for e in eps:
+            e.prepped = torch.from_numpy(views[e.source[1]])
+            if owned:
+                e.frames = None
 
 
 def _rss_mib() -> float | None:

@@ -112,6 +112,98 @@ def test_streamed_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
     assert s["steps_done"] == 5
 
 
+def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
+    """``frames_cache``: the prepped frames come from one memory-mapped file per demo file, written once; two
+    processes starting together build it once between them and train bit for bit the weights of the run that
+    held its frames (history and slot dropout on); a demo file that changed gets its file rebuilt."""
+    import shutil
+    import subprocess
+    import sys
+
+    from dynamem.memvla import train as tr
+
+    src, cache, _, _ = dataset
+    demos = str(tmp_path / Path(src).name)       # a copy: this test touches the file's modification time
+    shutil.copy(src, demos)
+    kw = {"demos": (demos,), "caches": (cache,), "steps": 5, "batch_size": 6, "dim": 32, "warmup": 1,
+          "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False}
+    tr.train(tr.TrainConfig(out=str(tmp_path / "held"), **kw), log=lambda *_: None)
+    frames = tmp_path / "frames"
+    child = ("import json, sys\n"
+             "from dynamem.memvla.train import TrainConfig, train\n"
+             "kw = json.loads(sys.argv[1])\n"
+             "train(TrainConfig(**kw), log=lambda m: print(m, flush=True))\n")
+    runs = [subprocess.Popen([sys.executable, "-c", child,
+                              json.dumps({**kw, "demos": [demos], "caches": [cache], "out": str(tmp_path / arm),
+                                          "arm": arm, "frames_cache": str(frames)})],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for arm in ("memory", "control")]
+    outs = [r.communicate(timeout=300) for r in runs]
+    assert [r.returncode for r in runs] == [0, 0], [e[-2000:] for _, e in outs]
+    assert sum(o.count("frames cache: prepping") for o, _ in outs) == 1      # one builder, the other waited
+    a, b = _tensors(tmp_path / "held" / "model.safetensors"), _tensors(tmp_path / "memory" / "model.safetensors")
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+    la = [json.loads(x)["loss"] for x in (tmp_path / "held" / "loss.jsonl").read_text().splitlines()]
+    assert la == [json.loads(x)["loss"] for x in (tmp_path / "memory" / "loss.jsonl").read_text().splitlines()]
+    (npy,) = frames.glob("*.npy")
+    data = tr.load_training_data([demos], [cache])
+    total = sum(len(e.actions) for e in data.episodes)
+    assert np.load(npy, mmap_mode="r").shape == (total, 3, 32, 32)
+    # the episodes' frames are views of the mapped file, whose bytes are prep_image's output
+    from dynamem.memvla.frames import map_prepped
+    from dynamem.memvla.model import MemVLAConfig, MemVLANet
+
+    net = MemVLANet(MemVLAConfig(prompts=data.prompts, state_dim=8, action_dim=7, dim=32, image_size=32))
+    e = data.episodes[-1]
+    views = map_prepped(demos, [(x.source[1], len(x.actions)) for x in data.episodes], net.prep_image, 32, frames,
+                        log=lambda m: pytest.fail(f"rebuilt an up-to-date file: {m}"))
+    assert torch.equal(torch.from_numpy(np.asarray(views[e.source[1]])),
+                       net.prep_image(torch.from_numpy(np.asarray(e.frames))))
+    # a changed demo file (appended to, collected again) is never read from a stale file
+    import os
+
+    st_ = os.stat(demos)
+    os.utime(demos, ns=(st_.st_atime_ns, st_.st_mtime_ns + 10**9))
+    said: list[str] = []
+    map_prepped(demos, [(x.source[1], len(x.actions)) for x in data.episodes], net.prep_image, 32, frames,
+                log=said.append)
+    assert any("stale" in m for m in said) and any("prepping" in m for m in said)
+    # a finished run is recognised whichever way its frames are read (frames_cache is not in the resume key)
+    s = tr.train(tr.TrainConfig(out=str(tmp_path / "held"), frames_cache=str(frames), **kw), log=lambda *_: None)
+    assert s["steps_done"] == 5
+
+
+def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_path):
+    """The data file is renamed into place only once complete, and its sidecar only after it: a builder that
+    dies halfway leaves no sidecar, and the next call builds the file again."""
+    from dynamem.memvla import frames as fr
+    from dynamem.memvla.train import load_training_data
+
+    demos, cache, _, _ = dataset
+    data = load_training_data([demos], [cache], stream_frames=True)
+    eps = [(e.source[1], len(e.actions)) for e in data.episodes]
+    calls = {"n": 0}
+
+    def dying(x):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return x.permute(0, 3, 1, 2).float() / 255.0
+
+    with pytest.raises(KeyboardInterrupt):
+        fr.map_prepped(demos, eps, dying, 64, tmp_path, log=lambda *_: None)
+    assert not list(tmp_path.glob("*.json")) and not list(tmp_path.glob("*.npy"))
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part.npy")]
+    said: list[str] = []
+    views = fr.map_prepped(demos, eps, lambda x: x.permute(0, 3, 1, 2).float() / 255.0, 64, tmp_path,
+                           log=said.append)
+    assert len(said) == 1 and "prepping" in said[0]
+    assert [len(views[n]) for n, _ in eps] == [t for _, t in eps]
+    with pytest.raises(ValueError, match="frames, the training data"):
+        fr.map_prepped(demos, [(eps[0][0], eps[0][1] + 1)], lambda x: x.float(), 64, tmp_path / "other",
+                       log=lambda *_: None)
+
+
 def test_the_loader_keeps_nothing_it_read_once_it_returns(dataset):
     """In a fresh process (the first import of the task suite happens inside the loader), no cache episode it read
     outlives the call: PyOpenGL keeps the traceback of an import error it caught, which kept the loader's frame,
