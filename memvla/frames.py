@@ -20,6 +20,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -63,6 +64,12 @@ def _build(demo_path: Path, demos: Sequence[tuple[str, int]], prep: Callable, da
                 x = prep(torch.from_numpy(np.ascontiguousarray(ds[i:i + _CHUNK]))).numpy()
                 if mm is None:
                     shape = list(x.shape[1:])
+                    need = total * int(np.prod(shape)) * 4
+                    free = shutil.disk_usage(data_path.parent).free
+                    if need > free:
+                        raise OSError(f"the prepped frames of {demo_path} take {need / 2**30:.1f} GiB and "
+                                      f"{data_path.parent} has {free / 2**30:.1f} GiB free; give --frames-cache a "
+                                      "folder with room, or read the frames with --stream-frames instead")
                     mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(total, *shape))
                 mm[row:row + len(x)] = x
                 row += len(x)

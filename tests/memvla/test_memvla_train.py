@@ -173,9 +173,10 @@ def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
     assert s["steps_done"] == 5
 
 
-def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_path):
+def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_path, monkeypatch):
     """The data file is renamed into place only once complete, and its sidecar only after it: a builder that
-    dies halfway leaves no sidecar, and the next call builds the file again."""
+    dies halfway leaves no sidecar, and the next call builds the file again. A disk without room for the file
+    and a demo whose length differs from the training data's are refused with what to do."""
     from dynamem.memvla import frames as fr
     from dynamem.memvla.train import load_training_data
 
@@ -199,6 +200,14 @@ def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_pa
                            log=said.append)
     assert len(said) == 1 and "prepping" in said[0]
     assert [len(views[n]) for n, _ in eps] == [t for _, t in eps]
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    with monkeypatch.context() as m:        # a full disk: refused before anything is written
+        m.setattr(fr.shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
+        with pytest.raises(OSError, match="GiB free; give --frames-cache a folder with room"):
+            fr.map_prepped(demos, eps, lambda x: x.float(), 64, tmp_path / "full", log=lambda *_: None)
+    assert not list((tmp_path / "full").glob("*.npy"))
     with pytest.raises(ValueError, match="frames, the training data"):
         fr.map_prepped(demos, [(eps[0][0], eps[0][1] + 1)], lambda x: x.float(), 64, tmp_path / "other",
                        log=lambda *_: None)
