@@ -97,6 +97,24 @@ def test_the_recipes_train_the_shipped_files(recipe, files, tmp_path):
         assert _stems(ours.demos) == _stems(stored["demos"])
 
 
+def test_study_frames_cache_gives_both_arms_one_shared_folder(tmp_path):
+    """``frames_cache = true``: both final arms' ``dynamem train`` read their frames from OUT/frames (one folder,
+    so the two arms map the same files); off, neither gets the flag. configs/study_five.toml turns it on."""
+    from dynamem.memvla.cli import train_config
+    from dynamem.memvla.study import Study, StudyConfig, load_study_config
+
+    from dynamem.cli import build_parser
+
+    out = tmp_path / "s"
+    for on in (True, False):
+        st = Study(StudyConfig(out=str(out), tasks=("PickPlace",), frames_cache=on), log=lambda *_: None)
+        got = {train_config(build_parser().parse_args(st._train_args("dynamem", arm, out / arm, 0))).frames_cache
+               for arm in ("memory", "control")}
+        assert got == ({str(out / "frames")} if on else {""})
+    root = Path(__file__).resolve().parents[2]
+    assert load_study_config(root / "configs" / "study_five.toml").frames_cache
+
+
 def _stems(paths) -> list[tuple[bool, str]]:
     """(a DAgger file?, task) per demo file: ``runs/x/demos/T.h5`` or ``.../dagger/BANK/T.h5``."""
     return [(Path(p).parent.parent.name == "dagger", Path(p).stem) for p in paths]
