@@ -125,8 +125,10 @@ def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
     src, cache, _, _ = dataset
     demos = str(tmp_path / Path(src).name)       # a copy: this test touches the file's modification time
     shutil.copy(src, demos)
+    # one thread everywhere: bitwise agreement needs equal torch threads, and the child processes would otherwise
+    # take torch's default while this process has whatever earlier tests left
     kw = {"demos": (demos,), "caches": (cache,), "steps": 5, "batch_size": 6, "dim": 32, "warmup": 1,
-          "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False}
+          "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False, "threads": 1}
     tr.train(tr.TrainConfig(out=str(tmp_path / "held"), **kw), log=lambda *_: None)
     frames = tmp_path / "frames"
     child = ("import json, sys\n"
