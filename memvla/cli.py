@@ -163,11 +163,14 @@ def train_config(args):
 
 
 def _run(args) -> int:
+    from dynamem.lifetime import sigterm_exits
+
     from .train import train
 
     try:
         cfg = train_config(args)
-        train(cfg)
+        with sigterm_exits():       # a SIGTERM (the study stopping its children) unwinds: temporary files go
+            train(cfg)
     except (ValueError, FileNotFoundError, OSError) as exc:
         print(f"dynamem train: {exc}", file=sys.stderr)
         return 2

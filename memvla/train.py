@@ -630,8 +630,11 @@ def train(cfg: TrainConfig, data: TrainData | None = None, log=print) -> dict:
         for e in data.episodes:   # each distinct bank entry pooled once (fixed op; see sample_inputs)
             if e.pooled is None or e.pooled.shape[1] != mcfg.entry_features:
                 e.pooled = net.pool_entries(torch.from_numpy(np.asarray(e.reads.pool, np.float32)))
-            if e.prepped is not None or isinstance(e.frames, DemoFrames):    # mapped, or streamed: each batch's
-                continue                                                       # frames are prepped as they are read
+            if cfg.frames_cache:        # mapped above, by this call, for this network's image size
+                continue
+            if isinstance(e.frames, DemoFrames):     # streamed: each batch's frames are prepped as they are read
+                e.prepped = None        # (not frames a call before this one mapped or prepped, at its size)
+                continue
             e.prepped = torch.cat([net.prep_image(torch.from_numpy(e.frames[i:i + 256]))
                                    for i in range(0, len(e.frames), 256)])
             if owned:         # the loop reads only the prepped frames: holding both doubled the image memory

@@ -129,7 +129,8 @@ def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
     # take torch's default while this process has whatever earlier tests left
     kw = {"demos": (demos,), "caches": (cache,), "steps": 5, "batch_size": 6, "dim": 32, "warmup": 1,
           "image_size": 32, "history_dropout": 0.3, "slot_dropout": 0.2, "progress": False, "threads": 1}
-    tr.train(tr.TrainConfig(out=str(tmp_path / "held"), **kw), log=lambda *_: None)
+    for arm in ("memory", "control"):
+        tr.train(tr.TrainConfig(out=str(tmp_path / f"held-{arm}"), arm=arm, **kw), log=lambda *_: None)
     frames = tmp_path / "frames"
     child = ("import json, sys\n"
              "from dynamem.memvla.train import TrainConfig, train\n"
@@ -143,10 +144,12 @@ def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
     outs = [r.communicate(timeout=300) for r in runs]
     assert [r.returncode for r in runs] == [0, 0], [e[-2000:] for _, e in outs]
     assert sum(o.count("frames cache: prepping") for o, _ in outs) == 1      # one builder, the other waited
-    a, b = _tensors(tmp_path / "held" / "model.safetensors"), _tensors(tmp_path / "memory" / "model.safetensors")
-    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
-    la = [json.loads(x)["loss"] for x in (tmp_path / "held" / "loss.jsonl").read_text().splitlines()]
-    assert la == [json.loads(x)["loss"] for x in (tmp_path / "memory" / "loss.jsonl").read_text().splitlines()]
+    for arm in ("memory", "control"):        # whichever arm built the file, both train as held ones do
+        a = _tensors(tmp_path / f"held-{arm}" / "model.safetensors")
+        b = _tensors(tmp_path / arm / "model.safetensors")
+        assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+        la = [json.loads(x)["loss"] for x in (tmp_path / f"held-{arm}" / "loss.jsonl").read_text().splitlines()]
+        assert la == [json.loads(x)["loss"] for x in (tmp_path / arm / "loss.jsonl").read_text().splitlines()]
     (npy,) = frames.glob("*.npy")
     data = tr.load_training_data([demos], [cache])
     total = sum(len(e.actions) for e in data.episodes)
@@ -161,18 +164,75 @@ def test_mapped_frames_train_bit_for_bit_as_held_ones(dataset, tmp_path):
                         log=lambda m: pytest.fail(f"rebuilt an up-to-date file: {m}"))
     assert torch.equal(torch.from_numpy(np.asarray(views[e.source[1]])),
                        net.prep_image(torch.from_numpy(np.asarray(e.frames))))
-    # a changed demo file (appended to, collected again) is never read from a stale file
-    import os
+    # a changed demo file (a frame rewritten, demos appended, collected again) is never read from a stale file,
+    # and a view mapped before the rebuild keeps the bytes it had
+    import h5py
 
-    st_ = os.stat(demos)
-    os.utime(demos, ns=(st_.st_atime_ns, st_.st_mtime_ns + 10**9))
+    before = np.array(views[e.source[1]][0])
+    with h5py.File(demos, "a") as f:
+        ds = f[f"data/{e.source[1]}/obs/observation/image"]
+        ds[0] = 255 - ds[0]
     said: list[str] = []
-    map_prepped(demos, [(x.source[1], len(x.actions)) for x in data.episodes], net.prep_image, 32, frames,
-                log=said.append)
+    new = map_prepped(demos, [(x.source[1], len(x.actions)) for x in data.episodes], net.prep_image, 32, frames,
+                      log=said.append)
     assert any("stale" in m for m in said) and any("prepping" in m for m in said)
+    assert np.array_equal(views[e.source[1]][0], before) and not np.array_equal(new[e.source[1]][0], before)
+    assert torch.equal(torch.from_numpy(np.asarray(new[e.source[1]][:1])),
+                       net.prep_image(torch.from_numpy(255 - np.asarray(e.frames[:1]))))
     # a finished run is recognised whichever way its frames are read (frames_cache is not in the resume key)
-    s = tr.train(tr.TrainConfig(out=str(tmp_path / "held"), frames_cache=str(frames), **kw), log=lambda *_: None)
+    s = tr.train(tr.TrainConfig(out=str(tmp_path / "held-memory"), frames_cache=str(frames), **kw),
+                 log=lambda *_: None)
     assert s["steps_done"] == 5
+
+
+_SLOW_BUILDER = r"""
+import sys, time
+from pathlib import Path
+from dynamem.memvla.frames import map_prepped
+demos, folder, go, eps = sys.argv[1], sys.argv[2], Path(sys.argv[3]), eval(sys.argv[4])
+def prep(x):
+    time.sleep(0.5)              # a slow build: the other process must find the lock taken
+    return x.permute(0, 3, 1, 2).float() / 255.0
+print("ready", flush=True)
+while not go.exists():
+    time.sleep(0.01)
+views = map_prepped(demos, eps, prep, 64, folder, log=lambda m: print(m, flush=True))
+print("sum", float(sum(v.astype("float64").sum() for v in views.values())), flush=True)
+"""
+
+
+def test_two_processes_build_a_frames_file_once(dataset, tmp_path):
+    """Two processes asking for the same file at the same moment: one builds it (slowly), the other says it is
+    waiting, then maps the same bytes. A later call with another prep (a changed ``prep_image``) rebuilds it, and
+    a killed builder's temporary file is removed by the next build."""
+    import subprocess
+    import sys
+
+    from dynamem.memvla.frames import _base, map_prepped
+    from dynamem.memvla.train import load_training_data
+
+    demos, cache, _, _ = dataset
+    data = load_training_data([demos], [cache], stream_frames=True)
+    eps = [(e.source[1], len(e.actions)) for e in data.episodes]
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", _SLOW_BUILDER, demos, str(tmp_path / "f"), str(go), repr(eps)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    for p in procs:
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+    go.touch()
+    outs = [p.communicate(timeout=240) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [e[-2000:] for _, e in outs]
+    text = [o for o, _ in outs]
+    assert sum(t.count("prepping") for t in text) == 1 and sum(t.count("waiting for another") for t in text) == 1
+    sums = {next(x for x in t.splitlines() if x.startswith("sum")) for t in text}
+    assert len(sums) == 1
+    # a killed builder's temporary file (SIGKILL: no cleanup ran) goes with the next build
+    left = tmp_path / "f" / f".{_base(Path(demos), 64)}.4242.part.npy"
+    left.write_bytes(b"\0" * 1000)
+    said: list[str] = []
+    map_prepped(demos, eps, lambda x: x.permute(0, 3, 1, 2).float() / 127.0, 64, tmp_path / "f", log=said.append)
+    assert any("does not hold what prep_image makes" in m for m in said) and any("prepping" in m for m in said)
+    assert not left.exists()
 
 
 def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_path, monkeypatch):
@@ -207,7 +267,7 @@ def test_a_killed_frames_build_leaves_nothing_a_later_run_trusts(dataset, tmp_pa
     usage = namedtuple("usage", "total used free")
     with monkeypatch.context() as m:        # a full disk: refused before anything is written
         m.setattr(fr.shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
-        with pytest.raises(OSError, match="GiB free; give --frames-cache a folder with room"):
+        with pytest.raises(OSError, match=r"take 16.9 MiB and .* has 0.0 MiB free; make that much room there or give --frames-cache"):
             fr.map_prepped(demos, eps, lambda x: x.float(), 64, tmp_path / "full", log=lambda *_: None)
     assert not list((tmp_path / "full").glob("*.npy"))
     with pytest.raises(ValueError, match="frames, the training data"):
