@@ -44,6 +44,7 @@ import json
 import multiprocessing as mp
 import os
 import queue
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -243,6 +244,9 @@ def recorded_expert(task: str, record: str | bytes | None, memoryless: bool = Fa
     return ex
 
 
+APPEND_WAIT_S = 120.0     # how long a write to the main file waits for a reader to close it
+
+
 class DemoFile:
     """The parent's handle on the main file: open briefly per append, never left half-written."""
 
@@ -253,7 +257,7 @@ class DemoFile:
         self._h5py = h5py
         if self.path.exists() and self._load_finished():
             return      # nothing to write: a finished file is left as it is (its mtime dates the caches built after)
-        with h5py.File(self.path, "a") as f:
+        with self._open() as f:
             data = f.require_group("data")
             env_args = {"env_name": cfg.task, "type": "dynamem.sim_eval", "env_kwargs": cfg.env_kwargs()}
             expert = expert_info(cfg.task)
@@ -310,6 +314,26 @@ class DemoFile:
     def _set_total(f) -> None:
         f["data"].attrs["total"] = int(sum(int(g.attrs["num_samples"]) for g in f["data"].values()))
 
+    def _open(self, wait_s: float = APPEND_WAIT_S):
+        """The main file opened for writing. A process reading it (a user's h5py or ``dynamem inspect`` while the
+        collection runs) holds HDF5's file lock, and the open would fail at once: wait for the reader to close it,
+        up to ``wait_s``, instead of losing the collection (the parts stay on disk either way)."""
+        deadline = time.monotonic() + wait_s
+        said = False
+        while True:
+            try:
+                return self._h5py.File(self.path, "a")
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise BlockingIOError(f"{self.path} stayed locked by another process for {wait_s:.0f} s; close "
+                                          "what reads it and run the same command again (finished episodes are "
+                                          "kept)") from None
+                if not said:
+                    print(f"collect: {self.path} is open in another process; waiting for it to close it",
+                          file=sys.stderr, flush=True)
+                    said = True
+                time.sleep(0.2)
+
     def append_part(self, part: Path) -> bool:
         """Move one part file's demo into the main file; returns False if its seed was already there."""
         h5py = self._h5py
@@ -318,7 +342,7 @@ class DemoFile:
             if seed in self.done_seeds:
                 part.unlink()
                 return False
-            with h5py.File(self.path, "a") as f:
+            with self._open() as f:
                 name = _free_name(f["data"])
                 src.copy(src["data/demo"], f["data"], name=name)
                 g = f["data"][name]
@@ -335,7 +359,7 @@ class DemoFile:
 
     def add_failed(self, seed: int) -> None:
         self.failed_seeds.add(int(seed))
-        with self._h5py.File(self.path, "a") as f:
+        with self._open() as f:
             f["data"].attrs["failed_seeds"] = np.asarray(sorted(self.failed_seeds), dtype=np.int64)
 
 

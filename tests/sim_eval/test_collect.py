@@ -219,6 +219,47 @@ while True:  # append synthetic demos as fast as possible until killed
 '''
 
 
+_READER = r"""
+import sys, time, h5py
+with h5py.File(sys.argv[1], "r"):       # HDF5's file lock, as any reader of the file holds it
+    print("open", flush=True)
+    time.sleep(float(sys.argv[2]))
+"""
+
+
+def test_a_reader_holding_the_demo_file_delays_the_append_instead_of_killing_it(tmp_path, capfd):
+    """A process reading the main file (HDF5 file lock) made the collector's next append fail at once and the
+    collection die (found by the SIGKILL test's own reader): the write now waits for the reader to close it, and
+    past its wait it says what to do."""
+    from dynamem.sim_eval import collect as col
+
+    path = tmp_path / "demos.h5"
+    with h5py.File(path, "w") as f:
+        f.create_group("data")
+    df = object.__new__(col.DemoFile)       # only the open: no task or expert needed
+    df.path, df._h5py = path, h5py
+    for hold, wait, ok in ((1.5, 30.0, True), (30.0, 1.0, False)):
+        reader = subprocess.Popen([sys.executable, "-c", _READER, str(path), str(hold)], stdout=subprocess.PIPE,
+                                  text=True)
+        try:
+            assert reader.stdout is not None and reader.stdout.readline().strip() == "open"
+            t0 = time.monotonic()
+            if ok:
+                with df._open(wait_s=wait) as f:
+                    f["data"].attrs["x"] = 1
+                assert time.monotonic() - t0 > 0.5       # it did wait for the reader
+                assert "is open in another process; waiting" in capfd.readouterr().err
+            else:
+                with pytest.raises(BlockingIOError, match="stayed locked by another process for 1 s; close what "
+                                                          "reads it and run the same command again"):
+                    df._open(wait_s=wait)
+        finally:
+            reader.kill()
+            reader.wait(timeout=30)
+    with h5py.File(path, "r") as f:
+        assert f["data"].attrs["x"] == 1
+
+
 def test_sigkill_during_appends_never_corrupts_the_file(tmp_path):
     """The parent's append path (copy, flush, mark complete) killed at random moments, several times."""
     out = tmp_path / "main.h5"
