@@ -5,8 +5,8 @@ A streamed run (``--stream-frames``) inflates each sampled frame's HDF5 chunk an
 batch: about a quarter of a training step at the study's network. Holding the prepped frames instead costs 48 KiB a
 step (float32 at 64 px) in each process, so two arms of the five-task run (191,153 samples) would hold 9 GiB each.
 Here the prepped frames are written once, by whichever process comes first (the others wait on a lock), to
-``DIR/<demo file>-<hash>-<side>px.npy`` with a JSON sidecar, and every process maps the same file read-only: the
-pages live once, in the OS page cache, and a step reads its batch by indexing. The values are ``prep_image``'s
+``DIR/<demo file>-<hash>-<side>px.npy`` with a JSON sidecar, and every process maps the same file (copy-on-write,
+never written): the pages live once, in the OS page cache, and a step reads its batch by indexing. The values are ``prep_image``'s
 output itself, so the weights are bit for bit those of a held or streamed run
 (``test_mapped_frames_train_bit_for_bit_as_held_ones``).
 
@@ -96,10 +96,8 @@ def _build(demo_path: Path, demos: Sequence[tuple[str, int]], prep: Callable, da
                     row += len(x)
             assert mm is not None and row == total
             mm.flush()
-            del mm
-            mm = None
     finally:
-        del mm          # never keep a mapping of the removed temporary file alive through a traceback
+        mm = None       # never keep a mapping of the removed temporary file alive through a traceback
     assert shape is not None
     return shape
 

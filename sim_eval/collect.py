@@ -315,7 +315,7 @@ class DemoFile:
         f["data"].attrs["total"] = int(sum(int(g.attrs["num_samples"]) for g in f["data"].values()))
 
     def _open(self, wait_s: float = APPEND_WAIT_S):
-        """The main file opened for writing. A process reading it (a user's h5py or ``dynamem inspect`` while the
+        """The main file opened for writing. A process reading it (a user's h5py or ``dynamem memory inspect`` while the
         collection runs) holds HDF5's file lock, and the open would fail at once: wait for the reader to close it,
         up to ``wait_s``, instead of losing the collection (the parts stay on disk either way)."""
         deadline = time.monotonic() + wait_s
