@@ -44,6 +44,7 @@ import argparse
 import contextlib
 import json
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -103,6 +104,7 @@ class StudyConfig:
     threads: int = 1
     stream_frames: bool = False   # training reads frames from the demo files as it goes (dynamem train --stream-frames)
     frames_cache: bool = False    # the arms share prepped frames mapped from OUT/frames (dynamem train --frames-cache)
+    keep_frames: bool = False     # keep OUT/frames once the final arms are trained (else removed: GBs, rebuilt on need)
     balance_tasks: bool = False   # every task drawn with the same total weight (dynamem train --balance-tasks)
     action_head: str = "regression"  # or "flow" (dynamem train --action-head): flow matching, pi0-style
     video: str = "first"
@@ -664,6 +666,20 @@ class Study:
         write_text(path, "\n".join(lines) + "\n")
         return path
 
+    def drop_frames(self) -> None:
+        """Remove OUT/frames (``frames_cache``'s prepped frames, float32: 8 GB for the five-task study) once the
+        stage that trains the final arms has run to its end here; nothing after training reads it, and a later
+        training rebuilds it from the demo files in minutes. ``keep_frames = true`` keeps it."""
+        c = self.cfg
+        final = "dagger" if c.dagger_episodes else "train"
+        d = self.out / "frames"
+        if not c.frames_cache or c.keep_frames or final not in c.stages or not d.is_dir():
+            return
+        size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+        shutil.rmtree(d)
+        self.log(f"frames: removed {d} ({size / 1e9:.1f} GB), which only training reads (keep_frames = true "
+                 f"keeps it)")
+
     def evaluate(self) -> None:
         for bank in self.cfg.banks:
             self._run("eval", "--config", str(self.eval_config(bank)))
@@ -693,6 +709,7 @@ class Study:
         self._stage("cache", self.caches)
         self._stage("train", self.train)
         self._stage("dagger", self.dagger)
+        self.drop_frames()
         self._stage("eval", self.evaluate)
         self._stage("report", self.report)
         summary = {"out": str(self.out), "wall_s": round(time.perf_counter() - t0, 1),

@@ -115,6 +115,30 @@ def test_study_frames_cache_gives_both_arms_one_shared_folder(tmp_path):
     assert load_study_config(root / "configs" / "study_five.toml").frames_cache
 
 
+def test_study_removes_its_frames_folder_once_the_final_arms_are_trained(tmp_path):
+    """OUT/frames holds GBs that only training reads: the study removes it after the stage that trains the final
+    arms (train without DAgger, dagger with it) has run, and keeps it where that stage did not run, where
+    ``keep_frames = true``, or where frames_cache is off (the folder is then not the study's)."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    def after(**kw) -> bool:
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        (out / "frames").mkdir(parents=True)
+        (out / "frames" / "PickPlace-ab12-64px.npy").write_bytes(b"x" * 4096)
+        logged: list[str] = []
+        Study(StudyConfig(out=str(out), tasks=("PickPlace",), **kw), log=logged.append).drop_frames()
+        gone = not (out / "frames").exists()
+        assert gone == any("frames: removed" in m for m in logged)
+        return gone
+
+    assert after(frames_cache=True)
+    assert after(frames_cache=True, dagger_episodes=2, stages=("dagger", "eval"))
+    assert not after(frames_cache=True, dagger_episodes=2, stages=("train", "eval"))   # final arms not trained yet
+    assert not after(frames_cache=True, stages=("eval", "report"))
+    assert not after(frames_cache=True, keep_frames=True)
+    assert not after(frames_cache=False)
+
+
 def _stems(paths) -> list[tuple[bool, str]]:
     """(a DAgger file?, task) per demo file: ``runs/x/demos/T.h5`` or ``.../dagger/BANK/T.h5``."""
     return [(Path(p).parent.parent.name == "dagger", Path(p).stem) for p in paths]
