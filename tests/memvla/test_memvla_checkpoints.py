@@ -1,8 +1,7 @@
-"""The committed memvla checkpoints (checkpoints/memvla/): they fit the 20 MB budget, the main job's routed sets
-(configs/main.toml: three two-task models, PickPlace + PutBackBlock first, so that it serves PutBackBlock) cover
-every task's instruction and send each task to the model the model card says, every control arm's memory path is exactly inert
-(its gate never left 0: memory zeroed throughout its training), and every memory arm's is not (zeroing moves its
-actions)."""
+"""The committed memvla checkpoints (checkpoints/memvla/): they fit the 20 MB budget, the main job's servers
+(configs/main.toml: the five-task model, its memory arm and its control arm) know every task's instruction and
+serve it from that one file, the control arm's memory path is exactly inert (its gate never left 0: memory zeroed
+throughout its training), and the memory arm's is not (zeroing moves its actions)."""
 
 from __future__ import annotations
 
@@ -18,11 +17,9 @@ pytest.importorskip("dynamem.sim_eval.tasks", reason="needs the sim extra (robos
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "memvla"
 TASKS = ("PickPlace", "PutBackBlock", "PressButtonN", "BinFill", "ReopenDrawer")
-# task -> the file that serves it in the main job (docs/memvla.md, "The shipped models")
-OWNER = {"PickPlace": "pickplace_putback.memory", "PutBackBlock": "pickplace_putback.memory",
-         "PressButtonN": "pressbutton_binfill.memory", "BinFill": "pressbutton_binfill.memory",
-         "ReopenDrawer": "binfill_reopendrawer.memory"}
-ARMS = ("pickplace_putback.memory", "pressbutton_binfill.memory", "binfill_reopendrawer.memory")
+# task -> the file that serves it in the main job (docs/memvla.md, "The shipped models"): one model for all five
+OWNER = dict.fromkeys(TASKS, "five_task.memory")
+ARMS = ("five_task.memory",)
 
 
 def _net(name):
@@ -36,7 +33,7 @@ def _served_sets() -> dict[str, str]:
     return {s["name"]: s["args"]["checkpoint"] for s in cfg["serve"] if s["backbone"] == "memvla"}
 
 
-def test_checkpoints_fit_the_budget_and_the_routed_sets_cover_every_task():
+def test_checkpoints_fit_the_budget_and_the_served_files_cover_every_task():
     from dynamem.server.adapters.memvla import MemVLAPolicy
     from dynamem.sim_eval.tasks import make_task
 
@@ -51,7 +48,9 @@ def test_checkpoints_fit_the_budget_and_the_routed_sets_cover_every_task():
             for seed in (0, 1, 2):
                 obs, _ = env.reset(seed=seed)
                 for pol in (mem, ctl):
-                    owner = Path(pol.describe()["routes"][obs["prompt"]]).name
+                    d = pol.describe()      # several files: routes by prompt; one: it serves what it knows
+                    assert obs["prompt"] in d["prompts"], (task, seed, obs["prompt"])
+                    owner = Path(d["routes"][obs["prompt"]] if "routes" in d else pol.paths[0]).name
                     want = OWNER[task] if pol is mem else OWNER[task].replace("memory", "control")
                     assert owner == f"{want}.safetensors", (task, seed, owner)
         finally:

@@ -7,14 +7,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch")
+torch = pytest.importorskip("torch")
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "memvla"   # the shipped memvla files
 
@@ -64,9 +64,7 @@ def test_the_shipped_study_configs_load(name):
         assert cfg.share_across_banks and len(cfg.banks) > 1
 
 
-@pytest.mark.parametrize("recipe,files", [("pickplace_putback", "pickplace_putback"),
-                                           ("pressbutton_binfill", "pressbutton_binfill"),
-                                           ("binfill_reopendrawer", "binfill_reopendrawer")])
+@pytest.mark.parametrize("recipe,files", [("five_task", "five_task")])
 def test_the_recipes_train_the_shipped_files(recipe, files, tmp_path):
     """``configs/recipes/RECIPE.toml``'s final arms are trained by exactly the ``dynamem train`` config stored in
     the shipped files (every training key but the paths and display; a key added since is at its default), on
@@ -89,9 +87,11 @@ def test_the_recipes_train_the_shipped_files(recipe, files, tmp_path):
         with safe_open(str(root / "checkpoints" / "memvla" / f"{files}.{arm}.safetensors"), "pt") as f:
             stored = json.loads(f.metadata()["train_config"])
         mine = ours.to_dict()
-        skip = {"demos", "caches", "out", "progress", "log_every", "checkpoint_every", "threads"}
+        # paths and display; frames_cache names a folder under out (the same weights bit for bit either way)
+        skip = {"demos", "caches", "out", "progress", "log_every", "checkpoint_every", "threads", "frames_cache"}
         assert {k: v for k, v in stored.items() if k not in skip} == \
             {k: mine[k] for k in stored if k not in skip}
+        assert bool(stored.get("frames_cache")) == bool(mine["frames_cache"])
         later = {f.name: f.default for f in fields(TrainConfig) if f.name not in stored}
         assert all(mine[k] == d for k, d in later.items())     # added since the file was trained: at their defaults
         assert _stems(ours.demos) == _stems(stored["demos"])
@@ -435,14 +435,28 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
     assert st.timings["train"] >= 0.5 and st.timings["dagger"] < 0.5
 
 
+def _model_for(path: Path, *tasks: str) -> Path:
+    """A memvla checkpoint at ``path`` that knows only ``tasks``' prompts (the shipped five-task model's network
+    shape, fresh weights): what a study's checks of ``dagger_round0`` read are its prompts and wire format."""
+    from dynamem.memvla.checkpoint import read_config, save_checkpoint
+    from dynamem.memvla.model import MemVLANet
+    from dynamem.sim_eval.tasks import get_task_class
+
+    cfg = read_config(SHIPPED / "five_task.memory.safetensors")
+    prompts = tuple(p for p in cfg.prompts if any(p in get_task_class(t).instructions() for t in tasks))
+    assert prompts, tasks
+    torch.manual_seed(0)
+    save_checkpoint(path, MemVLANet(replace(cfg, prompts=prompts)))
+    return path
+
+
 def _pickplace_round0_study(tmp_path):
     """A PickPlace study with one DAgger round rolled out by a given round-0 file (a copy of the shipped PickPlace
     model: the study reads its prompts), its commands not run: (study, that file, the trainings' and the rollouts'
     argv lists to record into)."""
     from dynamem.memvla.study import Study, StudyConfig
 
-    ckpt = tmp_path / "r0.safetensors"
-    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
+    ckpt = _model_for(tmp_path / "r0.safetensors", "PickPlace", "PutBackBlock")
     cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace",), dagger_episodes=2, jobs=1,
                       dagger_round0=str(ckpt))
     st = Study(cfg, log=lambda *_: None)
@@ -497,7 +511,7 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
     with pytest.raises(FileNotFoundError, match="dagger_round0 .*no such checkpoint"):
         st.dagger()
     ckpt.parent.mkdir(parents=True)
-    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
+    _model_for(ckpt, "PickPlace", "PutBackBlock")
     assert st.round_policy("dynamem", 1) == ckpt
     assert st.round_policy("dynamem", 2) == st.round_dir("dynamem", 1) / "model.safetensors"
     # several files, routed by prompt as one memvla server routes them: all must be there, and round 1 gets them all
@@ -506,7 +520,7 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
                                jobs=1, dagger_round0=f"{ckpt}, {other}"), log=logs.append)
     with pytest.raises(FileNotFoundError, match="no such checkpoint .*other.safetensors"):
         listed.round_policy("dynamem", 1)
-    shutil.copy(SHIPPED / "pressbutton_binfill.memory.safetensors", other)
+    _model_for(other, "PressButtonN", "BinFill")
     assert listed.round_policy("dynamem", 1) == f"{ckpt},{other}"
     # a task whose prompts no listed file knows is refused before the study collects anything
     uncovered = Study(StudyConfig(out=str(tmp_path / "s3"), tasks=("PickPlace", "ReopenDrawer"), dagger_episodes=2,
@@ -549,8 +563,7 @@ def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monk
 
     from dynamem.cli import build_parser
 
-    ckpt = tmp_path / "r0.safetensors"       # a PutBackBlock model: the study reads its prompts
-    shutil.copy(SHIPPED / "pickplace_putback.memory.safetensors", ckpt)
+    ckpt = _model_for(tmp_path / "r0.safetensors", "PickPlace", "PutBackBlock")   # the study reads its prompts
     banks = ("dynamem", "multibank", "slot")
     with pytest.raises(ValueError, match="share_across_banks"):       # without sharing: one bank only
         StudyConfig(out=str(tmp_path), dagger_episodes=2, banks=banks, dagger_round0=str(ckpt))

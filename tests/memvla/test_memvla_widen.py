@@ -10,9 +10,28 @@ import pytest
 torch = pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parents[2]
-# a committed model trained on the two-spare BinFill (8-row cube arrays), as the study's round 0 was
-SHIPPED = ROOT / "checkpoints" / "memvla" / "binfill_reopendrawer.memory.safetensors"
 WIDER = {"privileged/cube_pos": 33, "privileged/cube_red": 11, "privileged/cube_valid": 11, "privileged/cube_yaw": 11}
+NARROW = {"privileged/cube_pos": 24, "privileged/cube_red": 8, "privileged/cube_valid": 8, "privileged/cube_yaw": 8}
+
+
+def _two_spare_model(path: Path) -> Path:
+    """A checkpoint with the two-spare BinFill layout (8-row cube arrays), as the study's round 0 was: the shipped
+    five-task model's network with those arrays narrowed, fresh weights and non-trivial scene statistics (the
+    two-spare models left checkpoints/memvla/ on 2026-12-25)."""
+    from dataclasses import replace
+
+    from dynamem.memvla.checkpoint import read_config, save_checkpoint
+    from dynamem.memvla.model import MemVLANet
+
+    cfg = read_config(ROOT / "checkpoints" / "memvla" / "five_task.memory.safetensors")
+    cfg = replace(cfg, scene_keys=tuple((k, NARROW.get(k, n)) for k, n in cfg.scene_keys))
+    torch.manual_seed(0)
+    net = MemVLANet(cfg)
+    with torch.no_grad():
+        net.scene_mean.copy_(torch.randn(cfg.scene_dim))
+        net.scene_std.copy_(torch.rand(cfg.scene_dim) + 0.5)
+    save_checkpoint(path, net)
+    return path
 
 
 def _script():
@@ -26,9 +45,10 @@ def test_widened_checkpoint_acts_as_the_original_on_known_entries(tmp_path):
     from dynamem.memvla.checkpoint import load_checkpoint
 
     script = _script()
+    narrow = _two_spare_model(tmp_path / "two_spare.safetensors")
     out = tmp_path / "wide.safetensors"
-    assert script.main([str(SHIPPED), str(out), *(f"{k}={v}" for k, v in WIDER.items())]) == 0
-    old, new = load_checkpoint(SHIPPED), load_checkpoint(out)
+    assert script.main([str(narrow), str(out), *(f"{k}={v}" for k, v in WIDER.items())]) == 0
+    old, new = load_checkpoint(narrow), load_checkpoint(out)
     assert dict(new.cfg.scene_keys)["privileged/cube_pos"] == 33 and new.cfg.scene_dim == old.cfg.scene_dim + 2 * 9 + 3 * 3
     _, src = script.column_map(old.cfg.scene_keys, WIDER)
     g = torch.Generator().manual_seed(0)
@@ -47,7 +67,7 @@ def test_widened_checkpoint_acts_as_the_original_on_known_entries(tmp_path):
     # every other tensor is untouched
     from safetensors.numpy import load_file
 
-    t_old, t_new = load_file(SHIPPED), load_file(out)
+    t_old, t_new = load_file(narrow), load_file(out)
     widened = {"scene_mean", "scene_std", "scene_in.weight", "head_now.0.weight"}
     assert all(np.array_equal(t_old[k], t_new[k]) for k in t_old if k not in widened)
 
@@ -61,4 +81,5 @@ def test_widen_refuses_narrowing_and_unknown_keys(tmp_path):
         script.column_map(cfg_layout, {"privileged/cube_pos": 25})
     with pytest.raises(ValueError, match="not scene keys"):
         script.column_map(cfg_layout, {"privileged/drawer_q": 3})
-    assert script.main([str(SHIPPED), str(tmp_path / "x.safetensors"), "privileged/cube_pos=abc"]) == 2
+    src = _two_spare_model(tmp_path / "two_spare.safetensors")
+    assert script.main([str(src), str(tmp_path / "x.safetensors"), "privileged/cube_pos=abc"]) == 2

@@ -14,7 +14,7 @@ pytest.importorskip("torch")
 pytest.importorskip("robosuite")
 
 ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints" / "memvla" / "pickplace_putback.memory.safetensors"
+CKPT = ROOT / "checkpoints" / "memvla" / "five_task.memory.safetensors"
 SCRIPT = ROOT / "scripts" / "probe_grasp.py"
 
 
