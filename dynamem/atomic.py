@@ -17,6 +17,10 @@ file's data is flushed to the disk (``os.fsync``) before the rename, and the fol
 name never points at a file whose blocks were not yet written (ext4 and XFS may otherwise keep the rename and lose
 the data, leaving an empty file under the real name). The flushes cost a few milliseconds a file; the writes
 here are checkpoints, caches, demo files and summaries, not per-step traffic.
+
+The file gets the permissions a plain ``open(path, "w")`` would give it (0666 less the process's umask), whatever
+the writer library chose: safetensors creates its file 0600, which would leave a checkpoint unreadable to a policy
+server or a colleague running as another user of a shared cluster folder.
 """
 
 from __future__ import annotations
@@ -28,6 +32,19 @@ from contextlib import contextmanager
 from pathlib import Path
 
 _PARTIAL = re.compile(r"^\..+\.\d+\.part(\.[^.]*)?$")
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux: /proc/self/status; elsewhere set and put back)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def partial_path(path: str | os.PathLike[str]) -> Path:
@@ -54,6 +71,7 @@ def atomic_path(path: str | os.PathLike[str], *, make_parents: bool = True) -> I
     tmp = partial_path(target)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())
         _fsync(tmp)
         os.replace(tmp, target)
         _fsync(target.parent)

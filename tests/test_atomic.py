@@ -114,3 +114,29 @@ def test_the_data_reaches_the_disk_before_the_rename_and_the_folder_entry_after_
         t.write_bytes(b"half")
         raise OSError("disk full")
     assert events == [] and path.read_text() == '{"steps": 4000}'
+
+
+def test_a_written_file_gets_the_umask_permissions_whatever_the_writer_chose(tmp_path):
+    """A writer library that creates its file 0600 (safetensors does) still leaves a file that a plain open()
+    would have made: 0644 under umask 022, so a server or colleague running as another user can read a
+    checkpoint; a stricter umask (077) is kept. A real safetensors checkpoint is checked too."""
+    old = os.umask(0o022)
+    try:
+        path = tmp_path / "x.bin"
+        with atomic_path(path) as tmp:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600))
+        assert path.stat().st_mode & 0o777 == 0o644
+        os.umask(0o077)
+        write_text(path, "private")
+        assert path.stat().st_mode & 0o777 == 0o600
+        os.umask(0o022)
+        torch = pytest.importorskip("torch")
+        from dynamem.memvla.checkpoint import save_checkpoint
+        from dynamem.memvla.model import MemVLAConfig, MemVLANet
+
+        torch.manual_seed(0)
+        ckpt = tmp_path / "model.safetensors"
+        save_checkpoint(ckpt, MemVLANet(MemVLAConfig(prompts=("pick",))))
+        assert ckpt.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)
