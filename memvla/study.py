@@ -104,7 +104,7 @@ class StudyConfig:
     threads: int = 1
     stream_frames: bool = False   # training reads frames from the demo files as it goes (dynamem train --stream-frames)
     frames_cache: bool = False    # the arms share prepped frames mapped from OUT/frames (dynamem train --frames-cache)
-    keep_frames: bool = False     # keep OUT/frames once the final arms are trained (else removed: GBs, rebuilt on need)
+    keep_frames: bool = False     # keep OUT/frames once the final arms are trained (else removed: ~9 GB for five tasks)
     balance_tasks: bool = False   # every task drawn with the same total weight (dynamem train --balance-tasks)
     action_head: str = "regression"  # or "flow" (dynamem train --action-head): flow matching, pi0-style
     video: str = "first"
@@ -667,13 +667,17 @@ class Study:
         return path
 
     def drop_frames(self) -> None:
-        """Remove OUT/frames (``frames_cache``'s prepped frames, float32: 8 GB for the five-task study) once the
-        stage that trains the final arms has run to its end here; nothing after training reads it, and a later
-        training rebuilds it from the demo files in minutes. ``keep_frames = true`` keeps it."""
+        """Remove OUT/frames (``frames_cache``'s prepped frames, float32: about 9 GB for the five-task study) once
+        the stage that trains the final arms has run to its end here; nothing after training reads it, and a later
+        training rebuilds it from the demo files in minutes. ``keep_frames = true`` keeps it. A symlinked folder
+        (frames kept on another disk) is the user's: left as it is."""
         c = self.cfg
         final = "dagger" if c.dagger_episodes else "train"
         d = self.out / "frames"
         if not c.frames_cache or c.keep_frames or final not in c.stages or not d.is_dir():
+            return
+        if d.is_symlink():
+            self.log(f"frames: {d} is a link to {d.resolve()}; not removed (delete it there when done)")
             return
         size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
         shutil.rmtree(d)

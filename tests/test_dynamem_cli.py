@@ -238,7 +238,7 @@ def test_shipped_eval_configs_parse(name):
         assert cfg.resume and cfg.report and cfg.shards == 2
         assert [(s.backbone, s.name) for s in cfg.serve] == [("memvla", "memvla"), ("memvla", "memvla-control"),
                                                              ("scripted", None)]
-        for s in cfg.serve[:2]:     # the committed checkpoints (comma-separated: routed by prompt)
+        for s in cfg.serve[:2]:     # the committed checkpoints (a comma-separated list would be routed by prompt)
             for c in s.args["checkpoint"].split(","):
                 assert (ROOT / c).is_file(), c
         assert [(a.name, a.policy) for a in plan.arms] == [("memory", "memvla"), ("zeroed", "memvla"),

@@ -55,6 +55,11 @@ def test_checkpoints_fit_the_budget_and_the_served_files_cover_every_task():
                     assert owner == f"{want}.safetensors", (task, seed, owner)
         finally:
             env.close()
+    from dynamem.sim_eval.tasks import get_task_class
+
+    for task in TASKS:      # every instruction a task can give (every count, colour, layout) is served
+        missing = set(get_task_class(task).instructions()) - set(mem.describe()["prompts"])
+        assert not missing and set(ctl.describe()["prompts"]) == set(mem.describe()["prompts"]), (task, missing)
     for name in ARMS:
         m, c = _net(name), _net(name.replace("memory", "control"))
         assert m.cfg == c.cfg and m.cfg.scene_keys and m.cfg.prev_action, name

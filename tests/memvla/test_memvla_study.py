@@ -137,6 +137,47 @@ def test_study_removes_its_frames_folder_once_the_final_arms_are_trained(tmp_pat
     assert not after(frames_cache=True, stages=("eval", "report"))
     assert not after(frames_cache=True, keep_frames=True)
     assert not after(frames_cache=False)
+    # a frames folder linked to another disk is the user's: the link and what it points at stay
+    elsewhere = tmp_path / "elsewhere"
+    (elsewhere / "frames").mkdir(parents=True)
+    out = tmp_path / "linked"
+    out.mkdir()
+    (out / "frames").symlink_to(elsewhere / "frames")
+    logged: list[str] = []
+    Study(StudyConfig(out=str(out), tasks=("PickPlace",), frames_cache=True), log=logged.append).drop_frames()
+    assert (out / "frames").is_symlink() and (elsewhere / "frames").is_dir() and any("not removed" in m
+                                                                                  for m in logged)
+
+
+def test_study_run_drops_the_frames_after_training_and_before_eval(tmp_path):
+    """In :meth:`Study.run` the frames go after the training stages and before the evaluation, and a training
+    stage that fails leaves them (the study stops there; a re-run resumes the training on them)."""
+    from dynamem.memvla.study import Study, StudyConfig
+
+    def run(fail: bool) -> tuple[list[str], bool]:
+        out = tmp_path / ("fail" if fail else "ok")
+        (out / "frames").mkdir(parents=True)
+        st = Study(StudyConfig(out=str(out), tasks=("PickPlace",), frames_cache=True), log=lambda *_: None)
+        order: list[str] = []
+        for name in ("collect", "relabel", "caches", "dagger", "evaluate", "report"):
+            setattr(st, name, lambda name=name: order.append(name))
+
+        def train():
+            order.append("train")
+            if fail:
+                raise RuntimeError("training failed")
+        st.train = train
+        if fail:
+            with pytest.raises(RuntimeError, match="training failed"):
+                st.run()
+        else:
+            st.run()
+        return order, (out / "frames").exists()
+
+    order, kept = run(fail=False)
+    assert order == ["collect", "relabel", "caches", "train", "dagger", "evaluate", "report"] and not kept
+    order, kept = run(fail=True)
+    assert order == ["collect", "relabel", "caches", "train"] and kept
 
 
 def _stems(paths) -> list[tuple[bool, str]]:
@@ -435,24 +476,26 @@ def test_the_study_log_books_the_final_arms_training_to_train_not_dagger(tmp_pat
     assert st.timings["train"] >= 0.5 and st.timings["dagger"] < 0.5
 
 
-def _model_for(path: Path, *tasks: str) -> Path:
-    """A memvla checkpoint at ``path`` that knows only ``tasks``' prompts (the shipped five-task model's network
-    shape, fresh weights): what a study's checks of ``dagger_round0`` read are its prompts and wire format."""
+def _model_for(path: Path, *tasks: str, only: tuple[str, ...] = ()) -> Path:
+    """A memvla checkpoint at ``path`` that knows only ``tasks``' prompts (or only the prompts ``only``), with the
+    shipped five-task model's network shape and fresh weights: what a study's checks of ``dagger_round0`` read
+    are its prompts and wire format."""
     from dynamem.memvla.checkpoint import read_config, save_checkpoint
     from dynamem.memvla.model import MemVLANet
     from dynamem.sim_eval.tasks import get_task_class
 
     cfg = read_config(SHIPPED / "five_task.memory.safetensors")
-    prompts = tuple(p for p in cfg.prompts if any(p in get_task_class(t).instructions() for t in tasks))
-    assert prompts, tasks
+    prompts = tuple(p for p in cfg.prompts
+                    if ((p in only) if only else any(p in get_task_class(t).instructions() for t in tasks)))
+    assert prompts and set(only) <= set(prompts), (tasks, only)
     torch.manual_seed(0)
     save_checkpoint(path, MemVLANet(replace(cfg, prompts=prompts)))
     return path
 
 
 def _pickplace_round0_study(tmp_path):
-    """A PickPlace study with one DAgger round rolled out by a given round-0 file (a copy of the shipped PickPlace
-    model: the study reads its prompts), its commands not run: (study, that file, the trainings' and the rollouts'
+    """A PickPlace study with one DAgger round rolled out by a given round-0 file (a checkpoint that knows the
+    PickPlace and PutBackBlock prompts: the study reads them), its commands not run: (study, that file, the trainings' and the rollouts'
     argv lists to record into)."""
     from dynamem.memvla.study import Study, StudyConfig
 
@@ -548,10 +591,18 @@ def test_study_rolls_out_a_given_round0_instead_of_training_one(tmp_path):
         mixed.dagger_demo("dynamem", task, 1).write_bytes(b"")
     odd.unlink()
     assert not mixed.round0_pending() and mixed.round_policy("dynamem", 1) == f"{ckpt},{odd}"
-    # one fixed count is enough when only that count's prompt is known
+    # one fixed count is enough when only that count's prompt is known; every count needs every prompt
+    from dynamem.sim_eval.tasks import get_task_class
+
+    three = _model_for(tmp_path / "bf3.safetensors", only=tuple(get_task_class("BinFill").instructions(n_cubes=3)))
+    assert len(load_checkpoint(three).cfg.prompts) < len(get_task_class("BinFill").instructions())
     bf = Study(StudyConfig(out=str(tmp_path / "s4"), tasks=("BinFill",), dagger_episodes=2, jobs=1,
-                           dagger_round0=str(other), task_options={"BinFill": {"n_cubes": 3}}), log=logs.append)
-    assert bf.check_round0() == [str(other)]
+                           dagger_round0=str(three), task_options={"BinFill": {"n_cubes": 3}}), log=logs.append)
+    assert bf.check_round0() == [str(three)]
+    every = Study(StudyConfig(out=str(tmp_path / "s6"), tasks=("BinFill",), dagger_episodes=2, jobs=1,
+                              dagger_round0=str(three)), log=logs.append)
+    with pytest.raises(ValueError, match="cannot roll out BinFill"):
+        every.check_round0()
 
 
 def test_share_across_banks_rolls_out_once_and_trains_one_control(tmp_path, monkeypatch):
