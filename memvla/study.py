@@ -80,6 +80,10 @@ class StudyConfig:
     eval_shards: int = 2
     jobs: int = 2             # processes side by side for the DAgger rollouts and the two arms' training
     image_size: int = 128
+    # what the demo collection renders: memvla, the cache and the frames read only the agent view
+    # (observation/image), so the wrist camera was a render a step that nothing read (about a quarter of a
+    # demo's collection time at 128 px); the agent-view pixels and every other dataset are the same bytes either way
+    collect_cameras: tuple[str, ...] = ("agentview",)
     replan: int = 5
     steps: int = 5000
     batch_size: int = 64
@@ -143,6 +147,12 @@ class StudyConfig:
         bad = [b for b in self.banks if b not in BANKS]
         if bad:
             raise ValueError(f"unknown bank(s) {bad}; banks: {list(BANKS)}")
+        from dynamem.sim_eval.cli import CAMERA_CHOICES  # (no robosuite import)
+
+        bad = [c for c in self.collect_cameras if c not in CAMERA_CHOICES]
+        if bad or "agentview" not in self.collect_cameras:
+            raise ValueError(f"collect_cameras must hold 'agentview' (memvla reads observation/image) and only "
+                             f"cameras of {list(CAMERA_CHOICES)}, got {list(self.collect_cameras)}")
         known = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
         bad = [s for s in self.stages if s not in known]
         if bad:
@@ -227,6 +237,22 @@ def previous_study(cfg: StudyConfig) -> tuple[Path, int]:
         raise ValueError(f"continue_from = {str(prev)!r} ran {rounds} DAgger round(s); dagger_rounds counts "
                          f"them too: set it above {rounds}")
     return prev, rounds
+
+
+def collected_cameras(path: Path) -> tuple[str, ...] | None:
+    """The cameras an existing demo file was collected with (None: no file, or none recorded yet), so that a
+    study resumes a collection with the cameras it began with: ``dynamem collect`` refuses to append demos of
+    other options to a file (a study begun before ``collect_cameras`` rendered both cameras)."""
+    if not Path(path).exists():
+        return None
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        data = f.get("data")
+        raw = data.attrs.get("env_args") if data is not None else None
+    if raw is None:
+        return None
+    return tuple(json.loads(raw).get("env_kwargs", {}).get("cameras", ()))
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -399,9 +425,15 @@ class Study:
         if self._continued("demos"):
             return
         for task in c.tasks:
+            cams = collected_cameras(self.demo(task))
+            if cams is None or not cams:
+                cams = c.collect_cameras
+            elif cams != c.collect_cameras:
+                print(f"{self.demo(task)}: collected with cameras {list(cams)}; its collection goes on with them "
+                      f"(collect_cameras = {list(c.collect_cameras)} applies to new demo files)", flush=True)
             self._run("collect", task, "--episodes", str(c.demos_per_task), "--workers", str(c.collect_workers),
                       "--seed-start", str(c.demo_seed_start), "--image-size", str(c.image_size),
-                      *self.task_args(task), "-o", str(self.demo(task)), "--no-progress")
+                      "--cameras", *cams, *self.task_args(task), "-o", str(self.demo(task)), "--no-progress")
 
     def task_args(self, task: str) -> list[str]:
         """``--task-arg key=JSON`` for each of ``task``'s options (``dynamem collect`` and the DAgger rollouts)."""
@@ -825,7 +857,7 @@ def register(sub) -> None:
         flag = "--" + f.name.replace("_", "-")
         if f.name == "task_options":     # a table of tables: the TOML file only
             continue
-        if f.name in ("tasks", "banks", "stages"):
+        if f.name in ("tasks", "banks", "stages", "collect_cameras"):
             p.add_argument(flag, nargs="+", default=None)
         elif f.type in ("int", int):
             p.add_argument(flag, type=int, default=None)
@@ -848,7 +880,7 @@ def load_study_config(path: Path | None, args: argparse.Namespace | None = None)
         v = getattr(args, f.name, None) if args is not None else None
         if v is not None:
             flags[f.name] = (v == "true") if f.type in ("bool", bool) else v
-    for k in ("tasks", "banks", "stages"):
+    for k in ("tasks", "banks", "stages", "collect_cameras"):
         for src in (table, flags):
             if k in src:
                 src[k] = tuple(x for item in src[k] for x in str(item).replace(",", " ").split())

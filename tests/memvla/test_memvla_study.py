@@ -245,6 +245,41 @@ def test_task_options_reach_collection_dagger_and_evaluation(tmp_path, monkeypat
             load_study_config(f)
 
 
+def test_study_collects_the_agent_view_alone_and_resumes_a_file_with_the_cameras_it_began_with(tmp_path,
+                                                                                               monkeypatch):
+    """The demo collection renders only what memvla, the cache and the frames read (``collect_cameras``, the
+    agent view by default); a demo file begun with both cameras (a study from before the option) goes on with
+    both, since ``dynamem collect`` refuses to append other options to a file; a camera list without the agent
+    view, or with an unknown camera, is refused."""
+    import h5py
+    from dynamem.memvla.study import Study, StudyConfig, collected_cameras
+
+    from dynamem.cli import build_parser
+
+    with pytest.raises(ValueError, match="collect_cameras must hold 'agentview'"):
+        StudyConfig(collect_cameras=("robot0_eye_in_hand",))
+    with pytest.raises(ValueError, match="collect_cameras must hold 'agentview'"):
+        StudyConfig(collect_cameras=("agentview", "frontview"))
+    cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace", "BinFill"))
+    st = Study(cfg, log=lambda *_: None)
+    ran: list[tuple] = []
+    monkeypatch.setattr(st, "_run", lambda *a: ran.append(a))
+    st.collect()
+    assert [build_parser().parse_args(list(a)).cameras for a in ran] == [["agentview"], ["agentview"]]
+    old = st.demo("BinFill")
+    old.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(old, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps(
+            {"env_name": "BinFill", "type": "dynamem.sim_eval",
+             "env_kwargs": {"image_size": 128, "cameras": ["agentview", "robot0_eye_in_hand"]}})
+    assert collected_cameras(old) == ("agentview", "robot0_eye_in_hand")
+    assert collected_cameras(st.demo("PickPlace")) is None
+    ran.clear()
+    st.collect()
+    cams = {a[1]: build_parser().parse_args(list(a)).cameras for a in ran}
+    assert cams == {"PickPlace": ["agentview"], "BinFill": ["agentview", "robot0_eye_in_hand"]}
+
+
 def test_study_passes_its_training_switches_to_dynamem_train(tmp_path):
     """``prev_action``, ``prev_action_dropout``, ``head_prev_action``, ``balance_tasks`` and ``action_head`` reach the training
     command the study runs, as ``dynamem train`` parses it."""
@@ -362,6 +397,11 @@ def test_study_end_to_end_on_real_demos(tmp_path):
     assert (out / "dagger" / "dynamem" / "PickPlace.h5").exists() and (out / "cache" / "dynamem" / "dagger-PickPlace.h5").exists()
     run = json.loads((out / "train" / "dynamem" / "memory" / "run.json").read_text())
     assert run["episodes"] == 3                                # 2 demos + 1 DAgger episode
+    import h5py  # the collection rendered the agent view alone
+
+    with h5py.File(out / "demos" / "PickPlace.h5", "r") as f:
+        assert all("observation/image" in g["obs"] and "observation/wrist_image" not in g["obs"]
+                   for g in f["data"].values())
     # re-running resumes: nothing is collected, trained or evaluated again
     r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
     assert r2.returncode == 0, r2.stderr[-3000:]
