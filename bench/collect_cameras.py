@@ -5,8 +5,8 @@
 
 For each task, real ``dynamem collect`` runs (one worker, the same seeds, 128 px) with both cameras (the
 collection before ``collect_cameras``) and with the agent view alone (the study's default since), one after the
-other in this run. It prints each task's collect wall time both ways, the ratio ``agentview / both`` per task and
-over all, and checks that every dataset of the agent-view file (images, states, actions, privileged keys) is the
+other in this run (the order alternates from task to task). It prints each task's collect wall time both ways,
+the ratio ``agentview / both`` per task and over all, and checks that every dataset of the agent-view file (images, states, actions, privileged keys) is the
 same bytes as in the two-camera file: the wrist image is the only difference, and nothing the study trains on
 reads it. ``load_avg_1m`` is printed so a reader can judge how busy the machine was.
 """
@@ -59,9 +59,13 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--demos must be in [1, 50]")
     rows, tot = {}, {"both": 0.0, "agentview": 0.0}
     with tempfile.TemporaryDirectory() as d:
-        for task in a.tasks:
-            both = _collect(task, BOTH, Path(d) / f"{task}-both.h5", a.demos, a.seed_start, a.image_size)
-            one = _collect(task, ("agentview",), Path(d) / f"{task}-av.h5", a.demos, a.seed_start, a.image_size)
+        for i, task in enumerate(a.tasks):
+            runs = [("both", BOTH), ("av", ("agentview",))]
+            wall = {}
+            for name, cams in (runs if i % 2 == 0 else runs[::-1]):   # alternate which goes first (warm-up, load)
+                wall[name] = _collect(task, cams, Path(d) / f"{task}-{name}.h5", a.demos, a.seed_start,
+                                      a.image_size)
+            both, one = wall["both"], wall["av"]
             x, y = _datasets(Path(d) / f"{task}-both.h5"), _datasets(Path(d) / f"{task}-av.h5")
             extra = sorted(k.split("/obs/")[-1] for k in set(x) - set(y))
             same = set(y) <= set(x) and all(np.array_equal(x[k], y[k]) for k in y)

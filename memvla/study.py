@@ -149,10 +149,11 @@ class StudyConfig:
             raise ValueError(f"unknown bank(s) {bad}; banks: {list(BANKS)}")
         from dynamem.sim_eval.cli import CAMERA_CHOICES  # (no robosuite import)
 
+        object.__setattr__(self, "collect_cameras", tuple(self.collect_cameras))
         bad = [c for c in self.collect_cameras if c not in CAMERA_CHOICES]
-        if bad or "agentview" not in self.collect_cameras:
+        if bad or "agentview" not in self.collect_cameras or len(set(self.collect_cameras)) != len(self.collect_cameras):
             raise ValueError(f"collect_cameras must hold 'agentview' (memvla reads observation/image) and only "
-                             f"cameras of {list(CAMERA_CHOICES)}, got {list(self.collect_cameras)}")
+                             f"cameras of {list(CAMERA_CHOICES)}, each once, got {list(self.collect_cameras)}")
         known = ("collect", "relabel", "cache", "train", "dagger", "eval", "report")
         bad = [s for s in self.stages if s not in known]
         if bad:
@@ -247,9 +248,12 @@ def collected_cameras(path: Path) -> tuple[str, ...] | None:
         return None
     import h5py
 
-    with h5py.File(path, "r") as f:
-        data = f.get("data")
-        raw = data.attrs.get("env_args") if data is not None else None
+    try:
+        with h5py.File(path, "r") as f:
+            data = f.get("data")
+            raw = data.attrs.get("env_args") if data is not None else None
+    except OSError:
+        return None     # not an HDF5 file (yet): `dynamem collect` says what is wrong with it
     if raw is None:
         return None
     return tuple(json.loads(raw).get("env_kwargs", {}).get("cameras", ()))
@@ -429,8 +433,8 @@ class Study:
             if cams is None or not cams:
                 cams = c.collect_cameras
             elif cams != c.collect_cameras:
-                print(f"{self.demo(task)}: collected with cameras {list(cams)}; its collection goes on with them "
-                      f"(collect_cameras = {list(c.collect_cameras)} applies to new demo files)", flush=True)
+                self.log(f"{self.demo(task)}: collected with cameras {list(cams)}; its collection goes on with "
+                         f"them (collect_cameras = {list(c.collect_cameras)} applies to new demo files)")
             self._run("collect", task, "--episodes", str(c.demos_per_task), "--workers", str(c.collect_workers),
                       "--seed-start", str(c.demo_seed_start), "--image-size", str(c.image_size),
                       "--cameras", *cams, *self.task_args(task), "-o", str(self.demo(task)), "--no-progress")
@@ -882,6 +886,8 @@ def load_study_config(path: Path | None, args: argparse.Namespace | None = None)
             flags[f.name] = (v == "true") if f.type in ("bool", bool) else v
     for k in ("tasks", "banks", "stages", "collect_cameras"):
         for src in (table, flags):
+            if k in src and isinstance(src[k], str):
+                src[k] = [src[k]]           # `collect_cameras = "agentview"`: one name, not its letters
             if k in src:
                 src[k] = tuple(x for item in src[k] for x in str(item).replace(",", " ").split())
     return merge_into(StudyConfig, f"{path or 'flags'} [study]", table, flags)

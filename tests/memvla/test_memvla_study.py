@@ -252,7 +252,7 @@ def test_study_collects_the_agent_view_alone_and_resumes_a_file_with_the_cameras
     both, since ``dynamem collect`` refuses to append other options to a file; a camera list without the agent
     view, or with an unknown camera, is refused."""
     import h5py
-    from dynamem.memvla.study import Study, StudyConfig, collected_cameras
+    from dynamem.memvla.study import Study, StudyConfig, collected_cameras, load_study_config
 
     from dynamem.cli import build_parser
 
@@ -260,6 +260,16 @@ def test_study_collects_the_agent_view_alone_and_resumes_a_file_with_the_cameras
         StudyConfig(collect_cameras=("robot0_eye_in_hand",))
     with pytest.raises(ValueError, match="collect_cameras must hold 'agentview'"):
         StudyConfig(collect_cameras=("agentview", "frontview"))
+    with pytest.raises(ValueError, match="each once"):
+        StudyConfig(collect_cameras=("agentview", "agentview"))
+    assert StudyConfig(collect_cameras=["agentview"]).collect_cameras == ("agentview",)   # type: ignore[arg-type]
+    toml = tmp_path / "c.toml"
+    toml.write_text('[study]\ncollect_cameras = "agentview"\n')           # one name, not its letters
+    assert load_study_config(toml).collect_cameras == ("agentview",)
+    toml.write_text('[study]\ncollect_cameras = ["agentview", "robot0_eye_in_hand"]\n')
+    assert load_study_config(toml).collect_cameras == ("agentview", "robot0_eye_in_hand")
+    assert load_study_config(toml, argparse.Namespace(collect_cameras=["agentview"])).collect_cameras == \
+        ("agentview",)                                                       # the flag wins over the file
     cfg = StudyConfig(out=str(tmp_path / "s"), tasks=("PickPlace", "BinFill"))
     st = Study(cfg, log=lambda *_: None)
     ran: list[tuple] = []
@@ -274,6 +284,9 @@ def test_study_collects_the_agent_view_alone_and_resumes_a_file_with_the_cameras
              "env_kwargs": {"image_size": 128, "cameras": ["agentview", "robot0_eye_in_hand"]}})
     assert collected_cameras(old) == ("agentview", "robot0_eye_in_hand")
     assert collected_cameras(st.demo("PickPlace")) is None
+    torn = tmp_path / "torn.h5"
+    torn.write_bytes(b"")                 # not HDF5 (yet): left to `dynamem collect` to report, not a traceback
+    assert collected_cameras(torn) is None
     ran.clear()
     st.collect()
     cams = {a[1]: build_parser().parse_args(list(a)).cameras for a in ran}
