@@ -244,19 +244,16 @@ def collected_cameras(path: Path) -> tuple[str, ...] | None:
     """The cameras an existing demo file was collected with (None: no file, or none recorded yet), so that a
     study resumes a collection with the cameras it began with: ``dynamem collect`` refuses to append demos of
     other options to a file (a study begun before ``collect_cameras`` rendered both cameras)."""
+    from dynamem.memory.cache import DemoFile
+
     if not Path(path).exists():
         return None
-    import h5py
-
     try:
-        with h5py.File(path, "r") as f:
-            data = f.get("data")
-            raw = data.attrs.get("env_args") if data is not None else None
-    except OSError:
-        return None     # not an HDF5 file (yet): `dynamem collect` says what is wrong with it
-    if raw is None:
-        return None
-    return tuple(json.loads(raw).get("env_kwargs", {}).get("cameras", ()))
+        with DemoFile(path) as demos:
+            env_args = demos.env_args or {}
+    except (OSError, ValueError):
+        return None     # not a demo file (yet): `dynamem collect` says what is wrong with it
+    return tuple(env_args.get("env_kwargs", {}).get("cameras", ())) or None
 
 
 def eval_seed_list(spec: str) -> list[int]:
@@ -430,7 +427,7 @@ class Study:
             return
         for task in c.tasks:
             cams = collected_cameras(self.demo(task))
-            if cams is None or not cams:
+            if not cams:
                 cams = c.collect_cameras
             elif cams != c.collect_cameras:
                 self.log(f"{self.demo(task)}: collected with cameras {list(cams)}; its collection goes on with "
